@@ -1,0 +1,36 @@
+"""silojax: a differentiable granular-flow (DEM) simulator for silos, in JAX.
+
+float64 is the default (SPEC brief: "float64 is the default on CPU"): importing silojax
+enables ``jax_enable_x64``; a scene may still ask for float32 (``[scene] dtype``).
+Heavy modules (jax-md, matplotlib) are imported lazily so that ``silojax --help`` is quick.
+"""
+import os as _os
+
+if _os.environ.get("SILOJAX_X64", "1") != "0":
+    import jax as _jax
+
+    _jax.config.update("jax_enable_x64", True)
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "Scene": "silojax.model",
+    "Params": "silojax.model",
+    "State": "silojax.model",
+    "ContactLaw": "silojax.materials",
+    "init_state": "silojax.model",
+    "make_step": "silojax.engine",
+    "run": "silojax.runner",
+    "RunResult": "silojax.runner",
+    "SimulationUnstable": "silojax.runner",
+    "load_scene": "silojax.scenefile",
+    "stability_report": "silojax.stability",
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(name)

@@ -1,0 +1,18 @@
+"""Frozen dataclasses registered as JAX pytrees (fields marked static are metadata)."""
+import dataclasses
+
+import jax
+
+
+def static_field(**kw):
+    return dataclasses.field(metadata={"static": True}, **kw)
+
+
+def pytree_dataclass(cls):
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    fields = dataclasses.fields(cls)
+    data = [f.name for f in fields if not f.metadata.get("static")]
+    meta = [f.name for f in fields if f.metadata.get("static")]
+    jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+    cls.replace = lambda self, **kw: dataclasses.replace(self, **kw)
+    return cls

@@ -1,0 +1,87 @@
+"""Contact geometry and force laws (SPEC §3; thesis §4.2, eqs 4.5–4.20).
+
+Everything here acts elementwise on arrays of contacts, so the same functions serve
+particle–particle slots ``[N, K]`` and particle–wall pairs ``[N, W]``.
+
+Sign conventions (2D, ẑ out of the plane). For a contact of body i with body j:
+- n is the unit normal from j to i; the overlap is δ = R_i + R_j − |r_i − r_j| (4.6);
+- t = ẑ × n = (−n_y, n_x) is the tangent;
+- the relative velocity of i's contact point is  v_c = (v_i − v_j) − (R_i ω_i + R_j ω_j) t,
+  so v_n = v_c · n (< 0 approaching) and v_t = v_c · t  (eq. 4.8 with the signs made explicit);
+- the force on i is F = F_n n + F_t t and the torque on i is τ_i = −R_i F_t (eq. 4.20).
+A wall is the body j with R_j = 0, v_j = 0, ω_j = 0.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+_TINY = 1e-30
+
+
+def safe_norm(d, axis=-1):
+    """|d| with a finite gradient at d = 0 (masked slots must not give NaN gradients)."""
+    sq = jnp.sum(d * d, axis=axis)
+    safe = jnp.where(sq > _TINY, sq, 1.0)
+    return jnp.where(sq > _TINY, jnp.sqrt(safe), 0.0)
+
+
+def closest_point_on_segment(x, a, b):
+    """Closest point of segments a→b to points x, and its parameter s in [0, 1].
+
+    Clamping s gives the rounded ends of the wall, i.e. the three cases (i)–(iii) of
+    thesis §4.2.2 in one expression. Shapes broadcast: x [..., 2], a, b [..., 2].
+    """
+    ab = b - a
+    L2 = jnp.sum(ab * ab, axis=-1)
+    s = jnp.clip(jnp.sum((x - a) * ab, axis=-1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    return a + s[..., None] * ab, s
+
+
+def normal_force(delta, vn, kn, eta, limit_damping: bool = False):
+    """F_n = k_n δ − η v_n (SPEC §3; thesis 4.7 with v_n < 0 approaching).
+
+    With ``limit_damping`` the dashpot may not pull the bodies together (F_n ≥ 0), as in
+    LAMMPS's ``limit_damping`` keyword; off by default so that the analytic linear
+    spring–dashpot solution holds exactly.
+    """
+    fn = kn * delta - eta * vn
+    if limit_damping:
+        fn = jnp.maximum(fn, 0.0)
+    return fn
+
+
+def tangential_force(model: str, xi, vt, fn, kt, eta_t, mu, dt):
+    """Tangential force F_t and the updated spring ξ (m) of each contact.
+
+    cundall-strack (default; LAMMPS ``gran/hooke/history``): ξ ← ξ + v_t Δt over the
+      contact's lifetime, F_t = −k_t ξ − η_t v_t, capped at μ|F_n|; when sliding the spring
+      is rescaled so that −k_t ξ − η_t v_t = F_t (it stores no more than the slip allows).
+    thesis (eqs 4.9–4.11 as written): history-free, δ_s = v_t Δt of one step,
+      F_t = −sign(δ_s) min(k_t |δ_s|, μ|F_n|), i.e. a viscous force k_t Δt v_t whose strength
+      depends on Δt (SPEC §3 flags this); ξ stays 0.
+    frictionless: F_t = 0.
+    """
+    if model == "frictionless":
+        return jnp.zeros_like(vt), jnp.zeros_like(xi)
+    cap = mu * jnp.abs(fn)
+    if model == "thesis":
+        ft = jnp.clip(-kt * vt * dt, -cap, cap)
+        return ft, jnp.zeros_like(xi)
+    if model != "cundall-strack":
+        raise ValueError(f"unknown tangential model {model!r}")
+    xi = xi + vt * dt
+    trial = -kt * xi - eta_t * vt
+    ft = jnp.clip(trial, -cap, cap)
+    sliding = jnp.abs(trial) > cap
+    kt_safe = jnp.where(kt > 0, kt, 1.0)
+    xi = jnp.where(sliding & (kt > 0), -(ft + eta_t * vt) / kt_safe, xi)
+    return ft, xi
+
+
+def contact_frame(ri, rj_or_point):
+    """Unit normal n (from j to i), tangent t and distance for contact pairs."""
+    d = ri - rj_or_point
+    dist = safe_norm(d)
+    n = d / jnp.where(dist > 0, dist, 1.0)[..., None]
+    t = jnp.stack([-n[..., 1], n[..., 0]], axis=-1)
+    return n, t, dist

@@ -1,0 +1,424 @@
+"""The DEM step: contact forces, integration, wall sensors and in-run checks (SPEC §3–§4).
+
+``make_step(scene)`` returns pure functions of (params, state):
+
+    needs_rebuild(state) -> bool      any particle moved more than skin/2 (cell list only)
+    rebuild(state) -> state           new neighbour table, springs carried to new slots
+    advance(params, state) -> state   one time step
+    step(params, state) -> state      rebuild if needed, then advance
+
+Batched runs vmap ``advance`` and decide ``rebuild`` once for the batch (PERF-NOTES).
+Equations: normal F_n = k_n δ − η_n v_n, tangential laws of ``contact.tangential_force``,
+torque τ_i = −R_i F_t (4.20), Newton–Euler m v' = F + m g, I ω' = τ (4.22–4.23). The force
+on wall bin b is the sum of −F_{i,w} over particles touching it there (4.19), averaged over
+the steps of each sample interval.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import contact, integrate, neighbors
+from .model import Params, Scene, State, layout, real_dtype
+
+_FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
+
+
+# --------------------------------------------------------------------------- forces
+def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
+    """Particle–particle contacts over the slots [N, K]."""
+    n = scene.n
+    x, v, w = q[:, :2], u[:, :2], u[:, 2]
+    R, m = st.radius, st.mass
+    act = st.active.astype(q.dtype)
+    pad = lambda a, fill: jnp.concatenate([a, jnp.full((1,) + a.shape[1:], fill, a.dtype)], 0)  # noqa: E731
+    packed = jnp.concatenate([x, v, w[:, None], R[:, None], m[:, None], act[:, None]], axis=1)
+    pj = pad(packed, 0.0).at[n, 0:2].set(_FAR).at[n, 6].set(1.0)[st.nbr_idx]  # one gather
+    xj, vj, wj, Rj, mj, actj = pj[..., 0:2], pj[..., 2:4], pj[..., 4], pj[..., 5], pj[..., 6], pj[..., 7]
+    nrm, tng, dist = contact.contact_frame(x[:, None, :], xj)
+    delta = R[:, None] + Rj - dist
+    touch = (st.nbr_idx < n) & (act[:, None] * actj > 0) & (delta > 0)
+    vrel = v[:, None, :] - vj
+    vn = jnp.sum(vrel * nrm, -1)
+    vt = jnp.sum(vrel * tng, -1) - (R[:, None] * w[:, None] + Rj * wj)
+    m_eff = m[:, None] * mj / (m[:, None] + mj)
+    law = params.pp
+    eta = law.eta_n(m_eff)
+    fn_full = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
+    fn = law.kn * delta if implicit else fn_full
+    ft, xi = contact.tangential_force(law.model, hist_pp, vt, fn_full, law.kt, law.damping_t,
+                                      law.mu, scene.dt)
+    fn, ft = jnp.where(touch, fn, 0.0), jnp.where(touch, ft, 0.0)
+    xi = jnp.where(touch, xi, 0.0)
+    F = jnp.sum(fn[..., None] * nrm + ft[..., None] * tng, axis=1)
+    tau = -R * jnp.sum(ft, axis=1)
+    ratio = jnp.max(jnp.where(touch, delta / jnp.minimum(R[:, None], Rj), 0.0), axis=1)
+    damp = (nrm, jnp.where(touch, eta, 0.0))
+    return F, tau, xi, ratio, damp
+
+
+def _wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit: bool):
+    """Particle–wall contacts [N, W]; walls are fixed segments with rounded ends."""
+    x, v, w = q[:, :2], u[:, :2], u[:, 2]
+    R, m = st.radius, st.mass
+    a, b = params.wall_a[None], params.wall_b[None]
+    p, s = contact.closest_point_on_segment(x[:, None, :], a, b)
+    nrm, tng, dist = contact.contact_frame(x[:, None, :], p)
+    delta = R[:, None] - dist
+    touch = st.active[:, None] & (delta > 0) & (dist > 0)
+    vn = jnp.sum(v[:, None, :] * nrm, -1)
+    vt = jnp.sum(v[:, None, :] * tng, -1) - R[:, None] * w[:, None]
+    law = params.pw
+    eta = law.eta_n(m[:, None] * jnp.ones_like(delta))
+    fn_full = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
+    fn = law.kn * delta if implicit else fn_full
+    ft, xi = contact.tangential_force(law.model, hist_pw, vt, fn_full, law.kt, law.damping_t,
+                                      law.mu, scene.dt)
+    fn, ft = jnp.where(touch, fn, 0.0), jnp.where(touch, ft, 0.0)
+    xi = jnp.where(touch, xi, 0.0)
+    F = jnp.sum(fn[..., None] * nrm + ft[..., None] * tng, axis=1)
+    tau = -R * jnp.sum(ft, axis=1)
+    ratio = jnp.max(jnp.where(touch, delta / R[:, None], 0.0), axis=1)
+    ab = params.wall_b - params.wall_a
+    e_wall = ab / contact.safe_norm(ab)[:, None]
+    ft_along = -ft * jnp.sum(tng * e_wall[None], -1)  # force on the wall along a→b
+    wall = dict(nrm=nrm, s=s, fn=fn, ft_along=ft_along, ft=ft, tng=tng,
+                eta=jnp.where(touch, eta, 0.0), touch=touch)
+    return F, tau, xi, ratio, wall
+
+
+class DEMDynamics:
+    """The ``Dynamics`` of ``silojax.integrate`` for a DEM state (built inside a trace)."""
+
+    def __init__(self, scene: Scene, params: Params, st: State):
+        self.scene, self.params, self.st = scene, params, st
+        self.implicit = integrate.implicit_damping(scene.integrator)
+        act = st.active
+        m3 = jnp.stack([st.mass, st.mass, st.inertia], axis=1)
+        self.mass = jnp.where(act[:, None], m3, 1.0)
+        self.inv_mass = jnp.where(act[:, None], 1.0 / self.mass, 0.0)
+
+    def force(self, q, u, carry):
+        scene, params, st = self.scene, self.params, self.st
+        hist_pp, hist_pw = carry
+        F = jnp.zeros_like(q[:, :2])
+        tau = jnp.zeros_like(q[:, 2])
+        ratio = jnp.zeros_like(q[:, 2])
+        aux = {}
+        if st.nbr_idx.shape[1] > 0 and scene.n > 1:
+            Fp, tp, hist_pp, rp, damp = _pair_terms(scene, params, st, q, u, hist_pp, self.implicit)
+            F, tau, ratio = F + Fp, tau + tp, jnp.maximum(ratio, rp)
+            aux["pair_damp"] = damp
+        if scene.n_walls:
+            Fw, tw, hist_pw, rw, wall = _wall_terms(scene, params, st, q, u, hist_pw, self.implicit)
+            F, tau, ratio = F + Fw, tau + tw, jnp.maximum(ratio, rw)
+            aux["wall"] = wall
+        F = F + st.mass[:, None] * params.gravity[None, :]
+        f = jnp.concatenate([F, tau[:, None]], axis=1) * st.active[:, None]
+        aux["overlap_ratio"] = ratio
+        return f, (hist_pp, hist_pw), aux
+
+    # --- implicit normal dashpot: (M + Δt C) u = rhs, C = Σ η n nᵀ over contacts -------
+    def _damping_apply(self, aux, v):
+        n = self.scene.n
+        out = jnp.zeros_like(v)
+        if "pair_damp" in aux:
+            nrm, eta = aux["pair_damp"]
+            vj = jnp.concatenate([v, jnp.zeros((1, 2), v.dtype)], 0)[self.st.nbr_idx]
+            dvn = jnp.sum((v[:, None, :] - vj) * nrm, -1)
+            out = out + jnp.sum((eta * dvn)[..., None] * nrm, axis=1)
+        if "wall" in aux:
+            wl = aux["wall"]
+            vn = jnp.sum(v[:, None, :] * wl["nrm"], -1)
+            out = out + jnp.sum((wl["eta"] * vn)[..., None] * wl["nrm"], axis=1)
+        del n
+        return out
+
+    def _block_diag(self, aux):
+        """Per-particle 2×2 blocks of (M + Δt C) (the Jacobi preconditioner)."""
+        m = self.mass[:, 0]
+        blk = m[:, None, None] * jnp.eye(2, dtype=m.dtype)[None]
+        for key in ("pair_damp", "wall"):
+            if key in aux:
+                nrm, eta = (aux[key] if key == "pair_damp" else (aux[key]["nrm"], aux[key]["eta"]))
+                blk = blk + self.scene.dt * jnp.einsum("nk,nki,nkj->nij", eta, nrm, nrm)
+        return blk
+
+    def solve(self, aux, rhs, dt):
+        act = self.st.active[:, None]
+        b = jnp.where(act, rhs[:, :2], 0.0)
+        m = self.mass[:, 0:1]
+        A = lambda v: m * v + dt * self._damping_apply(aux, v)  # noqa: E731
+        blk = self._block_diag(aux)
+        det = blk[:, 0, 0] * blk[:, 1, 1] - blk[:, 0, 1] * blk[:, 1, 0]
+        inv = jnp.stack([jnp.stack([blk[:, 1, 1], -blk[:, 0, 1]], -1),
+                         jnp.stack([-blk[:, 1, 0], blk[:, 0, 0]], -1)], -2) / det[:, None, None]
+        P = lambda r: jnp.einsum("nij,nj->ni", inv, r)  # noqa: E731
+        v = P(b)
+        r = b - A(v)
+        z = P(r)
+        p = z
+        rz = jnp.sum(r * z)
+
+        def body(_, c):
+            v, r, p, rz = c
+            Ap = A(p)
+            pAp = jnp.sum(p * Ap)
+            alpha = jnp.where(pAp > 0, rz / jnp.where(pAp > 0, pAp, 1.0), 0.0)
+            v = v + alpha * p
+            r = r - alpha * Ap
+            z = P(r)
+            rz_new = jnp.sum(r * z)
+            beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
+            return v, r, z + beta * p, rz_new
+
+        v, r, _, _ = jax.lax.fori_loop(0, self.scene.cg_iterations, body, (v, r, p, rz))
+        bnorm = jnp.sqrt(jnp.sum(b * b))
+        aux["cg_residual"] = jnp.sqrt(jnp.sum(r * r)) / jnp.where(bnorm > 0, bnorm, 1.0)
+        w = rhs[:, 2:3] * self.inv_mass[:, 2:3]
+        return jnp.concatenate([v, w], axis=1)
+
+
+# --------------------------------------------------------------------------- sensors
+def wall_bin_ids(scene: Scene, s):
+    """Bin of each particle–wall contact point: wall offset + floor(s · bins)."""
+    bins = jnp.asarray(scene.wall_bins, dtype=jnp.int32)
+    offs = jnp.asarray(np.concatenate([[0], np.cumsum(scene.wall_bins)[:-1]]), dtype=jnp.int32)
+    k = jnp.clip(jnp.floor(s * bins[None, :]).astype(jnp.int32), 0, bins[None, :] - 1)
+    return offs[None, :] + k
+
+
+def wall_sums(scene: Scene, aux, u_new, implicit: bool):
+    """(F_n, F_t along a→b, F_x, F_y) exerted on each wall bin by the particles, N."""
+    wl = aux["wall"]
+    fn = wl["fn"]
+    if implicit:  # the dashpot force of the implicit solve, with the new velocity
+        vn = jnp.sum(u_new[:, None, :2] * wl["nrm"], -1)
+        fn = fn - wl["eta"] * vn
+    fvec = -(fn[..., None] * wl["nrm"] + wl["ft"][..., None] * wl["tng"])  # on the wall
+    vals = jnp.stack([fn, wl["ft_along"], fvec[..., 0], fvec[..., 1]], -1)
+    vals = jnp.where(wl["touch"][..., None], vals, 0.0)
+    ids = wall_bin_ids(scene, wl["s"])
+    return jax.ops.segment_sum(vals.reshape(-1, 4), ids.reshape(-1), num_segments=scene.n_bins)
+
+
+# --------------------------------------------------------------------------- step
+def kinetic_energy_per_particle(st: State, u=None):
+    u = st.integ.u if u is None else u
+    ke = 0.5 * st.mass * jnp.sum(u[:, :2] ** 2, -1) + 0.5 * st.inertia * u[:, 2] ** 2
+    return jnp.where(st.active, ke, 0.0)
+
+
+@functools.lru_cache(maxsize=64)
+def make_step(scene: Scene):
+    """Pure step functions for ``scene`` (cached so jit caches are shared)."""
+    implicit = integrate.implicit_damping(scene.integrator)
+    cell = scene.neighbor == "cell-list"
+    origin = jnp.asarray(scene.origin)
+    box_hi = jnp.asarray(scene.box)
+
+    def needs_rebuild(st: State):
+        if not cell:
+            return jnp.asarray(False)
+        d2 = jnp.sum((st.position - st.ref_pos) ** 2, -1)
+        return jnp.any(d2 > (0.5 * scene.skin) ** 2)
+
+    def rebuild(st: State):
+        if not cell:
+            return st
+        nbrs = st.nbrs.update(st.position - origin)
+        hist = neighbors.remap_history(st.nbr_idx, st.hist_pp, nbrs.idx, scene.n)
+        return st.replace(nbrs=nbrs, nbr_idx=nbrs.idx, hist_pp=hist, ref_pos=st.position,
+                          n_rebuilds=st.n_rebuilds + 1)
+
+    def advance(params: Params, st: State):
+        dyn = DEMDynamics(scene, params, st)
+        integ, (hp, hw), aux = integrate.step(scene.integrator, st.integ, dyn,
+                                              (st.hist_pp, st.hist_pw), scene.dt)
+        # keep parked particles exactly where they are
+        q = jnp.where(st.active[:, None], integ.q, jnp.concatenate([st.park, integ.q[:, 2:]], 1))
+        u = jnp.where(st.active[:, None], integ.u, 0.0)
+        integ = integ.replace(q=q, u=u)
+        acc = st.sensor_acc
+        if scene.n_walls:
+            acc = acc + wall_sums(scene, aux, u, implicit)
+        # in-run checks: record the first failure (the runner keeps the last good state)
+        finite = jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(u), -1)
+        bad_nan = st.active & ~finite
+        ratio = jnp.where(st.active, aux["overlap_ratio"], 0.0)
+        bad_ov = ratio > scene.max_overlap
+        ke = kinetic_energy_per_particle(st, u)
+        bad_ke = jnp.sum(ke) > st.ke_limit
+        if cell:
+            rel = q[:, :2] - origin
+            bad_box = st.active & jnp.any((rel < 0) | (rel > box_hi), -1)
+        else:
+            bad_box = jnp.zeros_like(st.active)
+        code = jnp.where(jnp.any(bad_nan), 1, jnp.where(jnp.any(bad_ov), 2,
+                         jnp.where(bad_ke, 3, jnp.where(jnp.any(bad_box), 4, 0))))
+        who = jnp.where(code == 1, jnp.argmax(bad_nan), jnp.where(code == 2, jnp.argmax(ratio),
+                        jnp.where(code == 3, jnp.argmax(ke), jnp.argmax(bad_box))))
+        first = (st.fail_code == 0) & (code > 0)
+        new_step = st.step + 1
+        res = aux.get("cg_residual", jnp.zeros((), q.dtype))
+        return st.replace(
+            integ=integ, hist_pp=hp, hist_pw=hw, sensor_acc=acc,
+            sensor_steps=st.sensor_steps + 1,
+            time=st.time + scene.dt, step=new_step,
+            max_overlap_seen=jnp.maximum(st.max_overlap_seen, jnp.max(ratio)),
+            cg_residual=jnp.maximum(st.cg_residual, res),
+            fail_code=jnp.where(first, code, st.fail_code).astype(st.fail_code.dtype),
+            fail_step=jnp.where(first, new_step, st.fail_step).astype(st.fail_step.dtype),
+            fail_particle=jnp.where(first, who, st.fail_particle).astype(st.fail_particle.dtype),
+        )
+
+    def step(params: Params, st: State):
+        st = jax.lax.cond(needs_rebuild(st), rebuild, lambda s: s, st)
+        return advance(params, st)
+
+    return needs_rebuild, rebuild, advance, step
+
+
+# --------------------------------------------------------------------------- set-up
+def init_state(
+    scene: Scene,
+    params: Params,
+    position,
+    velocity=None,
+    omega=None,
+    radius=None,
+    density=1000.0,
+    active=None,
+    species=None,
+    layer=None,
+    angle=None,
+    park=None,
+    ke_limit=None,
+) -> State:
+    """Initial state for ``scene``: masses from ρ π r² t, first force, neighbour table.
+
+    Arrays are per particle (capacity ``scene.n``); ``active`` defaults to all True.
+    ``park`` (the parking spots of inactive particles) comes from ``model.layout``.
+    """
+    dt_ = real_dtype(scene)
+    n = scene.n
+    pos = jnp.asarray(position, dt_).reshape(n, 2)
+    vel = jnp.zeros((n, 2), dt_) if velocity is None else jnp.asarray(velocity, dt_).reshape(n, 2)
+    om = jnp.zeros((n,), dt_) if omega is None else jnp.asarray(omega, dt_).reshape(n)
+    ang = jnp.zeros((n,), dt_) if angle is None else jnp.asarray(angle, dt_).reshape(n)
+    R = jnp.broadcast_to(jnp.asarray(radius, dt_), (n,))
+    rho = jnp.broadcast_to(jnp.asarray(density, dt_), (n,))
+    act = jnp.ones((n,), bool) if active is None else jnp.asarray(active, bool).reshape(n)
+    mass = rho * jnp.pi * R**2 * scene.thickness
+    inertia = 0.5 * mass * R**2
+    if park is None:
+        park = jnp.full((n, 2), _FAR / 10, dt_) + jnp.arange(n, dtype=dt_)[:, None]
+    park = jnp.asarray(park, dt_)
+    pos = jnp.where(act[:, None], pos, park)
+    vel = jnp.where(act[:, None], vel, 0.0)
+    sp = jnp.zeros((n,), jnp.int32) if species is None else jnp.asarray(species, jnp.int32)
+    ly = jnp.zeros((n,), jnp.int32) if layer is None else jnp.asarray(layer, jnp.int32)
+    if scene.neighbor == "cell-list":
+        nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
+        nbrs = nfn.allocate(pos - jnp.asarray(scene.origin, dt_))
+        idx = nbrs.idx
+    else:
+        nbrs = None
+        idx = jnp.asarray(neighbors.all_pairs_idx(n))
+    q = jnp.concatenate([pos, ang[:, None]], 1)
+    u = jnp.concatenate([vel, om[:, None]], 1)
+    if ke_limit is None:
+        # Far more than gravity can ever supply across the domain: blow-up, not physics.
+        g = float(np.linalg.norm(np.asarray(params.gravity)))
+        span = float(np.linalg.norm(np.asarray(scene.box)))
+        ke0 = float(jnp.sum(0.5 * mass * jnp.sum(vel**2, -1) + 0.5 * inertia * om**2))
+        ke_limit = 10.0 * (ke0 + float(jnp.sum(mass)) * g * span) + 1e-12
+    zero = jnp.zeros((), dt_)
+    step0 = jnp.zeros((), jnp.int64 if dt_ == jnp.float64 else jnp.int32)
+    st = State(
+        integ=integrate.IntegratorState(q, u, jnp.zeros_like(q), q, u),
+        radius=R, mass=mass, inertia=inertia, species=sp, layer=ly, active=act,
+        park=park, nbr_idx=idx, nbrs=nbrs, ref_pos=pos,
+        hist_pp=jnp.zeros(idx.shape, dt_), hist_pw=jnp.zeros((n, scene.n_walls), dt_),
+        sensor_acc=jnp.zeros((scene.n_bins, 4), dt_), sensor_steps=jnp.zeros((), jnp.int32),
+        time=zero, step=step0,
+        n_rebuilds=jnp.zeros((), jnp.int32), ke_limit=jnp.asarray(ke_limit, dt_),
+        max_overlap_seen=zero, cg_residual=zero,
+        fail_code=jnp.zeros((), jnp.int32), fail_step=jnp.zeros_like(step0),
+        fail_particle=jnp.zeros((), jnp.int32),
+    )
+    dyn = DEMDynamics(scene, params, st)
+    integ, (hp, hw), _ = integrate.init(scene.integrator, q, u, dyn, (st.hist_pp, st.hist_pw), scene.dt)
+    # The first force evaluation must not count as a step of tangential history.
+    return st.replace(integ=integ)
+
+
+def make_scene(
+    n: int,
+    dt: float,
+    *,
+    radius,
+    positions,
+    wall_a=None,
+    wall_b=None,
+    wall_bins=None,
+    neighbor: str = "auto",
+    skin: float = 1e-3,
+    domain=None,
+    **kw,
+):
+    """A Scene plus the parking spots for it, from plain arrays (positions [N, 2] m)."""
+    strategy = neighbors.choose(neighbor, n)
+    wa = np.zeros((0, 2)) if wall_a is None else np.asarray(wall_a, float).reshape(-1, 2)
+    wb = np.zeros((0, 2)) if wall_b is None else np.asarray(wall_b, float).reshape(-1, 2)
+    if wall_bins is None:
+        wall_bins = (1,) * len(wa)
+    R = np.broadcast_to(np.asarray(radius, float), (n,))
+    cutoff, park, origin, box = layout(n, R, np.asarray(positions, float).reshape(n, 2), wa, wb,
+                                       skin, domain)
+    scene = Scene(n=n, dt=float(dt), wall_bins=tuple(int(b) for b in wall_bins), neighbor=strategy,
+                  skin=float(skin), cutoff=cutoff, origin=origin, box=box, **kw)
+    return scene, park
+
+
+def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=None) -> Params:
+    dt_ = real_dtype(scene)
+    wa = jnp.zeros((0, 2), dt_) if wall_a is None else jnp.asarray(wall_a, dt_).reshape(-1, 2)
+    wb = jnp.zeros((0, 2), dt_) if wall_b is None else jnp.asarray(wall_b, dt_).reshape(-1, 2)
+    cast = lambda law: jax.tree.map(lambda a: jnp.asarray(a, dt_), law)  # noqa: E731
+    return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb)
+
+
+# --------------------------------------------------------------------------- energies
+def energies(scene: Scene, params: Params, st: State) -> dict:
+    """Kinetic (translational, rotational), gravitational and elastic energies, J.
+
+    Elastic = ½ k_n δ² per contact (pairs and walls) + ½ k_t ξ² of the tangential springs;
+    gravitational = −Σ m g·x (zero at the origin).
+    """
+    x, u = st.position, st.integ.u
+    act = st.active
+    ke_t = jnp.sum(jnp.where(act, 0.5 * st.mass * jnp.sum(u[:, :2] ** 2, -1), 0.0))
+    ke_r = jnp.sum(jnp.where(act, 0.5 * st.inertia * u[:, 2] ** 2, 0.0))
+    pe_g = -jnp.sum(jnp.where(act, st.mass * (x @ params.gravity), 0.0))
+    el = jnp.zeros((), x.dtype)
+    n = scene.n
+    if n > 1 and st.nbr_idx.shape[1] > 0:
+        xj = jnp.concatenate([x, jnp.full((1, 2), _FAR, x.dtype)], 0)[st.nbr_idx]
+        Rj = jnp.concatenate([st.radius, jnp.zeros((1,), x.dtype)])[st.nbr_idx]
+        aj = jnp.concatenate([act, jnp.zeros((1,), bool)])[st.nbr_idx]
+        delta = st.radius[:, None] + Rj - contact.safe_norm(x[:, None, :] - xj)
+        touch = act[:, None] & aj & (delta > 0) & (st.nbr_idx < n)
+        e = 0.5 * params.pp.kn * delta**2 + 0.5 * params.pp.kt * st.hist_pp**2
+        el = el + 0.5 * jnp.sum(jnp.where(touch, e, 0.0))  # each pair sits in two slots
+    if scene.n_walls:
+        p, _ = contact.closest_point_on_segment(x[:, None, :], params.wall_a[None], params.wall_b[None])
+        delta = st.radius[:, None] - contact.safe_norm(x[:, None, :] - p)
+        touch = act[:, None] & (delta > 0)
+        e = 0.5 * params.pw.kn * delta**2 + 0.5 * params.pw.kt * st.hist_pw**2
+        el = el + jnp.sum(jnp.where(touch, e, 0.0))
+    return {"kinetic_translational": ke_t, "kinetic_rotational": ke_r,
+            "potential_gravity": pe_g, "elastic": el}

@@ -1,0 +1,212 @@
+"""Results in HDF5 (+ XDMF for ParaView) and checkpoints, written so a kill loses little.
+
+Layout of ``OUT.h5`` (T samples, N particle slots, B wall bins, W walls); README "Results":
+
+    /scene                      JSON string of the scene (attribute ``json``)
+    /time                       [T] s, end of each sample interval
+    /particles/position         [T,N,2] m        /particles/velocity          [T,N,2] m/s
+    /particles/angle            [T,N] rad        /particles/angular_velocity  [T,N] rad/s
+    /particles/radius           [T,N] m          /particles/species, layer    [T,N] int
+    /particles/active           [T,N] bool
+    /walls/a, /walls/b          [W,2] m wall end points
+    /walls/bin_wall             [B] wall of each bin; /walls/bin_start, bin_end [B,2] m
+    /walls/bin_length           [B] m
+    /walls/normal_force         [T,B] N, mean over the sample interval (push on the wall)
+    /walls/tangential_force     [T,B] N, along a→b;  /walls/force [T,B,2] N (x, y)
+    /walls/pressure             [T,B] Pa = normal_force / (bin_length · thickness)
+    /walls/shear_stress         [T,B] Pa
+    /energy/{kinetic_translational,kinetic_rotational,potential_gravity,elastic}  [T] J
+    /counts/{active,step,rebuilds}  [T]
+
+Crash safety: each chunk of samples goes to its own file ``OUT.h5.d/chunk_NNNNN.h5``
+(written to a temporary name and renamed, so it is whole or absent), and ``OUT.h5`` is
+re-made after every chunk — also by rename — as a small file of HDF5 virtual datasets over
+the chunks. A killed run therefore leaves a valid ``OUT.h5`` holding every finished chunk.
+``finalize`` copies everything into one self-contained ``OUT.h5`` and removes the folder.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+
+def _atomic_h5(path: Path):
+    tmp = path.with_name(path.name + ".tmp")
+    return tmp, h5py.File(tmp, "w")
+
+
+class ResultWriter:
+    def __init__(self, path, scene_json: str, static: dict, keep_chunks: int | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.dir = self.path.with_name(self.path.name + ".d")
+        self.scene_json = scene_json
+        self.static = static
+        if keep_chunks is None:  # a fresh run
+            if self.dir.exists():
+                shutil.rmtree(self.dir)
+            if self.path.exists():
+                self.path.unlink()
+        self.dir.mkdir(exist_ok=True)
+        chunks = sorted(self.dir.glob("chunk_*.h5"))
+        if keep_chunks is not None:  # resume: drop chunks written after the checkpoint
+            for c in chunks[keep_chunks:]:
+                c.unlink()
+            chunks = chunks[:keep_chunks]
+        self.chunks = chunks
+        self.shapes: dict[str, tuple] = {}
+        self.dtypes: dict[str, np.dtype] = {}
+        for c in chunks:
+            self._note(c)
+
+    @property
+    def n_chunks(self) -> int:
+        return len(self.chunks)
+
+    def _note(self, c: Path):
+        with h5py.File(c, "r") as f:
+            def visit(name, obj):
+                if isinstance(obj, h5py.Dataset):
+                    self.shapes.setdefault(name, []).append(obj.shape)
+                    self.dtypes[name] = obj.dtype
+            f.visititems(visit)
+
+    def append(self, samples: dict):
+        c = self.dir / f"chunk_{len(self.chunks):05d}.h5"
+        tmp, f = _atomic_h5(c)
+        with f:
+            for k, v in samples.items():
+                f.create_dataset(k, data=np.asarray(v))
+        os.replace(tmp, c)
+        self.chunks.append(c)
+        self._note(c)
+        self._write_index(virtual=True)
+
+    def _write_header(self, f):
+        f.attrs["format"] = "silojax-results-1"
+        g = f.create_dataset("scene", data=self.scene_json)
+        g.attrs["json"] = self.scene_json
+        for k, v in self.static.items():
+            f.create_dataset(k, data=np.asarray(v))
+
+    def _write_index(self, virtual: bool):
+        tmp, f = _atomic_h5(self.path)
+        with f:
+            self._write_header(f)
+            for name, shapes in self.shapes.items():
+                total = sum(s[0] for s in shapes)
+                full = (total,) + tuple(shapes[0][1:])
+                if virtual:
+                    lay = h5py.VirtualLayout(shape=full, dtype=self.dtypes[name])
+                    t0 = 0
+                    for c, s in zip(self.chunks, shapes):
+                        src = h5py.VirtualSource(f"{self.dir.name}/{c.name}", name, shape=s)
+                        lay[t0:t0 + s[0]] = src
+                        t0 += s[0]
+                    f.create_virtual_dataset(name, lay)
+                else:
+                    d = f.create_dataset(name, shape=full, dtype=self.dtypes[name])
+                    t0 = 0
+                    for c, s in zip(self.chunks, shapes):
+                        with h5py.File(c, "r") as src:
+                            d[t0:t0 + s[0]] = src[name][...]
+                        t0 += s[0]
+        os.replace(tmp, self.path)
+
+    def finalize(self):
+        """One self-contained file; the chunk folder is removed afterwards."""
+        if self.chunks:
+            self._write_index(virtual=False)
+        else:
+            tmp, f = _atomic_h5(self.path)
+            with f:
+                self._write_header(f)
+            os.replace(tmp, self.path)
+        shutil.rmtree(self.dir, ignore_errors=True)
+        write_xdmf(self.path)
+
+
+def write_xdmf(h5path) -> Path | None:
+    """An XDMF (v3) file beside ``h5path`` so ParaView opens the particle snapshots."""
+    h5path = Path(h5path)
+    with h5py.File(h5path, "r") as f:
+        if "particles/position" not in f:
+            return None
+        T, N, _ = f["particles/position"].shape
+        times = f["time"][...]
+        fdt = {k: f[f"particles/{k}"].dtype for k in f["particles"]}
+    name = h5path.name
+
+    def slab(ds, t, comp=None):
+        dt = fdt[ds]
+        kind = "Float" if dt.kind == "f" else ("UChar" if dt.kind == "b" else "Int")
+        prec = dt.itemsize
+        if comp is None and ds != "position" and ds != "velocity":
+            return (f'<DataItem ItemType="HyperSlab" Dimensions="{N}">'
+                    f'<DataItem Dimensions="3 2" Format="XML">{t} 0 1 1 1 {N}</DataItem>'
+                    f'<DataItem Format="HDF" NumberType="{kind}" Precision="{prec}" '
+                    f'Dimensions="{T} {N}">{name}:/particles/{ds}</DataItem></DataItem>')
+        if comp is None:
+            return (f'<DataItem ItemType="HyperSlab" Dimensions="{N} 2">'
+                    f'<DataItem Dimensions="3 3" Format="XML">{t} 0 0 1 1 1 1 {N} 2</DataItem>'
+                    f'<DataItem Format="HDF" NumberType="Float" Precision="{prec}" '
+                    f'Dimensions="{T} {N} 2">{name}:/particles/{ds}</DataItem></DataItem>')
+        return (f'<DataItem ItemType="HyperSlab" Dimensions="{N}">'
+                f'<DataItem Dimensions="3 3" Format="XML">{t} 0 {comp} 1 1 1 1 {N} 1</DataItem>'
+                f'<DataItem Format="HDF" NumberType="Float" Precision="{prec}" '
+                f'Dimensions="{T} {N} 2">{name}:/particles/{ds}</DataItem></DataItem>')
+
+    grids = []
+    for t in range(T):
+        attrs = "".join(
+            f'<Attribute Name="{a}" AttributeType="Scalar" Center="Node">{slab(a, t)}</Attribute>'
+            for a in ("radius", "angular_velocity", "species", "layer", "active", "angle") if a in fdt)
+        attrs += "".join(
+            f'<Attribute Name="v{c}" AttributeType="Scalar" Center="Node">{slab("velocity", t, i)}</Attribute>'
+            for i, c in enumerate("xy"))
+        grids.append(
+            f'<Grid Name="t{t}" GridType="Uniform"><Time Value="{times[t]:.9g}"/>'
+            f'<Topology TopologyType="Polyvertex" NumberOfElements="{N}"/>'
+            f'<Geometry GeometryType="XY">{slab("position", t)}</Geometry>{attrs}</Grid>')
+    xml = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
+           '<Grid Name="particles" GridType="Collection" CollectionType="Temporal">'
+           + "\n".join(grids) + "</Grid></Domain></Xdmf>\n")
+    out = h5path.with_suffix(".xdmf")
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(xml)
+    os.replace(tmp, out)
+    return out
+
+
+# --------------------------------------------------------------------------- checkpoints
+def save_checkpoint(path, leaves: dict, meta: dict):
+    """Atomic .npz checkpoint: arrays plus a JSON ``meta`` string."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, __meta__=np.asarray(json.dumps(meta)), **{k: np.asarray(v) for k, v in leaves.items()})
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path):
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["__meta__"]))
+        leaves = {k: z[k] for k in z.files if k != "__meta__"}
+    return leaves, meta
+
+
+def read_results(path) -> dict:
+    """All datasets of a results file as NumPy arrays (keys like 'particles/position')."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                out[name] = obj[()]
+        f.visititems(visit)
+        out["scene"] = json.loads(f["scene"].attrs["json"])
+    return out

@@ -1,0 +1,165 @@
+"""Scene (static), Params (traced) and State (changing) — SPEC §2–§4.
+
+- ``Scene`` is a frozen, hashable description of what exists and how it is stepped:
+  particle capacity, number of walls and their sensor bins, integrator, Δt, neighbour
+  strategy. Changing it recompiles; it selects code at trace time.
+- ``Params`` holds every number one may vmap over or differentiate: contact laws,
+  gravity, wall end points.
+- ``State`` holds particles (fixed capacity with an ``active`` mask), the integrator
+  levels, per-slot tangential springs, neighbour table, sensor accumulators, counters
+  and the first failure seen by the in-run checks.
+
+Particle mass m = ρ π r² t and inertia I = m r²/2, with t the out-of-plane thickness
+(SPEC §2). Inactive particles sit at fixed parking spots outside the domain with zero
+inverse mass, so insertion and removal under jit are a change of mask and position.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import integrate, neighbors
+from ._pytree import pytree_dataclass
+from .materials import ContactLaw
+
+# in-run check codes (State.fail_code)
+FAIL_CODES = {
+    0: "ok",
+    1: "non-finite position or velocity (NaN/inf)",
+    2: "overlap beyond the allowed fraction of the radius",
+    3: "kinetic energy blow-up",
+    4: "particle left the neighbour-list box",
+}
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Static description. ``box``/``origin`` bound the cell list (incl. parking area)."""
+
+    n: int
+    dt: float
+    integrator: str = "velocity-verlet"
+    wall_bins: tuple = ()
+    neighbor: str = "all-pairs"
+    skin: float = 1e-3
+    cutoff: float = 0.0
+    capacity_multiplier: float = 1.5
+    origin: tuple = (0.0, 0.0)
+    box: tuple = (1.0, 1.0)
+    limit_damping: bool = False
+    cg_iterations: int = 12
+    max_overlap: float = 0.5
+    thickness: float = 7.5e-3
+    dtype: str = "float64"
+
+    @property
+    def n_walls(self) -> int:
+        return len(self.wall_bins)
+
+    @property
+    def n_bins(self) -> int:
+        return int(sum(self.wall_bins))
+
+    def replace(self, **kw) -> "Scene":
+        return dataclasses.replace(self, **kw)
+
+
+@pytree_dataclass
+class Params:
+    pp: ContactLaw
+    pw: ContactLaw
+    gravity: jnp.ndarray  # [2] m/s²
+    wall_a: jnp.ndarray  # [W, 2] m
+    wall_b: jnp.ndarray  # [W, 2] m
+
+
+@pytree_dataclass
+class State:
+    integ: integrate.IntegratorState  # q, u, f, q_prev, u_prev : [N, 3]
+    radius: jnp.ndarray  # [N] m
+    mass: jnp.ndarray  # [N] kg
+    inertia: jnp.ndarray  # [N] kg m²
+    species: jnp.ndarray  # [N] int32
+    layer: jnp.ndarray  # [N] int32 (colouring)
+    active: jnp.ndarray  # [N] bool
+    park: jnp.ndarray  # [N, 2] m, where an inactive particle waits
+    nbr_idx: jnp.ndarray  # [N, K] int32, N = empty slot
+    nbrs: object  # jax-md NeighborList (cell-list) or None
+    ref_pos: jnp.ndarray  # [N, 2] positions at the last neighbour build
+    hist_pp: jnp.ndarray  # [N, K] m, tangential springs aligned with nbr_idx
+    hist_pw: jnp.ndarray  # [N, W] m
+    sensor_acc: jnp.ndarray  # [B, 4] sums of (F_n, F_t, F_x, F_y) on each wall bin, N
+    sensor_steps: jnp.ndarray  # steps accumulated in sensor_acc
+    time: jnp.ndarray
+    step: jnp.ndarray
+    n_rebuilds: jnp.ndarray
+    ke_limit: jnp.ndarray  # J
+    max_overlap_seen: jnp.ndarray  # largest δ/R so far
+    cg_residual: jnp.ndarray  # largest relative residual of the implicit solve
+    fail_code: jnp.ndarray
+    fail_step: jnp.ndarray
+    fail_particle: jnp.ndarray
+
+    @property
+    def position(self):
+        return self.integ.q[:, :2]
+
+    @property
+    def velocity(self):
+        return self.integ.u[:, :2]
+
+    @property
+    def angle(self):
+        return self.integ.q[:, 2]
+
+    @property
+    def omega(self):
+        return self.integ.u[:, 2]
+
+
+def real_dtype(scene: Scene):
+    return jnp.float64 if scene.dtype == "float64" else jnp.float32
+
+
+def park_positions(n: int, x0: float, y0: float, spacing: float, rows: int) -> np.ndarray:
+    """A grid of parking spots, ``rows`` high, starting at (x0, y0), one per particle."""
+    i = np.arange(n)
+    return np.stack([x0 + (i // rows) * spacing, y0 + (i % rows) * spacing], axis=1)
+
+
+def layout(
+    n: int,
+    radius: np.ndarray,
+    positions: np.ndarray,
+    wall_a: np.ndarray,
+    wall_b: np.ndarray,
+    skin: float,
+    domain: tuple | None = None,
+):
+    """Neighbour cutoff, parking spots and the cell-list box for a scene.
+
+    The domain is the bounding box of walls and particles (or ``domain`` =
+    ((xmin, ymin), (xmax, ymax))) grown by a margin; parking spots are a grid to its right,
+    one cutoff and a half apart so parked particles never meet.
+    """
+    cutoff = 2.0 * float(np.max(radius)) + skin
+    pts = [p for p in (positions, wall_a, wall_b) if p is not None and len(p)]
+    allp = np.concatenate(pts, axis=0)
+    lo, hi = allp.min(0), allp.max(0)
+    if domain is not None:
+        lo, hi = np.minimum(lo, domain[0]), np.maximum(hi, domain[1])
+    margin = max(4 * cutoff, 0.05 * float(np.max(hi - lo)))
+    lo, hi = lo - margin, hi + margin
+    spacing = 1.5 * cutoff
+    rows = max(1, int((hi[1] - lo[1]) / spacing) - 1)
+    x0 = hi[0] + 2 * cutoff
+    park = park_positions(n, x0, lo[1] + spacing / 2, spacing, rows)
+    cols = math.ceil(n / rows)
+    box_hi = np.array([x0 + cols * spacing + cutoff, hi[1]])
+    origin = tuple(float(v) for v in lo)
+    box = tuple(float(v) for v in (box_hi - lo))
+    return cutoff, park, origin, box

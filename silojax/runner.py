@@ -1,0 +1,308 @@
+"""The runner: chunks of ``lax.scan`` steps driven from Python (SPEC brief "Runner").
+
+Between chunks it
+- checks neighbour-list overflow and, if any, grows the capacity and re-runs the chunk
+  from its start state (so no contact is ever dropped);
+- checks the in-run diagnostics (NaN/inf, overlap, kinetic-energy blow-up, leaving the
+  box); on failure it recomputes the last good state, writes what came before, saves a
+  checkpoint and raises ``SimulationUnstable`` with time, step, particle and check;
+- writes the chunk's samples (``io.ResultWriter``), a checkpoint, and the progress bar.
+A run resumed from a checkpoint ends with the same result as an uninterrupted one.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time as _time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import engine, io, neighbors, stability
+from .model import FAIL_CODES, Params, Scene, State
+
+
+class SimulationUnstable(RuntimeError):
+    """A run stopped by an in-run check; ``state`` is the last good state."""
+
+    def __init__(self, message, *, time, step, particle, check, state):
+        super().__init__(message)
+        self.time, self.step, self.particle, self.check, self.state = time, step, particle, check, state
+
+
+@dataclass
+class RunResult:
+    state: State
+    samples: dict = field(default_factory=dict)
+    path: str | None = None
+    wall_time: float = 0.0
+    steps: int = 0
+    reallocations: int = 0
+    report: dict | None = None
+
+    @property
+    def particle_steps_per_second(self) -> float:
+        n = int(np.sum(np.asarray(self.state.active)))
+        return n * self.steps / self.wall_time if self.wall_time > 0 else float("nan")
+
+
+# --------------------------------------------------------------------------- guard
+def guard_report(scene: Scene, params: Params, state: State) -> dict:
+    masses = np.unique(np.round(np.asarray(state.mass), 15))
+    return stability.stability_report(scene.integrator, scene.dt, params.pp, params.pw, masses,
+                                      has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
+
+
+# --------------------------------------------------------------------------- samples
+def wall_static(scene: Scene, params: Params) -> dict:
+    """Wall end points and the geometry of every sensor bin (for the results file)."""
+    a, b = np.asarray(params.wall_a, float), np.asarray(params.wall_b, float)
+    bins = list(scene.wall_bins)
+    if not bins:
+        return {"thickness": np.asarray(scene.thickness)}
+    bin_wall = np.repeat(np.arange(len(bins)), bins)
+    f0 = np.concatenate([np.arange(k) / k for k in bins])
+    f1 = np.concatenate([np.arange(1, k + 1) / k for k in bins])
+    bs = a[bin_wall] + f0[:, None] * (b - a)[bin_wall]
+    be = a[bin_wall] + f1[:, None] * (b - a)[bin_wall]
+    return {"walls/a": a, "walls/b": b, "walls/bins": np.asarray(bins), "walls/bin_wall": bin_wall,
+            "walls/bin_start": bs, "walls/bin_end": be,
+            "walls/bin_length": np.linalg.norm(be - bs, axis=1), "thickness": np.asarray(scene.thickness)}
+
+
+def add_stresses(rec: dict, static: dict, thickness: float) -> dict:
+    """Pressure and shear stress (Pa) on each bin: force / (bin length × thickness), SPEC §2."""
+    if "walls/normal_force" in rec:
+        area = static["walls/bin_length"] * thickness
+        rec["walls/pressure"] = rec["walls/normal_force"] / area
+        rec["walls/shear_stress"] = rec["walls/tangential_force"] / area
+    return rec
+
+def sample_record(scene: Scene, params: Params, st: State, particles: bool = True) -> dict:
+    rec = {"time": st.time, "counts/active": jnp.sum(st.active.astype(jnp.int32)),
+           "counts/step": st.step, "counts/rebuilds": st.n_rebuilds}
+    if particles:
+        rec.update({
+            "particles/position": st.position, "particles/velocity": st.velocity,
+            "particles/angle": st.angle, "particles/angular_velocity": st.omega,
+            "particles/radius": st.radius, "particles/species": st.species,
+            "particles/layer": st.layer, "particles/active": st.active,
+        })
+    if scene.n_walls:
+        mean = st.sensor_acc / jnp.maximum(st.sensor_steps, 1).astype(st.sensor_acc.dtype)
+        rec.update({"walls/normal_force": mean[:, 0], "walls/tangential_force": mean[:, 1],
+                    "walls/force": mean[:, 2:4]})
+    for k, v in engine.energies(scene, params, st).items():
+        rec[f"energy/{k}"] = v
+    return rec
+
+
+@functools.lru_cache(maxsize=64)
+def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True):
+    """jit(params, state) -> (state, samples) for ``n_samples`` samples of ``steps_per_sample``."""
+    step = engine.make_step(scene)[3]
+
+    def one_sample(params, st):
+        st = st.replace(sensor_acc=jnp.zeros_like(st.sensor_acc),
+                        sensor_steps=jnp.zeros_like(st.sensor_steps))
+        st = jax.lax.fori_loop(0, steps_per_sample, lambda i, s: step(params, s), st)
+        return st, sample_record(scene, params, st, particles)
+
+    def chunk(params, st):
+        return jax.lax.scan(lambda s, _: one_sample(params, s), st, None, length=n_samples)
+
+    return jax.jit(chunk)
+
+
+@functools.lru_cache(maxsize=16)
+def steps_function(scene: Scene, n_steps: int):
+    step = engine.make_step(scene)[3]
+    return jax.jit(lambda params, st: jax.lax.fori_loop(0, n_steps, lambda i, s: step(params, s), st))
+
+
+def rollout(scene: Scene, params: Params, st: State, n_steps: int) -> State:
+    """``n_steps`` steps as one jitted loop (no overflow handling: for short, known runs)."""
+    return steps_function(scene, n_steps)(params, st)
+
+
+# --------------------------------------------------------------------------- neighbours
+def grow_neighbor_list(scene: Scene, st: State) -> State:
+    """Re-allocate the cell list with more capacity at ``st``'s positions, carrying springs."""
+    nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
+    k_old = st.nbr_idx.shape[1]
+    pos = st.position - jnp.asarray(scene.origin, st.position.dtype)
+    extra = max(2, k_old // 2)
+    while True:
+        nb = nfn.allocate(pos, extra_capacity=extra)
+        if nb.idx.shape[1] > k_old or nb.idx.shape[1] >= scene.n - 1:
+            break
+        extra *= 2
+    hist = neighbors.remap_history(st.nbr_idx, st.hist_pp, nb.idx, scene.n)
+    return st.replace(nbrs=nb, nbr_idx=nb.idx, hist_pp=hist, ref_pos=st.position)
+
+
+# --------------------------------------------------------------------------- checkpoints
+def _leaves(st: State) -> dict:
+    flat, _ = jax.tree_util.tree_flatten_with_path(st)
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in flat}
+
+
+def checkpoint_meta(scene: Scene, st: State, n_chunks: int) -> dict:
+    meta = {"scene": dataclasses.asdict(scene), "n_chunks": n_chunks}
+    if st.nbrs is not None:
+        meta["nbrs"] = {"max_occupancy": int(st.nbrs.max_occupancy),
+                        "cell_list_capacity": int(st.nbrs.cell_list_capacity)
+                        if st.nbrs.cell_list_capacity is not None else None}
+    return meta
+
+
+def save_checkpoint(path, scene: Scene, st: State, n_chunks: int = 0):
+    io.save_checkpoint(path, _leaves(st), checkpoint_meta(scene, st, n_chunks))
+
+
+def load_checkpoint(path, template: State) -> tuple[State, dict]:
+    """Restore a State saved by ``save_checkpoint``; ``template`` gives its structure."""
+    leaves, meta = io.load_checkpoint(path)
+    if template.nbrs is not None and "nbrs" in meta:
+        nb = dataclasses.replace(template.nbrs, max_occupancy=meta["nbrs"]["max_occupancy"],
+                                 cell_list_capacity=meta["nbrs"]["cell_list_capacity"])
+        template = template.replace(nbrs=nb)
+    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
+    vals = [jnp.asarray(leaves[jax.tree_util.keystr(p)]) for p, _ in flat]
+    return jax.tree_util.tree_unflatten(treedef, vals), meta
+
+
+# --------------------------------------------------------------------------- run
+def run(
+    scene: Scene,
+    params: Params,
+    state: State,
+    t_end: float,
+    *,
+    sample_every: float | None = None,
+    out=None,
+    checkpoint=None,
+    resume: bool = False,
+    chunk_steps: int = 4000,
+    progress: bool = True,
+    guard: bool = True,
+    particles: bool = True,
+    keep_samples: bool = True,
+    scene_json: str | None = None,
+    log=print,
+) -> RunResult:
+    """Advance ``state`` to time ``t_end`` (s); see the module docstring.
+
+    ``sample_every`` (s) is the output interval (wall forces are averaged over it);
+    ``out`` an HDF5 path; ``checkpoint`` a .npz path written after every chunk; with
+    ``resume`` the run continues from that checkpoint and appends to ``out``.
+    """
+    rep = guard_report(scene, params, state)
+    if guard:
+        stability.check(rep)
+    dt = scene.dt
+    n_chunks_done = None
+    if resume:
+        if checkpoint is None:
+            raise ValueError("resume=True needs checkpoint=PATH")
+        state, meta = load_checkpoint(checkpoint, state)
+        n_chunks_done = meta["n_chunks"]
+    sample_every = sample_every or dt * max(1, chunk_steps)
+    sps = max(1, int(round(sample_every / dt)))
+    steps_left = int(round((t_end - float(state.time)) / dt))
+    n_samples = steps_left // sps
+    if n_samples <= 0:
+        return RunResult(state=state, report=rep)
+    per_chunk = max(1, chunk_steps // sps)
+    writer = None
+    static = wall_static(scene, params)
+    if out is not None:
+        writer = io.ResultWriter(out, scene_json or json.dumps(dataclasses.asdict(scene)),
+                                 static, keep_chunks=n_chunks_done)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=float(t_end), initial=float(state.time), unit="s", unit_scale=False,
+                   desc="simulated", bar_format="{l_bar}{bar}| {n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]")
+    collected: dict[str, list] = {}
+    reallocs = 0
+    t_wall = 0.0
+    steps_done = 0
+    done = 0
+    try:
+        while done < n_samples:
+            ns = min(per_chunk, n_samples - done)
+            start = state
+            while True:
+                fn = chunk_function(scene, sps, ns, particles)
+                t0 = _time.perf_counter()
+                new, rec = fn(params, start)
+                jax.block_until_ready(new)
+                t_wall += _time.perf_counter() - t0
+                if new.nbrs is not None and neighbors.overflowed(new.nbrs):
+                    start = grow_neighbor_list(scene, start)
+                    reallocs += 1
+                    if log:
+                        log(f"neighbour list overflowed: capacity -> {start.nbr_idx.shape[1]}, "
+                            "chunk re-run from its start")
+                    continue
+                break
+            rec = add_stresses({k: np.asarray(v) for k, v in rec.items()}, static, scene.thickness)
+            if int(new.fail_code) != 0:
+                _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_samples)
+            if writer is not None:
+                writer.append(rec)
+            if keep_samples:
+                for k, v in rec.items():
+                    collected.setdefault(k, []).append(v)
+            state = new
+            done += ns
+            steps_done += ns * sps
+            if checkpoint is not None:
+                save_checkpoint(checkpoint, scene, state, writer.n_chunks if writer else 0)
+            if bar is not None:
+                bar.update(float(state.time) - bar.n)
+                bar.set_postfix_str(f"{steps_done / max(t_wall, 1e-9):.3g} steps/s, "
+                                    f"{int(rec['counts/active'][-1])} particles, "
+                                    f"{int(state.n_rebuilds)} rebuilds")
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.finalize()
+    samples = {k: np.concatenate(v) for k, v in collected.items()}
+    return RunResult(state=state, samples=samples, path=str(out) if out else None,
+                     wall_time=t_wall, steps=steps_done, reallocations=reallocs, report=rep)
+
+
+def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_samples):
+    fail_step = int(new.fail_step)
+    k = fail_step - int(start.step) - 1
+    good = rollout(scene, params, start, k) if k > 0 else start
+    keep = rec["counts/step"] <= fail_step - 1
+    if keep.any():
+        part = {key: v[keep] for key, v in rec.items()}
+        if writer is not None:
+            writer.append(part)
+        if keep_samples:
+            for key, v in part.items():
+                collected.setdefault(key, []).append(v)
+    if checkpoint is not None:
+        save_checkpoint(checkpoint, scene, good, writer.n_chunks if writer else 0)
+    code = int(new.fail_code)
+    who = int(new.fail_particle)
+    t = fail_step * scene.dt
+    x = np.asarray(good.position[who])
+    msg = (f"run stopped at t = {t:.6g} s (step {fail_step}): {FAIL_CODES[code]} "
+           f"[check {code}], particle {who} (last good position {x[0]:.6g}, {x[1]:.6g} m). "
+           f"The last good state (step {fail_step - 1}) is kept"
+           + (f" in {checkpoint}" if checkpoint else "") + ". "
+           "Likely causes: dt too large for the contact stiffness/damping (see `silojax info`), "
+           "particles created overlapping, or walls that let particles escape.")
+    raise SimulationUnstable(msg, time=t, step=fail_step, particle=who, check=FAIL_CODES[code],
+                             state=good)

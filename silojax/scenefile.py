@@ -1,0 +1,327 @@
+"""Scene files in TOML (README "Scene files"): parsing, validation, set-up.
+
+Every key is checked: an unknown key, a wrong type or a value out of range is a
+``SceneError`` that names the key, the value and what is allowed.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import integrate, materials, neighbors
+
+
+class SceneError(ValueError):
+    pass
+
+
+INF = math.inf
+# key: (kind, lo, hi, default). kind: num, int, str:<choices>, bool, vec2, vecN, any
+_SCENE = {
+    "t_end": ("num", 0.0, INF, None),
+    "dt": ("dt", 0.0, INF, "auto"),
+    "gravity": ("vec2", -INF, INF, [0.0, -9.81]),
+    "thickness": ("num", 0.0, INF, 7.5e-3),
+    "integrator": ("str", integrate.INTEGRATORS, None, "velocity-verlet"),
+    "dtype": ("str", ("float64", "float32"), None, "float64"),
+    "max_overlap": ("num", 0.0, 1.0, 0.5),
+    "limit_damping": ("bool", None, None, False),
+    "cg_iterations": ("int", 1, 200, 12),
+    "name": ("any", None, None, "scene"),
+}
+_CONTACT = {
+    "model": ("str", materials.TANGENTIAL_MODELS, None, "cundall-strack"),
+    "kn": ("num", 0.0, INF, None),
+    "kt": ("num0", 0.0, INF, None),
+    "friction": ("num0", 0.0, INF, 0.0),
+    "damping": ("num0", 0.0, INF, None),
+    "damping_ratio": ("num0", 0.0, INF, None),
+    "restitution": ("num", 0.0, 1.0, None),
+    "damping_t": ("num0", 0.0, INF, 0.0),
+}
+_WALL = {"start": ("vec2", -INF, INF, None), "end": ("vec2", -INF, INF, None),
+         "segments": ("int", 1, 10000, 1), "name": ("any", None, None, "")}
+_PARTICLE = {"position": ("vec2", -INF, INF, None), "velocity": ("vec2", -INF, INF, [0.0, 0.0]),
+             "angular_velocity": ("num_any", -INF, INF, 0.0), "radius": ("num", 0.0, INF, None),
+             "density": ("num", 0.0, INF, None), "species": ("int", 0, 1 << 30, 0),
+             "layer": ("int", 0, 1 << 30, 0)}
+_NEIGHBORS = {"strategy": ("str", neighbors.STRATEGIES, None, "auto"),
+              "skin": ("num", 0.0, INF, 1e-3), "capacity_multiplier": ("num", 1.0, 10.0, 1.5)}
+_OUTPUT = {"every": ("num", 0.0, INF, None), "particles": ("bool", None, None, True),
+           "chunk_steps": ("int", 1, 10**9, 4000), "checkpoint": ("any", None, None, None)}
+_BLOCK = {"lower": ("vec2", -INF, INF, None), "upper": ("vec2", -INF, INF, None),
+          "radius": ("any", None, None, None), "fraction": ("any", None, None, None),
+          "density": ("num", 0.0, INF, None), "count": ("int", 1, 10**7, None),
+          "velocity": ("vec2", -INF, INF, [0.0, 0.0]), "seed": ("int", 0, 2**31, 0),
+          "species": ("int", 0, 1 << 30, None)}
+_TOP = {"scene", "contact", "wall_contact", "walls", "particles", "particles_file", "particle_blocks",
+        "neighbors", "output"}
+
+
+def block_particles(i: int, c: dict) -> list[dict]:
+    """``[[particle_blocks]]``: ``count`` discs on a square lattice in the box lower..upper,
+    filled row by row from the bottom, radii drawn from ``radius`` (a number or a list)
+    with probabilities ``fraction``; lattice pitch 2·r_max·1.02 so none overlap."""
+    key = f"particle_blocks[{i}]"
+    for k in ("lower", "upper", "radius", "density", "count"):
+        if c[k] is None:
+            raise SceneError(f"{key}.{k} is missing")
+    radii = c["radius"] if isinstance(c["radius"], list) else [c["radius"]]
+    if not radii or not all(isinstance(r, (int, float)) and r > 0 for r in radii):
+        raise SceneError(f"{key}.radius = {c['radius']!r}: must be a positive number or a list of them")
+    frac = c["fraction"] if c["fraction"] is not None else [1.0 / len(radii)] * len(radii)
+    if not isinstance(frac, list) or len(frac) != len(radii) or any(f < 0 for f in frac) or sum(frac) <= 0:
+        raise SceneError(f"{key}.fraction = {c['fraction']!r}: must be {len(radii)} non-negative numbers")
+    lo, hi = np.array(c["lower"]), np.array(c["upper"])
+    pitch = 2.0 * max(radii) * 1.02
+    nx, ny = int((hi[0] - lo[0]) // pitch), int((hi[1] - lo[1]) // pitch)
+    if nx * ny < c["count"]:
+        raise SceneError(f"{key}: count = {c['count']} discs do not fit in {c['lower']}..{c['upper']} "
+                         f"(room for {max(nx * ny, 0)} at pitch {pitch:.4g} m); allowed [1, {max(nx * ny, 0)}]")
+    rng = np.random.default_rng(c["seed"])
+    p = np.asarray(frac, float) / np.sum(frac)
+    kind = rng.choice(len(radii), size=c["count"], p=p)
+    k = np.arange(c["count"])
+    x0 = lo[0] + (hi[0] - lo[0] - nx * pitch) / 2
+    xs = x0 + (k % nx + 0.5) * pitch + rng.uniform(-0.01, 0.01, c["count"]) * pitch
+    ys = lo[1] + (k // nx + 0.5) * pitch
+    return [{"position": [float(xs[j]), float(ys[j])], "velocity": c["velocity"], "angular_velocity": 0.0,
+             "radius": float(radii[kind[j]]), "density": c["density"],
+             "species": int(kind[j] if c["species"] is None else c["species"]), "layer": int(k[j] // nx)}
+            for j in range(c["count"])]
+
+
+def _check(section: str, table: dict, schema: dict) -> dict:
+    if not isinstance(table, dict):
+        raise SceneError(f"[{section}] must be a table, got {table!r}")
+    for k in table:
+        if k not in schema:
+            raise SceneError(f"unknown key '{section}.{k}' (= {table[k]!r}); allowed keys: "
+                             f"{', '.join(sorted(schema))}")
+    out = {}
+    for k, (kind, lo, hi, default) in schema.items():
+        key = f"{section}.{k}"
+        if k not in table:
+            out[k] = default
+            continue
+        v = table[k]
+        if kind in ("num", "num0", "num_any", "dt"):
+            if kind == "dt" and v == "auto":
+                out[k] = v
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise SceneError(f"{key} = {v!r}: must be a finite number"
+                                 + (' or "auto"' if kind == "dt" else ""))
+            ok = (lo <= v <= hi) if kind in ("num0", "num_any") else (lo < v <= hi)
+            if kind == "num" and k == "restitution":
+                ok = 0.0 < v <= 1.0
+            if not ok:
+                rng = f"[{lo}, {hi}]" if kind in ("num0", "num_any") else f"({lo}, {hi}]"
+                raise SceneError(f"{key} = {v!r} is out of range; allowed {rng}")
+            out[k] = float(v)
+        elif kind == "int":
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise SceneError(f"{key} = {v!r}: must be an integer in [{lo}, {hi}]")
+            out[k] = v
+        elif kind == "bool":
+            if not isinstance(v, bool):
+                raise SceneError(f"{key} = {v!r}: must be true or false")
+            out[k] = v
+        elif kind == "str":
+            if v not in lo:
+                raise SceneError(f"{key} = {v!r}: allowed values {list(lo)}")
+            out[k] = v
+        elif kind == "vec2":
+            if (not isinstance(v, list) or len(v) != 2
+                    or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
+                raise SceneError(f"{key} = {v!r}: must be a list of two numbers [x, y]")
+            out[k] = [float(c) for c in v]
+        else:
+            out[k] = v
+    return out
+
+
+def _law(section: str, raw: dict | None, *, required: bool) -> dict:
+    if raw is None:
+        if required:
+            raise SceneError(f"[{section}] is missing; it needs at least kn")
+        return None
+    c = _check(section, raw, _CONTACT)
+    if c["kn"] is None:
+        raise SceneError(f"{section}.kn is missing: normal stiffness in N/m, allowed (0, inf)")
+    given = [k for k in ("damping", "damping_ratio", "restitution") if c[k] is not None]
+    if len(given) > 1:
+        raise SceneError(f"[{section}] gives {given}: give only one of damping | damping_ratio | restitution")
+    return c
+
+
+def _make_law(c: dict):
+    return materials.make_law(c["kn"], c["kt"], c["friction"], damping=c["damping"],
+                              damping_ratio=c["damping_ratio"], restitution=c["restitution"],
+                              damping_t=c["damping_t"], model=c["model"])
+
+
+def read_particles_file(path: Path) -> list[dict]:
+    """CSV with header x,y[,vx,vy,omega],radius,density[,species,layer], or HDF5 with
+    datasets position [N,2], radius [N], density [N] (optional velocity, angular_velocity)."""
+    if not path.exists():
+        raise SceneError(f"particles_file = '{path}': file not found")
+    if path.suffix in (".h5", ".hdf5"):
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            pos = f["position"][...]
+            n = len(pos)
+            get = lambda k, d: f[k][...] if k in f else np.broadcast_to(d, (n,) + np.shape(d))  # noqa: E731
+            vel, om = get("velocity", [0.0, 0.0]), get("angular_velocity", 0.0)
+            rad, rho = get("radius", np.nan), get("density", np.nan)
+            sp, ly = get("species", 0), get("layer", 0)
+        return [{"position": list(map(float, pos[i])), "velocity": list(map(float, vel[i])),
+                 "angular_velocity": float(om[i]), "radius": float(rad[i]), "density": float(rho[i]),
+                 "species": int(sp[i]), "layer": int(ly[i])} for i in range(n)]
+    rows = []
+    with open(path, newline="") as fh:
+        for i, r in enumerate(csv.DictReader(fh)):
+            try:
+                rows.append({"position": [float(r["x"]), float(r["y"])],
+                             "velocity": [float(r.get("vx", 0) or 0), float(r.get("vy", 0) or 0)],
+                             "angular_velocity": float(r.get("omega", 0) or 0),
+                             "radius": float(r["radius"]), "density": float(r["density"]),
+                             "species": int(r.get("species", 0) or 0), "layer": int(r.get("layer", 0) or 0)})
+            except (KeyError, ValueError) as e:
+                raise SceneError(f"particles_file '{path}' row {i + 1}: {e!r}; columns are "
+                                 "x,y[,vx,vy,omega],radius,density[,species,layer]") from None
+    return rows
+
+
+@dataclass
+class SceneSetup:
+    scene: object
+    params: object
+    state: object
+    t_end: float
+    sample_every: float
+    options: dict
+    config: dict
+    report: dict
+
+    def run(self, out=None, **kw):
+        from . import runner
+
+        kw.setdefault("chunk_steps", self.options["chunk_steps"])
+        kw.setdefault("particles", self.options["particles"])
+        kw.setdefault("checkpoint", self.options["checkpoint"])
+        return runner.run(self.scene, self.params, self.state, self.t_end,
+                          sample_every=self.sample_every, out=out,
+                          scene_json=json.dumps(self.config), **kw)
+
+
+def parse(raw: dict, base: Path = Path(".")) -> dict:
+    """Validate a scene dict (from TOML) and fill defaults; returns the normalised config."""
+    for k in raw:
+        if k not in _TOP:
+            raise SceneError(f"unknown top-level key '{k}'; allowed: {', '.join(sorted(_TOP))}")
+    cfg = {"scene": _check("scene", raw.get("scene", {}), _SCENE)}
+    if cfg["scene"]["t_end"] is None:
+        raise SceneError("scene.t_end is missing: end time in s, allowed (0, inf)")
+    cfg["contact"] = _law("contact", raw.get("contact"), required=True)
+    cfg["wall_contact"] = _law("wall_contact", raw.get("wall_contact"), required=False) or cfg["contact"]
+    walls = raw.get("walls", [])
+    if not isinstance(walls, list):
+        raise SceneError("walls must be an array of tables: [[walls]] start = [x, y], end = [x, y]")
+    cfg["walls"] = []
+    for i, w in enumerate(walls):
+        c = _check(f"walls[{i}]", w, _WALL)
+        if c["start"] is None or c["end"] is None:
+            raise SceneError(f"walls[{i}] needs start = [x, y] and end = [x, y]")
+        if c["start"] == c["end"]:
+            raise SceneError(f"walls[{i}]: start = end = {c['start']}: a wall needs length > 0")
+        cfg["walls"].append(c)
+    parts = raw.get("particles", [])
+    if "particles_file" in raw:
+        if parts:
+            raise SceneError("give either [[particles]] or particles_file, not both")
+        pf = Path(raw["particles_file"])
+        parts = read_particles_file(pf if pf.is_absolute() else base / pf)
+    blocks = raw.get("particle_blocks", [])
+    if not isinstance(blocks, list):
+        raise SceneError("particle_blocks must be an array of tables: [[particle_blocks]]")
+    parts = list(parts)
+    for i, b in enumerate(blocks):
+        parts += block_particles(i, _check(f"particle_blocks[{i}]", b, _BLOCK))
+    if not isinstance(parts, list) or not parts:
+        raise SceneError("no particles: give [[particles]] tables or particles_file")
+    cfg["particles"] = []
+    for i, p in enumerate(parts):
+        c = _check(f"particles[{i}]", p, _PARTICLE)
+        for k in ("position", "radius", "density"):
+            if c[k] is None or (isinstance(c[k], float) and math.isnan(c[k])):
+                raise SceneError(f"particles[{i}].{k} is missing")
+        cfg["particles"].append(c)
+    cfg["neighbors"] = _check("neighbors", raw.get("neighbors", {}), _NEIGHBORS)
+    cfg["output"] = _check("output", raw.get("output", {}), _OUTPUT)
+    t_end = cfg["scene"]["t_end"]
+    if cfg["output"]["every"] is None:
+        cfg["output"]["every"] = t_end / 100
+    if cfg["output"]["every"] > t_end:
+        raise SceneError(f"output.every = {cfg['output']['every']} is longer than scene.t_end = {t_end}; "
+                         f"allowed (0, {t_end}]")
+    return cfg
+
+
+def setup(cfg: dict) -> SceneSetup:
+    """Scene, params and initial state from a normalised config (``parse``)."""
+    import jax.numpy as jnp
+
+    from . import engine, stability
+
+    sc = cfg["scene"]
+    P = cfg["particles"]
+    n = len(P)
+    pos = np.array([p["position"] for p in P])
+    R = np.array([p["radius"] for p in P])
+    rho = np.array([p["density"] for p in P])
+    walls = cfg["walls"]
+    wa = np.array([w["start"] for w in walls]).reshape(-1, 2)
+    wb = np.array([w["end"] for w in walls]).reshape(-1, 2)
+    pp, pw = _make_law(cfg["contact"]), _make_law(cfg["wall_contact"])
+    masses = np.unique(np.round(rho * np.pi * R**2 * sc["thickness"], 15))
+    rep = stability.stability_report(sc["integrator"], sc["dt"], pp, pw, masses,
+                                     has_walls=len(walls) > 0, has_pairs=n > 1)
+    dt = rep["dt"]
+    nb = cfg["neighbors"]
+    scene, park = engine.make_scene(
+        n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
+        wall_bins=tuple(w["segments"] for w in walls), neighbor=nb["strategy"], skin=nb["skin"],
+        capacity_multiplier=nb["capacity_multiplier"], integrator=sc["integrator"],
+        limit_damping=sc["limit_damping"], cg_iterations=sc["cg_iterations"],
+        max_overlap=sc["max_overlap"], thickness=sc["thickness"], dtype=sc["dtype"])
+    params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb)
+    state = engine.init_state(
+        scene, params, pos, np.array([p["velocity"] for p in P]),
+        np.array([p["angular_velocity"] for p in P]), R, rho,
+        species=np.array([p["species"] for p in P]), layer=np.array([p["layer"] for p in P]),
+        park=park)
+    cfg = json.loads(json.dumps(cfg))
+    cfg["scene"]["dt_used"] = dt
+    del jnp
+    return SceneSetup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg["output"],
+                      cfg, rep)
+
+
+def load_scene(path) -> SceneSetup:
+    """Read, validate and set up a TOML scene file."""
+    path = Path(path)
+    if not path.exists():
+        raise SceneError(f"scene file '{path}' not found")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: not valid TOML: {e}") from None
+    return setup(parse(raw, base=path.parent))

@@ -1,0 +1,212 @@
+"""The stability guard (SPEC §2 "stiff case", §4): stable Δt of each integrator, before a run.
+
+Each contact is, to first order, a damped oscillator. For a mode of stiffness-per-mass
+K = k/m_eff (s⁻²) and damping-per-mass C = η/m_eff (s⁻¹) we apply the integrator's own
+step (``silojax.integrate.step``, the same code the simulation runs) to the scalar system
+q'' = −K q − C q', read off its amplification matrix, and bisect for the largest Δt whose
+spectral radius does not exceed 1. For C = 0 and velocity Verlet this recovers the
+thesis's bound (3.20), Δt < 2/ω₀ = 2√(m_eff/k); with damping it is Δt < 2(√(ζ²+1) − ζ)/ω₀.
+
+Modes considered, for every pair of particle species present and for each species on a wall:
+- normal:     K = k_n/m_eff,  C = η_n/m_eff;
+- tangential: K = 3 k_t/m_eff, C = 3 η_t/m_eff (a disc's rotation, I = m r²/2, makes the
+  tangential effective mass m_eff/3); the ``thesis`` law is a pure viscous force k_t Δt v_t,
+  i.e. K = 0, C = 3 k_t Δt/m_eff.
+- In a packed bed a disc has several contacts: the highest normal mode of a triangular
+  packing has ω² = 4.5 k/m = 2.25 k/m_eff, so the guard multiplies K and C by
+  ``BED_FACTOR`` = 2.25 for its "bed" bound, which is the one it enforces.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import integrate
+from .materials import describe
+
+BED_FACTOR = 2.25
+AUTO_SAFETY = 0.5          # dt = "auto" takes this fraction of the stable bound ...
+AUTO_STEPS_PER_CONTACT = 50  # ... and at most t_c / 50, to resolve each collision.
+
+
+class UnstableSetup(ValueError):
+    """The chosen Δt exceeds the stable bound of the chosen integrator."""
+
+
+class _OneDOF:
+    """q'' = −K q − C q' as a Dynamics (unit mass), with C split explicit/implicit."""
+
+    def __init__(self, K, C, implicit):
+        self.K, self.C, self.implicit = K, C, implicit
+        self.inv_mass = 1.0
+        self.mass = 1.0
+
+    def force(self, q, u, carry):
+        c = 0.0 if self.implicit else self.C
+        return -self.K * q - c * u, carry, None
+
+    def solve(self, aux, rhs, dt):
+        return rhs / (1.0 + dt * self.C)
+
+
+def spectral_radius(integrator: str, K: float, C: float, dt: float, c_of_dt=None) -> float:
+    """Spectral radius of one step of ``integrator`` on q'' = −K q − C q'."""
+    if c_of_dt is not None:
+        C = c_of_dt(dt)
+    dyn = _OneDOF(K, C, integrate.implicit_damping(integrator))
+    cols = []
+    for k in range(5):
+        e = [0.0] * 5
+        e[k] = 1.0
+        s = integrate.IntegratorState(*e)
+        s2, _, _ = integrate.step(integrator, s, dyn, None, dt)
+        cols.append([s2.q, s2.u, s2.f, s2.q_prev, s2.u_prev])
+    A = np.array(cols, dtype=float).T
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def stable_dt(integrator: str, K: float, C: float = 0.0, c_of_dt=None) -> float:
+    """Largest Δt (s) with spectral radius ≤ 1 (0 if none; the centred scheme with C > 0)."""
+    if K <= 0 and C == 0 and c_of_dt is None:
+        return math.inf
+    omega = math.sqrt(K) if K > 0 else (C if C > 0 else 1.0)
+    tol = 1e-10
+    grid = np.geomspace(1e-8, 1e4, 480) / omega
+    ok = [spectral_radius(integrator, K, C, h, c_of_dt) <= 1 + tol for h in grid]
+    if not ok[0]:
+        return 0.0
+    if all(ok):
+        return math.inf
+    i = ok.index(False)
+    lo, hi = grid[i - 1], grid[i]
+    for _ in range(60):
+        mid = math.sqrt(lo * hi)
+        if spectral_radius(integrator, K, C, mid, c_of_dt) <= 1 + tol:
+            lo = mid
+        else:
+            hi = mid
+    return float(lo)
+
+
+@dataclass
+class Mode:
+    name: str
+    K: float
+    C: float
+    viscous_dt: float = 0.0  # thesis tangential law: C = viscous_dt * Δt
+    info: dict = field(default_factory=dict)
+
+
+def _law_numbers(law) -> dict:
+    return {
+        "kn": float(law.kn), "kt": float(law.kt), "damping": float(law.damping),
+        "damping_t": float(law.damping_t), "mu": float(law.mu), "model": law.model,
+        "damping_is_ratio": law.damping_is_ratio,
+    }
+
+
+def contact_modes(pp, pw, masses: list[float], has_walls: bool, has_pairs: bool) -> list[Mode]:
+    """Oscillator modes for every species pair (pp) and species–wall contact (pw)."""
+    modes = []
+    ms = sorted(set(round(m, 15) for m in masses))
+    combos = []
+    if has_pairs:
+        for a in range(len(ms)):
+            for b in range(a, len(ms)):
+                combos.append(("particle-particle", pp, ms[a] * ms[b] / (ms[a] + ms[b]),
+                               f"m={ms[a]:.3e}+{ms[b]:.3e} kg"))
+    if has_walls:
+        for m in ms:
+            combos.append(("particle-wall", pw, m, f"m={m:.3e} kg"))
+    for kind, law, m_eff, label in combos:
+        num = _law_numbers(law)
+        d = describe(num, m_eff)
+        modes.append(Mode(f"{kind} normal ({label})", num["kn"] / m_eff, d["eta_n"] / m_eff,
+                          info=dict(d, kind=kind)))
+        if num["model"] == "cundall-strack" and num["kt"] > 0:
+            modes.append(Mode(f"{kind} tangential ({label})", 3 * num["kt"] / m_eff,
+                              3 * num["damping_t"] / m_eff, info={"kind": kind}))
+        elif num["model"] == "thesis" and num["kt"] > 0:
+            modes.append(Mode(f"{kind} tangential, thesis law ({label})", 0.0, 0.0,
+                              viscous_dt=3 * num["kt"] / m_eff, info={"kind": kind}))
+    return modes
+
+
+def stability_report(integrator: str, dt, pp, pw, masses, has_walls=True, has_pairs=True) -> dict:
+    """Bounds of every mode for ``integrator``; the enforced bound is the bed one."""
+    integrate.raise_if_unknown(integrator)
+    rows = []
+    for mode in contact_modes(pp, pw, list(masses), has_walls, has_pairs):
+        out = {}
+        for label, lam in (("pair", 1.0), ("bed", BED_FACTOR)):
+            if mode.viscous_dt:
+                v = mode.viscous_dt * lam
+                out[label] = stable_dt(integrator, 0.0, 0.0, c_of_dt=lambda h, v=v: v * h)
+            else:
+                out[label] = stable_dt(integrator, mode.K * lam, mode.C * lam)
+        rows.append({"mode": mode.name, "dt_pair": out["pair"], "dt_bed": out["bed"], **mode.info})
+    dt_bound = min([r["dt_bed"] for r in rows], default=math.inf)
+    limiting = min(rows, key=lambda r: r["dt_bed"])["mode"] if rows else None
+    tcs = [r["collision_time"] for r in rows if "collision_time" in r]
+    omegas = [r["omega0"] for r in rows if "omega0" in r]
+    t_c = min(tcs) if tcs else math.inf
+    t_resolve = min([t for t in tcs if math.isfinite(t)] + [math.pi / w for w in omegas] or [math.inf])
+    dt_auto = min(AUTO_SAFETY * dt_bound, t_resolve / AUTO_STEPS_PER_CONTACT)
+    rep = {
+        "integrator": integrator,
+        "modes": rows,
+        "dt_stable": dt_bound,
+        "limiting_mode": limiting,
+        "collision_time_min": t_c,
+        "dt_auto": dt_auto,
+    }
+    rep["dt"] = dt_auto if dt == "auto" else float(dt)
+    rep["stable"] = rep["dt"] <= dt_bound
+    return rep
+
+
+def _fmt(x):
+    return "inf" if not math.isfinite(x) else f"{x:.4g}"
+
+
+def format_report(rep: dict) -> str:
+    lines = [f"integrator: {rep['integrator']}    dt = {_fmt(rep['dt'])} s"
+             f"    stable bound (bed) = {_fmt(rep['dt_stable'])} s    auto dt = {_fmt(rep['dt_auto'])} s"]
+    lines.append(f"{'contact mode':58s} {'zeta':>8s} {'e':>7s} {'t_c (s)':>10s} "
+                 f"{'dt pair (s)':>11s} {'dt bed (s)':>11s}")
+    for r in rep["modes"]:
+        z = f"{r['zeta']:.3g}" if "zeta" in r else ""
+        e = f"{r['restitution']:.3g}" if "restitution" in r else ""
+        tc = _fmt(r["collision_time"]) if "collision_time" in r else ""
+        lines.append(f"{r['mode']:58s} {z:>8s} {e:>7s} {tc:>10s} {_fmt(r['dt_pair']):>11s} "
+                     f"{_fmt(r['dt_bed']):>11s}")
+    return "\n".join(lines)
+
+
+def refuse_message(rep: dict) -> str:
+    imex = stability_report_hint(rep)
+    return (
+        f"unstable set-up: dt = {rep['dt']:.4g} s exceeds the stable bound "
+        f"{rep['dt_stable']:.4g} s of integrator '{rep['integrator']}' "
+        f"(limited by {rep['limiting_mode']}).\n"
+        f"Fixes: set [scene] dt <= {rep['dt_stable']:.4g} (or dt = \"auto\" -> {rep['dt_auto']:.4g} s); "
+        f"{imex}or give the damping as a restitution coefficient (e.g. restitution = 0.5) or a "
+        f"damping ratio below 1; or soften k_n.\n" + format_report(rep)
+    )
+
+
+def stability_report_hint(rep: dict) -> str:
+    if rep["integrator"] == "implicit-dashpot":
+        return ""
+    zmax = max([r.get("zeta", 0.0) for r in rep["modes"]] + [0.0])
+    if zmax > 1:
+        return (f"the damping is stiff (zeta up to {zmax:.3g}): integrator = \"implicit-dashpot\" "
+                "takes the dashpot implicitly and is stable at much larger dt; ")
+    return ""
+
+
+def check(rep: dict) -> None:
+    if not rep["stable"]:
+        raise UnstableSetup(refuse_message(rep))
