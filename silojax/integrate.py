@@ -20,7 +20,9 @@ Schemes
   u_{n+½} = u_{n−½} + Δt M⁻¹ f(q_n, u_{n−½}),  q_{n+1} = q_n + Δt u_{n+½}.
   (The thesis prints r^{t−1} in 3.17; the half-step scheme it describes uses r^t.)
 - ``centred``: thesis (4.26)–(4.27), w^{n+1} = w^{n−1} + 2Δt P^n, z^{n+1} = z^{n−1} + 2Δt w^{n+1}.
-  Unstable for any damping (its spurious mode grows); kept for comparison only.
+  As printed (4.27 uses w^{n+1}, not w^n) it is unstable for every Δt, even undamped: on
+  q'' = −ω²q its amplification factor is ≈ 1 + ωΔt, a parasitic mode growing like e^{ωt}
+  whatever Δt is (the guard finds no stable Δt and refuses it). Kept for comparison only.
 - ``implicit-dashpot``: symplectic Euler for springs and friction with the normal dashpot
   taken by backward Euler, (M + Δt C) u_{n+1} = M u_n + Δt f_spring(q_n, u_n),
   q_{n+1} = q_n + Δt u_{n+1}. First order; for the 1-DOF oscillator stable for

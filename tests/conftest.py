@@ -1,0 +1,28 @@
+"""Shared helpers: small scenes built directly from arrays."""
+import numpy as np
+import pytest
+
+import silojax  # noqa: F401  (enables float64)
+from silojax import engine, materials
+
+
+def build(positions, radius, *, density=1000.0, velocity=None, omega=None, pp=None, pw=None,
+          walls=(), bins=None, gravity=(0.0, 0.0), dt=1e-6, integrator="velocity-verlet",
+          neighbor="auto", skin=1e-3, **kw):
+    pos = np.asarray(positions, float).reshape(-1, 2)
+    n = len(pos)
+    wa = np.array([w[0] for w in walls], float).reshape(-1, 2)
+    wb = np.array([w[1] for w in walls], float).reshape(-1, 2)
+    scene, park = engine.make_scene(n, dt, radius=radius, positions=pos, wall_a=wa, wall_b=wb,
+                                    wall_bins=bins, neighbor=neighbor, skin=skin,
+                                    integrator=integrator, **kw)
+    pp = pp or materials.make_law(1e4, model="frictionless")
+    pw = pw or pp
+    params = engine.make_params(scene, pp, pw, gravity, wa, wb)
+    st = engine.init_state(scene, params, pos, velocity, omega, radius, density, park=park)
+    return scene, params, st
+
+
+@pytest.fixture
+def tmp(tmp_path):
+    return tmp_path
