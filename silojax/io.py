@@ -41,28 +41,42 @@ def _atomic_h5(path: Path):
 
 
 class ResultWriter:
-    def __init__(self, path, scene_json: str, static: dict, keep_chunks: int | None = None):
+    def __init__(self, path, scene_json: str, static: dict, keep_samples: int | None = None):
+        """``keep_samples`` None: a fresh run (old results removed). Otherwise a resumed run
+        keeps the first ``keep_samples`` samples already written (from the chunk folder of
+        a killed run, or from a finalised file) and appends after them."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.dir = self.path.with_name(self.path.name + ".d")
         self.scene_json = scene_json
         self.static = static
-        if keep_chunks is None:  # a fresh run
+        self.shapes: dict[str, list] = {}
+        self.dtypes: dict[str, np.dtype] = {}
+        self.chunks: list[Path] = []
+        if keep_samples is None:
             if self.dir.exists():
                 shutil.rmtree(self.dir)
             if self.path.exists():
                 self.path.unlink()
-        self.dir.mkdir(exist_ok=True)
-        chunks = sorted(self.dir.glob("chunk_*.h5"))
-        if keep_chunks is not None:  # resume: drop chunks written after the checkpoint
-            for c in chunks[keep_chunks:]:
+            self.dir.mkdir()
+            return
+        if not self.dir.exists():
+            self.dir.mkdir()
+            if self.path.exists() and keep_samples > 0:  # a finalised file: back to one chunk
+                with h5py.File(self.path, "r") as f:
+                    series = _series(f)
+                self._write_chunk({k: v[:keep_samples] for k, v in series.items()})
+                return
+        total = 0
+        for c in sorted(self.dir.glob("chunk_*.h5")):
+            with h5py.File(c, "r") as f:
+                n = f["time"].shape[0]
+            if total + n <= keep_samples:
+                self.chunks.append(c)
+                self._note(c)
+                total += n
+            else:
                 c.unlink()
-            chunks = chunks[:keep_chunks]
-        self.chunks = chunks
-        self.shapes: dict[str, tuple] = {}
-        self.dtypes: dict[str, np.dtype] = {}
-        for c in chunks:
-            self._note(c)
 
     @property
     def n_chunks(self) -> int:
@@ -76,7 +90,11 @@ class ResultWriter:
                     self.dtypes[name] = obj.dtype
             f.visititems(visit)
 
-    def append(self, samples: dict):
+    @property
+    def n_samples(self) -> int:
+        return sum(s[0] for s in self.shapes.get("time", []))
+
+    def _write_chunk(self, samples: dict):
         c = self.dir / f"chunk_{len(self.chunks):05d}.h5"
         tmp, f = _atomic_h5(c)
         with f:
@@ -85,6 +103,9 @@ class ResultWriter:
         os.replace(tmp, c)
         self.chunks.append(c)
         self._note(c)
+
+    def append(self, samples: dict):
+        self._write_chunk(samples)
         self._write_index(virtual=True)
 
     def _write_header(self, f):
@@ -129,6 +150,23 @@ class ResultWriter:
             os.replace(tmp, self.path)
         shutil.rmtree(self.dir, ignore_errors=True)
         write_xdmf(self.path)
+
+
+def _series(f) -> dict:
+    """The per-sample datasets of an open results file (leading axis = time)."""
+    T = f["time"].shape[0]
+    out = {}
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset) and name != "scene" and obj.ndim and obj.shape[0] == T \
+                and (name == "time" or name.split("/")[0] in ("particles", "energy", "counts")
+                     or name.startswith("walls/") and name.split("/")[1] in SERIES_WALL_KEYS):
+            out[name] = obj[()]
+    f.visititems(visit)
+    return out
+
+
+SERIES_WALL_KEYS = ("normal_force", "tangential_force", "force", "pressure", "shear_stress")
 
 
 def write_xdmf(h5path) -> Path | None:

@@ -129,6 +129,34 @@ def rollout(scene: Scene, params: Params, st: State, n_steps: int) -> State:
     return steps_function(scene, n_steps)(params, st)
 
 
+@functools.lru_cache(maxsize=16)
+def batched_steps_function(scene: Scene, n_steps: int):
+    """jit(params_batch, state_batch) -> state_batch: ``n_steps`` steps of a vmapped batch.
+
+    The rebuild is decided once for the whole batch (rebuild every member when any needs
+    it), so it stays a real ``lax.cond``: vmapping jax-md's own update would turn its cond
+    into a select and rebuild every member every step (PERF-NOTES "vmap trap").
+    """
+    needs, rebuild, advance, _ = engine.make_step(scene)
+    vneeds, vrebuild, vadvance = jax.vmap(needs), jax.vmap(rebuild), jax.vmap(advance)
+
+    def step(pb, sb):
+        sb = jax.lax.cond(jnp.any(vneeds(sb)), vrebuild, lambda s: s, sb)
+        return vadvance(pb, sb)
+
+    return jax.jit(lambda pb, sb: jax.lax.fori_loop(0, n_steps, lambda i, s: step(pb, s), sb))
+
+
+def batched_rollout(scene: Scene, params_batch: Params, states_batch: State, n_steps: int) -> State:
+    """``rollout`` for a batch: params and states stacked on a leading axis."""
+    return batched_steps_function(scene, n_steps)(params_batch, states_batch)
+
+
+def stack(trees):
+    """Stack a list of pytrees (params or states of one scene) on a new leading axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
 # --------------------------------------------------------------------------- neighbours
 def grow_neighbor_list(scene: Scene, st: State) -> State:
     """Re-allocate the cell list with more capacity at ``st``'s positions, carrying springs."""
@@ -151,8 +179,8 @@ def _leaves(st: State) -> dict:
     return {jax.tree_util.keystr(p): np.asarray(v) for p, v in flat}
 
 
-def checkpoint_meta(scene: Scene, st: State, n_chunks: int) -> dict:
-    meta = {"scene": dataclasses.asdict(scene), "n_chunks": n_chunks}
+def checkpoint_meta(scene: Scene, st: State, n_samples: int) -> dict:
+    meta = {"scene": dataclasses.asdict(scene), "n_samples_written": n_samples}
     if st.nbrs is not None:
         meta["nbrs"] = {"max_occupancy": int(st.nbrs.max_occupancy),
                         "cell_list_capacity": int(st.nbrs.cell_list_capacity)
@@ -160,8 +188,8 @@ def checkpoint_meta(scene: Scene, st: State, n_chunks: int) -> dict:
     return meta
 
 
-def save_checkpoint(path, scene: Scene, st: State, n_chunks: int = 0):
-    io.save_checkpoint(path, _leaves(st), checkpoint_meta(scene, st, n_chunks))
+def save_checkpoint(path, scene: Scene, st: State, n_samples: int = 0):
+    io.save_checkpoint(path, _leaves(st), checkpoint_meta(scene, st, n_samples))
 
 
 def load_checkpoint(path, template: State) -> tuple[State, dict]:
@@ -205,16 +233,16 @@ def run(
     if guard:
         stability.check(rep)
     dt = scene.dt
-    n_chunks_done = None
+    samples_done = None
     if resume:
         if checkpoint is None:
             raise ValueError("resume=True needs checkpoint=PATH")
         state, meta = load_checkpoint(checkpoint, state)
-        n_chunks_done = meta["n_chunks"]
+        samples_done = meta["n_samples_written"]
     sample_every = sample_every or dt * max(1, chunk_steps)
     sps = max(1, int(round(sample_every / dt)))
     steps_left = int(round((t_end - float(state.time)) / dt))
-    n_samples = steps_left // sps
+    n_samples = int(round(steps_left / sps))
     if n_samples <= 0:
         return RunResult(state=state, report=rep)
     per_chunk = max(1, chunk_steps // sps)
@@ -222,7 +250,7 @@ def run(
     static = wall_static(scene, params)
     if out is not None:
         writer = io.ResultWriter(out, scene_json or json.dumps(dataclasses.asdict(scene)),
-                                 static, keep_chunks=n_chunks_done)
+                                 static, keep_samples=samples_done)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -264,7 +292,7 @@ def run(
             done += ns
             steps_done += ns * sps
             if checkpoint is not None:
-                save_checkpoint(checkpoint, scene, state, writer.n_chunks if writer else 0)
+                save_checkpoint(checkpoint, scene, state, writer.n_samples if writer else 0)
             if bar is not None:
                 bar.update(float(state.time) - bar.n)
                 bar.set_postfix_str(f"{steps_done / max(t_wall, 1e-9):.3g} steps/s, "
@@ -293,7 +321,7 @@ def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_sa
             for key, v in part.items():
                 collected.setdefault(key, []).append(v)
     if checkpoint is not None:
-        save_checkpoint(checkpoint, scene, good, writer.n_chunks if writer else 0)
+        save_checkpoint(checkpoint, scene, good, writer.n_samples if writer else 0)
     code = int(new.fail_code)
     who = int(new.fail_particle)
     t = fail_step * scene.dt

@@ -78,22 +78,15 @@ def block_particles(i: int, c: dict) -> list[dict]:
     frac = c["fraction"] if c["fraction"] is not None else [1.0 / len(radii)] * len(radii)
     if not isinstance(frac, list) or len(frac) != len(radii) or any(f < 0 for f in frac) or sum(frac) <= 0:
         raise SceneError(f"{key}.fraction = {c['fraction']!r}: must be {len(radii)} non-negative numbers")
-    lo, hi = np.array(c["lower"]), np.array(c["upper"])
-    pitch = 2.0 * max(radii) * 1.02
-    nx, ny = int((hi[0] - lo[0]) // pitch), int((hi[1] - lo[1]) // pitch)
-    if nx * ny < c["count"]:
-        raise SceneError(f"{key}: count = {c['count']} discs do not fit in {c['lower']}..{c['upper']} "
-                         f"(room for {max(nx * ny, 0)} at pitch {pitch:.4g} m); allowed [1, {max(nx * ny, 0)}]")
-    rng = np.random.default_rng(c["seed"])
-    p = np.asarray(frac, float) / np.sum(frac)
-    kind = rng.choice(len(radii), size=c["count"], p=p)
-    k = np.arange(c["count"])
-    x0 = lo[0] + (hi[0] - lo[0] - nx * pitch) / 2
-    xs = x0 + (k % nx + 0.5) * pitch + rng.uniform(-0.01, 0.01, c["count"]) * pitch
-    ys = lo[1] + (k // nx + 0.5) * pitch
-    return [{"position": [float(xs[j]), float(ys[j])], "velocity": c["velocity"], "angular_velocity": 0.0,
-             "radius": float(radii[kind[j]]), "density": c["density"],
-             "species": int(kind[j] if c["species"] is None else c["species"]), "layer": int(k[j] // nx)}
+    from .scenes import lattice_discs
+
+    try:
+        pos, R, kind, layer = lattice_discs(c["count"], c["lower"], c["upper"], radii, frac, c["seed"])
+    except ValueError as e:
+        raise SceneError(f"{key}: {e}") from None
+    return [{"position": [float(pos[j, 0]), float(pos[j, 1])], "velocity": c["velocity"],
+             "angular_velocity": 0.0, "radius": float(R[j]), "density": c["density"],
+             "species": int(kind[j] if c["species"] is None else c["species"]), "layer": int(layer[j])}
             for j in range(c["count"])]
 
 
@@ -295,6 +288,10 @@ def setup(cfg: dict) -> SceneSetup:
     rep = stability.stability_report(sc["integrator"], sc["dt"], pp, pw, masses,
                                      has_walls=len(walls) > 0, has_pairs=n > 1)
     dt = rep["dt"]
+    if sc["dt"] == "auto":  # a whole number of steps per output interval
+        every = cfg["output"]["every"]
+        dt = every / math.ceil(every / dt)
+        rep["dt"] = dt
     nb = cfg["neighbors"]
     scene, park = engine.make_scene(
         n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,

@@ -1,0 +1,87 @@
+"""Ready-made scenes built from plain numbers (SPEC §2 materials).
+
+- ``lattice_discs``: non-overlapping discs on a square lattice in a box, radii drawn from a
+  size mix (used by ``[[particle_blocks]]`` in scene files too);
+- ``vertical_bin``: a flat-bottomed bin of width W (no hopper) with sensor bins on its
+  walls, filled with such discs: the Janssen test, the demo and the step benchmark.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import engine, materials
+
+TABLE_4_1_RADII = (0.003, 0.00375)
+TABLE_4_1_FRACTIONS = (3500 / 7500, 4000 / 7500)
+SOYBEAN_DENSITY = 1033.0
+
+
+def lattice_discs(count, lower, upper, radii=TABLE_4_1_RADII, fractions=None, seed=0, jitter=0.01):
+    """Positions [count, 2], radii, species and layer (row) of discs on a lattice.
+
+    The lattice pitch is 2·r_max·1.02 so no two discs overlap; rows fill from the bottom.
+    Raises ValueError naming the room available when ``count`` does not fit.
+    """
+    radii = list(radii)
+    fractions = list(fractions) if fractions is not None else [1.0 / len(radii)] * len(radii)
+    lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+    pitch = 2.0 * max(radii) * 1.02
+    nx, ny = int((hi[0] - lo[0]) // pitch), int((hi[1] - lo[1]) // pitch)
+    if nx * ny < count:
+        raise ValueError(f"count = {count} discs do not fit in {list(lower)}..{list(upper)} "
+                         f"(room for {max(nx * ny, 0)} at pitch {pitch:.4g} m)")
+    rng = np.random.default_rng(seed)
+    p = np.asarray(fractions, float) / np.sum(fractions)
+    species = rng.choice(len(radii), size=count, p=p)
+    k = np.arange(count)
+    x0 = lo[0] + (hi[0] - lo[0] - nx * pitch) / 2
+    xs = x0 + (k % nx + 0.5) * pitch + rng.uniform(-jitter, jitter, count) * pitch
+    ys = lo[1] + (k // nx + 0.5) * pitch
+    return np.stack([xs, ys], 1), np.asarray(radii)[species], species, k // nx
+
+
+def vertical_bin(
+    n: int,
+    width: float = 0.1,
+    height: float | None = None,
+    *,
+    pp=None,
+    pw=None,
+    dt="auto",
+    integrator: str = "velocity-verlet",
+    neighbor: str = "auto",
+    wall_bins: int = 10,
+    seed: int = 0,
+    skin: float = 1e-3,
+    dtype: str = "float64",
+    capacity_multiplier: float = 1.5,
+):
+    """A bin [0, width] × [0, height] with left, floor and right walls.
+
+    Defaults: Table 4.1 stiffness and friction with damping given as restitution 0.5 (the
+    verbatim η is stiff, SPEC §2). Returns (scene, params, state).
+    """
+    from .stability import stability_report
+
+    pp = pp or materials.make_law(2.8322e4, 2.5740e4, 0.33, restitution=0.5)
+    pw = pw or materials.make_law(5.6645e4, 4.5314e4, 0.35, restitution=0.5)
+    pitch = 2.0 * max(TABLE_4_1_RADII) * 1.02
+    rows = int(np.ceil(n / int(width // pitch)))
+    fill_h = rows * pitch
+    height = height or 1.3 * fill_h
+    pos, R, species, layer = lattice_discs(n, (0.0, 0.0), (width, fill_h + pitch), seed=seed,
+                                           fractions=TABLE_4_1_FRACTIONS)
+    walls = [((0.0, height), (0.0, 0.0)), ((0.0, 0.0), (width, 0.0)), ((width, 0.0), (width, height))]
+    wa = np.array([w[0] for w in walls])
+    wb = np.array([w[1] for w in walls])
+    if dt == "auto":
+        masses = np.unique(SOYBEAN_DENSITY * np.pi * R**2 * 7.5e-3)
+        dt = stability_report(integrator, "auto", pp, pw, masses)["dt"]
+    scene, park = engine.make_scene(n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
+                                    wall_bins=(wall_bins,) * 3, neighbor=neighbor, skin=skin,
+                                    integrator=integrator, dtype=dtype,
+                                    capacity_multiplier=capacity_multiplier)
+    params = engine.make_params(scene, pp, pw, (0.0, -9.81), wa, wb)
+    state = engine.init_state(scene, params, pos, radius=R, density=SOYBEAN_DENSITY,
+                              species=species, layer=layer, park=park)
+    return scene, params, state

@@ -1,0 +1,115 @@
+"""Runner output: HDF5 layout, XDMF, checkpoint/resume equality, kill safety, diagnosis."""
+import h5py
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from silojax import io, materials, runner, scenes
+from conftest import build
+
+
+@pytest.fixture(scope="module")
+def small_bin():
+    return scenes.vertical_bin(60, width=0.05, neighbor="cell-list", wall_bins=4)
+
+
+def test_hdf5_layout_and_xdmf(tmp_path, small_bin):
+    scene, params, st = small_bin
+    out = tmp_path / "r.h5"
+    res = runner.run(scene, params, st, 0.02, sample_every=0.005, out=out, progress=False)
+    with h5py.File(out) as f:
+        T, N, B = 4, scene.n, scene.n_bins
+        assert f["time"].shape == (T,)
+        np.testing.assert_allclose(f["time"][...], [0.005, 0.01, 0.015, 0.02], rtol=2e-3)
+        for k, shape in {"particles/position": (T, N, 2), "particles/velocity": (T, N, 2),
+                         "particles/angular_velocity": (T, N), "particles/angle": (T, N),
+                         "particles/radius": (T, N), "particles/species": (T, N),
+                         "particles/layer": (T, N), "particles/active": (T, N),
+                         "walls/normal_force": (T, B), "walls/tangential_force": (T, B),
+                         "walls/force": (T, B, 2), "walls/pressure": (T, B), "walls/shear_stress": (T, B),
+                         "walls/bin_length": (B,), "walls/a": (3, 2),
+                         "energy/kinetic_translational": (T,), "energy/elastic": (T,),
+                         "counts/active": (T,)}.items():
+            assert f[k].shape == shape, k
+            assert not f[k].is_virtual
+        assert "json" in f["scene"].attrs
+        np.testing.assert_allclose(f["walls/pressure"][...],
+                                   f["walls/normal_force"][...] / (f["walls/bin_length"][...] * scene.thickness))
+        np.testing.assert_allclose(f["particles/position"][-1], np.asarray(res.state.position))
+    assert not (tmp_path / "r.h5.d").exists()
+    xdmf = (tmp_path / "r.xdmf").read_text()
+    assert xdmf.count("<Grid Name=\"t") == 4 and "r.h5:/particles/position" in xdmf
+
+
+def test_wall_force_is_mean_over_sample_interval(small_bin):
+    """The recorded wall force is the mean of the per-step forces of the interval."""
+    scene, params, st = small_bin
+    res = runner.run(scene, params, st, 0.004, sample_every=0.004, progress=False)
+    s = st.replace(sensor_acc=jnp.zeros_like(st.sensor_acc), sensor_steps=jnp.zeros_like(st.sensor_steps))
+    n = int(round(0.004 / scene.dt))
+    per_step = []
+    for _ in range(n):
+        s2 = runner.rollout(scene, params, s, 1)
+        per_step.append(np.asarray(s2.sensor_acc - s.sensor_acc)[:, 0])
+        s = s2
+    np.testing.assert_allclose(res.samples["walls/normal_force"][0], np.mean(per_step, 0), rtol=1e-9, atol=1e-12)
+
+
+def test_resume_equals_uninterrupted(tmp_path, small_bin):
+    scene, params, st = small_bin
+    full = runner.run(scene, params, st, 0.03, sample_every=0.005, out=tmp_path / "full.h5",
+                      chunk_steps=1, progress=False)
+    ck = tmp_path / "ck.npz"
+    runner.run(scene, params, st, 0.015, sample_every=0.005, out=tmp_path / "part.h5",
+               checkpoint=ck, chunk_steps=1, progress=False)
+    resumed = runner.run(scene, params, st, 0.03, sample_every=0.005, out=tmp_path / "part.h5",
+                         checkpoint=ck, resume=True, chunk_steps=1, progress=False)
+    for a, b in zip(np.asarray(full.state.integ.q), np.asarray(resumed.state.integ.q)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(np.asarray(full.state.hist_pp), np.asarray(resumed.state.hist_pp))
+    fa, fb = io.read_results(tmp_path / "full.h5"), io.read_results(tmp_path / "part.h5")
+    np.testing.assert_array_equal(fa["time"], fb["time"])
+    np.testing.assert_array_equal(fa["particles/position"], fb["particles/position"])
+    np.testing.assert_array_equal(fa["walls/normal_force"], fb["walls/normal_force"])
+
+
+def test_killed_run_leaves_valid_file(tmp_path, small_bin):
+    """Between chunks OUT.h5 is complete (virtual datasets over finished chunks)."""
+    scene, params, st = small_bin
+    w = io.ResultWriter(tmp_path / "k.h5", "{}", runner.wall_static(scene, params))
+    res = runner.run(scene, params, st, 0.01, sample_every=0.005, progress=False)
+    w.append({k: v[:1] for k, v in res.samples.items()})
+    w.append({k: v[1:] for k, v in res.samples.items()})
+    # no finalize(): as if the process were killed here, mid-way through the next chunk
+    (w.dir / "chunk_00002.h5.tmp").write_bytes(b"half-written garbage")
+    d = io.read_results(tmp_path / "k.h5")
+    np.testing.assert_array_equal(d["particles/position"], res.samples["particles/position"])
+    assert d["time"].shape == (2,)
+
+
+def test_unstable_run_stops_with_diagnosis(tmp_path):
+    """dt far beyond the bound (guard switched off): the run stops, names the step and the
+    particle, and keeps the last good state."""
+    law = materials.make_law(1e4, model="frictionless", damping=0.0)
+    pos = [[0.0, 0.0], [0.0099, 0.0]]
+    scene, params, st = build(pos, 0.005, pp=law, dt=2e-3)
+    ck = tmp_path / "ck.npz"
+    with pytest.raises(runner.SimulationUnstable) as ei:
+        runner.run(scene, params, st, 1.0, sample_every=2e-3, checkpoint=ck, guard=False,
+                   progress=False)
+    e = ei.value
+    assert e.step >= 1 and e.particle in (0, 1)
+    assert "step" in str(e) and "particle" in str(e) and e.check in str(e)
+    assert bool(jnp.all(jnp.isfinite(e.state.integ.q)))
+    assert int(e.state.step) == e.step - 1
+    restored, _ = runner.load_checkpoint(ck, st)
+    np.testing.assert_array_equal(np.asarray(restored.integ.q), np.asarray(e.state.integ.q))
+
+
+def test_guard_refuses_before_running():
+    law = materials.make_law(1e4, model="frictionless", damping=0.0)
+    scene, params, st = build([[0.0, 0.0], [0.0099, 0.0]], 0.005, pp=law, dt=2e-3)
+    from silojax.stability import UnstableSetup
+
+    with pytest.raises(UnstableSetup, match="exceeds the stable bound"):
+        runner.run(scene, params, st, 1.0, progress=False)

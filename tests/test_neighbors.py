@@ -1,0 +1,54 @@
+"""Neighbour lists: overflow is caught and the chunk re-run; tangential springs survive
+rebuilds — a cell-list run with tiny capacity and skin matches an all-pairs run."""
+import jax.numpy as jnp
+import numpy as np
+
+from silojax import materials, runner, scenes
+from silojax.neighbors import all_pairs_idx, remap_history
+from conftest import build
+
+
+def falling_heap(neighbor, **kw):
+    pos, R, species, _ = scenes.lattice_discs(40, (0.0, 0.0), (0.06, 0.2), seed=2)
+    pos = pos * [1.0, 1.6]  # spread out: the first neighbour table is nearly empty
+    pp = materials.make_law(2e4, 1.6e4, 0.4, restitution=0.5)
+    pw = materials.make_law(4e4, 3e4, 0.4, restitution=0.5)
+    walls = [((0.0, 0.3), (0.0, 0.0)), ((0.0, 0.0), (0.062, 0.0)), ((0.062, 0.0), (0.062, 0.3))]
+    return build(pos, R, density=1033.0, pp=pp, pw=pw, walls=walls, gravity=(0, -9.81),
+                 dt=5e-6, neighbor=neighbor, **kw)
+
+
+def test_overflow_and_history_match_all_pairs():
+    sa, pa, st_a = falling_heap("all-pairs")
+    sc, pc, st_c = falling_heap("cell-list", skin=2e-4, capacity_multiplier=1.0)
+    k0 = st_c.nbr_idx.shape[1]
+    ref = runner.run(sa, pa, st_a, 0.12, sample_every=0.01, progress=False, log=None)
+    got = runner.run(sc, pc, st_c, 0.12, sample_every=0.01, progress=False, log=None)
+    assert got.reallocations >= 1 and got.state.nbr_idx.shape[1] > k0   # it did overflow
+    assert int(got.state.n_rebuilds) > 20                                 # and rebuild often
+    assert int(ref.state.n_rebuilds) == 0
+    # friction springs were in use when the lists were rebuilt
+    assert float(jnp.max(jnp.abs(got.state.hist_pp))) > 0
+    # Slot order differs between the tables, so sums round differently; stick–slip switches
+    # amplify that in the angles (7e-8 rad with ample capacity and few rebuilds, measured).
+    # A spring lost at a rebuild would show as ~1e-2 rad.
+    q_got, q_ref = np.asarray(got.state.integ.q), np.asarray(ref.state.integ.q)
+    np.testing.assert_allclose(q_got[:, :2], q_ref[:, :2], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(q_got[:, 2], q_ref[:, 2], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got.samples["walls/normal_force"], ref.samples["walls/normal_force"],
+                               rtol=1e-6, atol=1e-9)
+
+
+def test_remap_history_follows_partners():
+    old_idx = jnp.array([[1, 2, 3], [0, 3, 3]])
+    old_hist = jnp.array([[0.1, 0.2, 0.0], [-0.1, 0.0, 0.0]])
+    new_idx = jnp.array([[2, 1, 3, 3], [3, 3, 0, 3]])  # 3 = empty slot (n = 3)
+    got = remap_history(old_idx, old_hist, new_idx, 3)
+    np.testing.assert_array_equal(np.asarray(got), [[0.2, 0.1, 0.0, 0.0], [0.0, 0.0, -0.1, 0.0]])
+
+
+def test_all_pairs_table():
+    idx = all_pairs_idx(4)
+    assert idx.shape == (4, 3)
+    for i in range(4):
+        assert sorted(idx[i]) == [j for j in range(4) if j != i]
