@@ -78,6 +78,27 @@ def tangential_force(model: str, xi, vt, fn, kt, eta_t, mu, dt):
     return ft, xi
 
 
+def frame_xy(dx, dy):
+    """Unit normal (n_x, n_y) of separations (dx, dy) and their length, component-wise.
+
+    Kernels work on separate x and y arrays ([N, K] each) rather than [N, K, 2]: a minor
+    dimension of 2 defeats vectorisation on CPU (measured 2× slower).
+    """
+    sq = dx * dx + dy * dy
+    ok = sq > _TINY
+    dist = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, dist, 1.0), 0.0)
+    return dx * inv, dy * inv, dist
+
+
+def closest_point_xy(x, y, ax, ay, bx, by):
+    """``closest_point_on_segment`` component-wise: (p_x, p_y, s)."""
+    ex, ey = bx - ax, by - ay
+    L2 = ex * ex + ey * ey
+    s = jnp.clip(((x - ax) * ex + (y - ay) * ey) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    return ax + s * ex, ay + s * ey, s
+
+
 def contact_frame(ri, rj_or_point):
     """Unit normal n (from j to i), tangent t and distance for contact pairs."""
     d = ri - rj_or_point

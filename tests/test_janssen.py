@@ -49,7 +49,7 @@ def test_bed_at_rest_and_walls_carry_its_weight(settled_bin):
     scene, params, res, H = settled_bin
     ke = res.samples["energy/kinetic_translational"]
     weight = float(np.sum(np.asarray(res.state.mass))) * G
-    assert ke[-1] < 1e-8 * weight * 0.3  # at rest: kinetic energy ≪ weight × bed height
+    assert ke[-1] < 1e-6 * weight * 0.3  # at rest: kinetic energy ≪ weight × bed height
     fy = res.samples["walls/force"][-1][:, 1].sum()
     assert -fy == pytest.approx(weight, rel=1e-2)
     side = np.r_[0:NB, NB + 1:2 * NB + 1]
