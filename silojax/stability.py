@@ -174,13 +174,14 @@ def _fmt(x):
 def format_report(rep: dict) -> str:
     lines = [f"integrator: {rep['integrator']}    dt = {_fmt(rep['dt'])} s"
              f"    stable bound (bed) = {_fmt(rep['dt_stable'])} s    auto dt = {_fmt(rep['dt_auto'])} s"]
-    lines.append(f"{'contact mode':58s} {'zeta':>8s} {'e':>7s} {'t_c (s)':>10s} "
+    lines.append(f"{'contact mode':58s} {'eta (N s/m)':>11s} {'zeta':>8s} {'e':>7s} {'t_c (s)':>10s} "
                  f"{'dt pair (s)':>11s} {'dt bed (s)':>11s}")
     for r in rep["modes"]:
+        eta = f"{r['eta_n']:.4g}" if "eta_n" in r else ""
         z = f"{r['zeta']:.3g}" if "zeta" in r else ""
         e = f"{r['restitution']:.3g}" if "restitution" in r else ""
         tc = _fmt(r["collision_time"]) if "collision_time" in r else ""
-        lines.append(f"{r['mode']:58s} {z:>8s} {e:>7s} {tc:>10s} {_fmt(r['dt_pair']):>11s} "
+        lines.append(f"{r['mode']:58s} {eta:>11s} {z:>8s} {e:>7s} {tc:>10s} {_fmt(r['dt_pair']):>11s} "
                      f"{_fmt(r['dt_bed']):>11s}")
     return "\n".join(lines)
 
