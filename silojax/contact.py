@@ -72,9 +72,8 @@ def tangential_force(model: str, xi, vt, fn, kt, eta_t, mu, dt):
     xi = xi + vt * dt
     trial = -kt * xi - eta_t * vt
     ft = jnp.clip(trial, -cap, cap)
-    sliding = jnp.abs(trial) > cap
-    kt_safe = jnp.where(kt > 0, kt, 1.0)
-    xi = jnp.where(sliding & (kt > 0), -(ft + eta_t * vt) / kt_safe, xi)
+    inv_kt = jnp.where(kt > 0, 1.0 / jnp.where(kt > 0, kt, 1.0), 0.0)  # a scalar: no per-contact divide
+    xi = jnp.where(ft != trial, -(ft + eta_t * vt) * inv_kt, xi)
     return ft, xi
 
 

@@ -33,15 +33,16 @@ def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit
     n = scene.n
     x, y, vx, vy, w = q[:, 0], q[:, 1], u[:, 0], u[:, 1], u[:, 2]
     R, m = st.radius, st.mass
-    act = st.active.astype(q.dtype)
     one = jnp.ones((1,), q.dtype)
-    # one gather of a [7, N+1] table; column N is the sentinel behind empty slots
+    # One gather of a [7, N+1] table; column N is the sentinel behind empty slots, far away.
+    # Inactive particles wait at parking spots 1.5 cutoffs apart, outside the domain, so a
+    # pair touches only if both are active: no mask column is needed.
     table = jnp.stack([jnp.concatenate([c, f * one]) for c, f in
-                       ((x, _FAR), (y, _FAR), (vx, 0.0), (vy, 0.0), (w, 0.0), (R, 0.0), (m, 1.0), (act, 0.0))])
-    xj, yj, vxj, vyj, wj, Rj, mj, actj = table[:, st.nbr_idx]
+                       ((x, _FAR), (y, _FAR), (vx, 0.0), (vy, 0.0), (w, 0.0), (R, 0.0), (m, 1.0))])
+    xj, yj, vxj, vyj, wj, Rj, mj = table[:, st.nbr_idx]
     nx, ny, dist = contact.frame_xy(x[:, None] - xj, y[:, None] - yj)
     delta = R[:, None] + Rj - dist
-    touch = (st.nbr_idx < n) & (act[:, None] * actj > 0) & (delta > 0)
+    touch = st.active[:, None] & (delta > 0)
     dvx, dvy = vx[:, None] - vxj, vy[:, None] - vyj
     vn = dvx * nx + dvy * ny
     vt = dvy * nx - dvx * ny - (R[:, None] * w[:, None] + Rj * wj)
@@ -56,7 +57,8 @@ def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit
     xi = jnp.where(touch, xi, 0.0)
     F = jnp.stack([jnp.sum(fn * nx - ft * ny, 1), jnp.sum(fn * ny + ft * nx, 1)], 1)
     tau = -R * jnp.sum(ft, axis=1)
-    ratio = jnp.max(jnp.where(touch, delta / jnp.minimum(R[:, None], Rj), 0.0), axis=1)
+    # each pair sits in both discs' lists, so δ/R_i over i's slots covers δ/min(R_i, R_j)
+    ratio = jnp.max(jnp.where(touch, delta, 0.0), axis=1) / R
     damp = (nx, ny, jnp.where(touch, eta, 0.0))
     return F, tau, xi, ratio, damp
 
@@ -73,7 +75,7 @@ def _wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit
     vn = vx * nx + vy * ny
     vt = vy * nx - vx * ny - R * w
     law = params.pw
-    eta = law.eta_n(m * jnp.ones_like(delta))
+    eta = law.eta_n(m)  # [N, 1]: one square root per particle, not per wall
     fn_full = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
     fn = law.kn * delta if implicit else fn_full
     ft, xi = contact.tangential_force(law.model, hist_pw, vt, fn_full, law.kt, law.damping_t,
@@ -82,7 +84,7 @@ def _wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit
     xi = jnp.where(touch, xi, 0.0)
     F = jnp.stack([jnp.sum(fn * nx - ft * ny, 1), jnp.sum(fn * ny + ft * nx, 1)], 1)
     tau = -st.radius * jnp.sum(ft, axis=1)
-    ratio = jnp.max(jnp.where(touch, delta / R, 0.0), axis=1)
+    ratio = jnp.max(jnp.where(touch, delta, 0.0), axis=1) / st.radius
     ab = b - a
     L = contact.safe_norm(ab)
     ex, ey = ab[:, 0] / L, ab[:, 1] / L
@@ -256,11 +258,12 @@ def make_step(scene: Scene):
         bad_ov = ratio > scene.max_overlap
         ke = kinetic_energy_per_particle(st, u)
         bad_ke = jnp.sum(ke) > st.ke_limit
+        # Parked particles take no part in contacts only while active ones stay clear of
+        # the parking area (to the right of the domain): leaving towards it is a failure.
+        bad_box = st.active & (q[:, 0] > jnp.min(st.park[:, 0]) - scene.cutoff)
         if cell:
             rel = q[:, :2] - origin
-            bad_box = st.active & jnp.any((rel < 0) | (rel > box_hi), -1)
-        else:
-            bad_box = jnp.zeros_like(st.active)
+            bad_box = bad_box | (st.active & jnp.any((rel < 0) | (rel > box_hi), -1))
         code = jnp.where(jnp.any(bad_nan), 1, jnp.where(jnp.any(bad_ov), 2,
                          jnp.where(bad_ke, 3, jnp.where(jnp.any(bad_box), 4, 0))))
         who = jnp.where(code == 1, jnp.argmax(bad_nan), jnp.where(code == 2, jnp.argmax(ratio),

@@ -32,7 +32,7 @@ FAIL_CODES = {
     1: "non-finite position or velocity (NaN/inf)",
     2: "overlap beyond the allowed fraction of the radius",
     3: "kinetic energy blow-up",
-    4: "particle left the neighbour-list box",
+    4: "particle left the domain (neighbour-list box or towards the parking area)",
 }
 
 
