@@ -28,6 +28,26 @@ _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (
 
 
 # --------------------------------------------------------------------------- forces
+def _apply_law(scene: Scene, law, delta, vn, vt, eta, hist, touch, nx, ny, R, implicit: bool):
+    """Contact forces of one law on [N, K] contacts, summed per particle.
+
+    Returns the force [N, 2] and torque [N] on each particle, the per-contact normal and
+    tangential forces and springs (zero where not touching) and the largest δ/R per particle.
+    With an implicit dashpot the normal force here is the spring alone; the Coulomb cap
+    still uses the full explicit estimate.
+    """
+    fn_full = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
+    fn = law.kn * delta if implicit else fn_full
+    ft, xi = contact.tangential_force(law.model, hist, vt, fn_full, law.kt, law.damping_t,
+                                      law.mu, scene.dt)
+    fn, ft = jnp.where(touch, fn, 0.0), jnp.where(touch, ft, 0.0)
+    xi = jnp.where(touch, xi, 0.0)
+    F = jnp.stack([jnp.sum(fn * nx - ft * ny, 1), jnp.sum(fn * ny + ft * nx, 1)], 1)
+    tau = -R * jnp.sum(ft, axis=1)
+    ratio = jnp.max(jnp.where(touch, delta, 0.0), axis=1) / R
+    return F, tau, fn, ft, xi, ratio
+
+
 def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
     """Particle–particle contacts over the slots [N, K] (component-wise arrays)."""
     n = scene.n
@@ -47,18 +67,10 @@ def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit
     vn = dvx * nx + dvy * ny
     vt = dvy * nx - dvx * ny - (R[:, None] * w[:, None] + Rj * wj)
     m_eff = m[:, None] * mj / (m[:, None] + mj)
-    law = params.pp
-    eta = law.eta_n(m_eff)
-    fn_full = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
-    fn = law.kn * delta if implicit else fn_full
-    ft, xi = contact.tangential_force(law.model, hist_pp, vt, fn_full, law.kt, law.damping_t,
-                                      law.mu, scene.dt)
-    fn, ft = jnp.where(touch, fn, 0.0), jnp.where(touch, ft, 0.0)
-    xi = jnp.where(touch, xi, 0.0)
-    F = jnp.stack([jnp.sum(fn * nx - ft * ny, 1), jnp.sum(fn * ny + ft * nx, 1)], 1)
-    tau = -R * jnp.sum(ft, axis=1)
-    # each pair sits in both discs' lists, so δ/R_i over i's slots covers δ/min(R_i, R_j)
-    ratio = jnp.max(jnp.where(touch, delta, 0.0), axis=1) / R
+    eta = params.pp.eta_n(m_eff)
+    F, tau, fn, ft, xi, ratio = _apply_law(scene, params.pp, delta, vn, vt, eta, hist_pp, touch,
+                                           nx, ny, R, implicit)
+    # (each pair sits in both discs' lists, so δ/R_i over i's slots covers δ/min(R_i, R_j))
     damp = (nx, ny, jnp.where(touch, eta, 0.0))
     return F, tau, xi, ratio, damp
 
@@ -74,17 +86,9 @@ def _wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit
     touch = st.active[:, None] & (delta > 0) & (dist > 0)
     vn = vx * nx + vy * ny
     vt = vy * nx - vx * ny - R * w
-    law = params.pw
-    eta = law.eta_n(m)  # [N, 1]: one square root per particle, not per wall
-    fn_full = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
-    fn = law.kn * delta if implicit else fn_full
-    ft, xi = contact.tangential_force(law.model, hist_pw, vt, fn_full, law.kt, law.damping_t,
-                                      law.mu, scene.dt)
-    fn, ft = jnp.where(touch, fn, 0.0), jnp.where(touch, ft, 0.0)
-    xi = jnp.where(touch, xi, 0.0)
-    F = jnp.stack([jnp.sum(fn * nx - ft * ny, 1), jnp.sum(fn * ny + ft * nx, 1)], 1)
-    tau = -st.radius * jnp.sum(ft, axis=1)
-    ratio = jnp.max(jnp.where(touch, delta, 0.0), axis=1) / st.radius
+    eta = params.pw.eta_n(m)  # [N, 1]: one square root per particle, not per wall
+    F, tau, fn, ft, xi, ratio = _apply_law(scene, params.pw, delta, vn, vt, eta, hist_pw, touch,
+                                           nx, ny, st.radius, implicit)
     ab = b - a
     L = contact.safe_norm(ab)
     ex, ey = ab[:, 0] / L, ab[:, 1] / L

@@ -32,6 +32,15 @@ def draw_particles(ax, pos, rad, active, colour, walls=None, cmap="tab10"):
     return pc
 
 
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_results(path, outdir=None) -> list[Path]:
     from .io import read_results
 
@@ -53,11 +62,7 @@ def plot_results(path, outdir=None) -> list[Path]:
             ax.set_xlabel("x (m)")
         axs[0, 0].set_ylabel("y (m)")
         fig.suptitle("particles coloured by species")
-        fig.tight_layout()
-        p = outdir / f"{stem}_snapshots.png"
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
-        written.append(p)
+        written.append(_save(fig, outdir / f"{stem}_snapshots.png"))
     if "walls/pressure" in d and len(t):
         P = d["walls/pressure"]
         half = slice(len(t) // 2, None)
@@ -76,11 +81,7 @@ def plot_results(path, outdir=None) -> list[Path]:
             axs[1].plot(t, P[:, b], lw=0.7)
         axs[1].set_xlabel("t (s)")
         axs[1].set_ylabel("pressure on each bin (Pa)")
-        fig.tight_layout()
-        p = outdir / f"{stem}_wall_pressure.png"
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
-        written.append(p)
+        written.append(_save(fig, outdir / f"{stem}_wall_pressure.png"))
     if "energy/kinetic_translational" in d and len(t):
         fig, ax = plt.subplots(figsize=(6, 4))
         for k in ("kinetic_translational", "kinetic_rotational", "elastic"):
@@ -88,9 +89,5 @@ def plot_results(path, outdir=None) -> list[Path]:
         ax.set_xlabel("t (s)")
         ax.set_ylabel("energy (J)")
         ax.legend()
-        fig.tight_layout()
-        p = outdir / f"{stem}_energy.png"
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
-        written.append(p)
+        written.append(_save(fig, outdir / f"{stem}_energy.png"))
     return written
