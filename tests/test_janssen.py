@@ -1,13 +1,12 @@
-"""A vertical bin of 300 discs at rest against Janssen's law (SPEC §5 groundwork).
+"""A vertical bin of 600 discs at rest against Janssen's law (SPEC §5 groundwork).
 
 Janssen (2D, bin width W, wall friction μ, stress ratio K):
     p_w(z) = (ρ_b g W / 2μ) (1 − exp(−2 μ K z / W)),  z = depth below the free surface.
 After settling, the floor is lowered by 0.5 mm in small steps so the bed slides down the
 walls and their friction points up, as Janssen assumes. Friction is still only partly
 mobilised, so μ here is the ratio μ_m = ΣF_t/ΣF_n measured on the side walls (never above
-μ_w = 0.35); K is fitted. With μ_m ≈ 0.08 the Janssen length W/(2 μ_m K) ≈ 0.3 m is about the bed depth, so
-this bed shows the bend away from hydrostatic but not the saturated plateau (see README).
-A static 2D bin is noisy contact by contact (force chains), so K is fitted to the
+μ_w = 0.35); K is fitted. The bed is about 11 bin widths deep, several Janssen lengths W/(2 μ_m K), so the
+pressure reaches its plateau ρ_b g W / (2 μ_m). A static 2D bin is noisy contact by contact (force chains), so K is fitted to the
 cumulative wall load ∫₀^z p_w dz, which the law predicts as A (z − λ(1 − e^{−z/λ})).
 """
 import numpy as np
@@ -16,7 +15,7 @@ from scipy.optimize import curve_fit
 
 from silojax import engine, materials, runner, scenes
 
-W, N, G, MU_W, NB = 0.05, 300, 9.81, 0.35, 40
+W, N, G, MU_W, NB = 0.05, 600, 9.81, 0.35, 40
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +39,7 @@ def settled_bin():
                                 wall_b=params.wall_b.at[1, 1].add(-1e-4))
         res = runner.run(scene, params, res.state, float(res.state.time) + 0.02, sample_every=0.02,
                          progress=False, log=None)
-    res = runner.run(scene, params, res.state, float(res.state.time) + 0.05, sample_every=0.05,
+    res = runner.run(scene, params, res.state, float(res.state.time) + 0.1, sample_every=0.05,
                      progress=False, log=None)
     return scene, params, res, H
 
@@ -89,6 +88,19 @@ def test_janssen_profile(settled_bin):
     # Janssen explains the profile better than a hydrostatic (linear) pressure would
     (k_h,), _ = curve_fit(lambda z, k: 0.5 * k * rho_b * G * z**2, z, cum, p0=[0.5])
     r2_h = 1 - np.sum((cum - 0.5 * k_h * rho_b * G * z**2) ** 2) / np.sum((cum - cum.mean()) ** 2)
-    assert r2 >= r2_h
-    # and the pressure stays below its saturation value everywhere
-    assert np.max(np.convolve(pz, np.ones(5) / 5, mode="valid")) < A
+    assert r2 > r2_h
+    # deep in the bed the pressure saturates at A = ρ_b g W / (2 μ_m)
+    lam = W / (2 * mu_m * K)
+    deep = z > 2.5 * lam
+    assert deep.sum() >= 6
+    # On the plateau a slice carries its weight by wall friction alone, ρ_b g W = 2 μ p, with
+    # μ the friction mobilised there (measured on the same bins).
+    ftz = 0.5 * (np.abs(ft[left][::-1]) + np.abs(ft[right]))[m][::-1]
+    fnz = 0.5 * (fn[left][::-1] + fn[right])[m][::-1]
+    mu_deep = ftz[deep].sum() / fnz[deep].sum()
+    print(f"mu_deep={mu_deep:.3f} plateau={np.mean(pz[deep]):.0f} Pa vs rho_b g W/(2 mu_deep)={rho_b * G * W / (2 * mu_deep):.0f} Pa")
+    assert mu_deep <= MU_W * (1 + 1e-6)
+    assert np.mean(pz[deep]) == pytest.approx(rho_b * G * W / (2 * mu_deep), rel=0.2)
+    assert np.mean(pz[deep]) < 0.5 * K * rho_b * G * np.mean(z[deep])  # far below hydrostatic
+    # with μ_m ≤ μ_w the plateau lies at or above ρ_b g W / (2 μ_w), the fully mobilised value
+    assert A >= rho_b * G * W / (2 * MU_W)
