@@ -33,12 +33,17 @@ def _apply_law(scene: Scene, law, delta, vn, vt, eta, hist, touch, nx, ny, R, im
 
     Returns the force [N, 2] and torque [N] on each particle, the per-contact normal and
     tangential forces and springs (zero where not touching) and the largest δ/R per particle.
-    With an implicit dashpot the normal force here is the spring alone; the Coulomb cap
-    still uses the full explicit estimate.
+    With an implicit dashpot the normal force here is the spring alone, and so is the
+    force the Coulomb cap uses.
     """
-    fn_full = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
-    fn = law.kn * delta if implicit else fn_full
-    ft, xi = contact.tangential_force(law.model, hist, vt, fn_full, law.kt, law.damping_t,
+    if implicit:
+        # The dashpot comes later, from the implicit solve; the Coulomb cap uses the spring
+        # force (an explicit dashpot estimate with ζ ≈ 40 would be meaningless).
+        fn = law.kn * delta
+        fn_cap = fn
+    else:
+        fn = fn_cap = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
+    ft, xi = contact.tangential_force(law.model, hist, vt, fn_cap, law.kt, law.damping_t,
                                       law.mu, scene.dt)
     fn, ft = jnp.where(touch, fn, 0.0), jnp.where(touch, ft, 0.0)
     xi = jnp.where(touch, xi, 0.0)
@@ -174,22 +179,27 @@ class DEMDynamics:
         z = P(r)
         p = z
         rz = jnp.sum(r * z)
+        # Iterations stop updating once the residual is at round-off: dividing by vanishing
+        # p·Ap and r·z would otherwise give NaN gradients through the loop.
+        tol = (64 * jnp.finfo(b.dtype).eps) ** 2 * jnp.maximum(rz, jnp.finfo(b.dtype).tiny)
 
         def body(_, c):
             v, r, p, rz = c
+            live = rz > tol
             Ap = A(p)
             pAp = jnp.sum(p * Ap)
-            alpha = jnp.where(pAp > 0, rz / jnp.where(pAp > 0, pAp, 1.0), 0.0)
+            live = live & (pAp > 0)
+            alpha = jnp.where(live, rz / jnp.where(live, pAp, 1.0), 0.0)
             v = v + alpha * p
             r = r - alpha * Ap
             z = P(r)
             rz_new = jnp.sum(r * z)
-            beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
-            return v, r, z + beta * p, rz_new
+            beta = jnp.where(live, rz_new / jnp.where(live, rz, 1.0), 0.0)
+            return v, r, jnp.where(live, z + beta * p, p), jnp.where(live, rz_new, rz)
 
         v, r, _, _ = jax.lax.fori_loop(0, self.scene.cg_iterations, body, (v, r, p, rz))
-        bnorm = jnp.sqrt(jnp.sum(b * b))
-        aux["cg_residual"] = jnp.sqrt(jnp.sum(r * r)) / jnp.where(bnorm > 0, bnorm, 1.0)
+        rs, bs = jax.lax.stop_gradient(r), jax.lax.stop_gradient(b)
+        aux["cg_residual"] = contact.safe_norm(rs.ravel()) / jnp.maximum(contact.safe_norm(bs.ravel()), 1e-300)
         w = rhs[:, 2:3] * self.inv_mass[:, 2:3]
         return jnp.concatenate([v, w], axis=1)
 
@@ -227,8 +237,8 @@ def make_step(scene: Scene):
     """Pure step functions for ``scene`` (cached so jit caches are shared)."""
     implicit = integrate.implicit_damping(scene.integrator)
     cell = scene.neighbor == "cell-list"
-    origin = jnp.asarray(scene.origin)
-    box_hi = jnp.asarray(scene.box)
+    origin = jnp.asarray(scene.origin, real_dtype(scene))
+    box_hi = jnp.asarray(scene.box, real_dtype(scene))
 
     def needs_rebuild(st: State):
         if not cell:
@@ -278,7 +288,8 @@ def make_step(scene: Scene):
         return st.replace(
             integ=integ, hist_pp=hp, hist_pw=hw, sensor_acc=acc,
             sensor_steps=st.sensor_steps + 1,
-            time=st.time + scene.dt, step=new_step,
+            # time from the step count: summing dt drifts in float32 (dt < 1 ulp past 64 s)
+            time=(new_step * scene.dt).astype(st.time.dtype), step=new_step,
             max_overlap_seen=jnp.maximum(st.max_overlap_seen, jnp.max(ratio)),
             cg_residual=jnp.maximum(st.cg_residual, res),
             fail_code=jnp.where(first, code, st.fail_code).astype(st.fail_code.dtype),

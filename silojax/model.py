@@ -64,6 +64,11 @@ class Scene:
     def n_bins(self) -> int:
         return int(sum(self.wall_bins))
 
+    def __post_init__(self):
+        if self.limit_damping and self.integrator == "implicit-dashpot":
+            raise ValueError("scene.limit_damping = true is not available with integrator = "
+                             "'implicit-dashpot' (the implicit dashpot may pull); use one or the other")
+
     def replace(self, **kw) -> "Scene":
         return dataclasses.replace(self, **kw)
 

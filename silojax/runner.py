@@ -238,11 +238,18 @@ def run(
         if checkpoint is None:
             raise ValueError("resume=True needs checkpoint=PATH")
         state, meta = load_checkpoint(checkpoint, state)
+        here = json.loads(json.dumps(dataclasses.asdict(scene)))
+        if meta["scene"] != here:
+            diff = sorted(k for k in here if here[k] != meta["scene"].get(k))
+            raise ValueError(f"checkpoint {checkpoint} belongs to another scene: it differs in {diff}")
         samples_done = meta["n_samples_written"]
     sample_every = sample_every or dt * max(1, chunk_steps)
     sps = max(1, int(round(sample_every / dt)))
+    if abs(sps * dt - sample_every) > 1e-6 * sample_every and log:
+        log(f"note: output interval {sample_every:g} s is not a whole number of steps of {dt:g} s; "
+            f"sampling every {sps} steps = {sps * dt:g} s")
     steps_left = int(round((t_end - float(state.time)) / dt))
-    n_samples = int(round(steps_left / sps))
+    n_samples = math.ceil(steps_left / sps - 1e-9)  # run to t_end (the last sample may pass it)
     if n_samples <= 0:
         return RunResult(state=state, report=rep)
     per_chunk = max(1, chunk_steps // sps)
@@ -272,9 +279,17 @@ def run(
                 new, rec = fn(params, start)
                 jax.block_until_ready(new)
                 t_wall += _time.perf_counter() - t0
-                if new.nbrs is not None and neighbors.overflowed(new.nbrs):
+                # A failed chunk (NaN, escape) can also overflow the list: failure first,
+                # or the runner would keep growing the list for a run that has blown up.
+                if int(new.fail_code) == 0 and new.nbrs is not None and neighbors.overflowed(new.nbrs):
+                    k_before = start.nbr_idx.shape[1]
                     start = grow_neighbor_list(scene, start)
                     reallocs += 1
+                    if start.nbr_idx.shape[1] <= k_before:
+                        raise RuntimeError(
+                            f"neighbour list overflowed at capacity {k_before} and cannot grow "
+                            f"(N = {scene.n}); the cell list itself overflowed — more particles "
+                            "crowd into one cell than it can hold (particles piled up or out of the box)")
                     if log:
                         log(f"neighbour list overflowed: capacity -> {start.nbr_idx.shape[1]}, "
                             "chunk re-run from its start")
@@ -309,6 +324,8 @@ def run(
 
 
 def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_samples):
+    """Write the samples before the failure, checkpoint the last complete sample (so a
+    resume stays on the output grid) and raise with the state one step before it."""
     fail_step = int(new.fail_step)
     k = fail_step - int(start.step) - 1
     good = rollout(scene, params, start, k) if k > 0 else start
@@ -321,7 +338,10 @@ def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_sa
             for key, v in part.items():
                 collected.setdefault(key, []).append(v)
     if checkpoint is not None:
-        save_checkpoint(checkpoint, scene, good, writer.n_samples if writer else 0)
+        last = int(rec["counts/step"][keep][-1]) if keep.any() else int(start.step)
+        at_sample = good if last == fail_step - 1 else (
+            rollout(scene, params, start, last - int(start.step)) if last > int(start.step) else start)
+        save_checkpoint(checkpoint, scene, at_sample, writer.n_samples if writer else 0)
     code = int(new.fail_code)
     who = int(new.fail_particle)
     t = fail_step * scene.dt

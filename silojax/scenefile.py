@@ -54,7 +54,7 @@ _PARTICLE = {"position": ("vec2", -INF, INF, None), "velocity": ("vec2", -INF, I
 _NEIGHBORS = {"strategy": ("str", neighbors.STRATEGIES, None, "auto"),
               "skin": ("num", 0.0, INF, 1e-3), "capacity_multiplier": ("num", 1.0, 10.0, 1.5)}
 _OUTPUT = {"every": ("num", 0.0, INF, None), "particles": ("bool", None, None, True),
-           "chunk_steps": ("int", 1, 10**9, 4000), "checkpoint": ("any", None, None, None)}
+           "chunk_steps": ("int", 1, 10**9, 4000), "checkpoint": ("path", None, None, None)}
 _BLOCK = {"lower": ("vec2", -INF, INF, None), "upper": ("vec2", -INF, INF, None),
           "radius": ("any", None, None, None), "fraction": ("any", None, None, None),
           "density": ("num", 0.0, INF, None), "count": ("int", 1, 10**7, None),
@@ -72,11 +72,16 @@ def block_particles(i: int, c: dict) -> list[dict]:
     for k in ("lower", "upper", "radius", "density", "count"):
         if c[k] is None:
             raise SceneError(f"{key}.{k} is missing")
+    lo, hi = c["lower"], c["upper"]
+    if not (lo[0] < hi[0] and lo[1] < hi[1]):
+        raise SceneError(f"{key}: lower = {lo} must be below and left of upper = {hi}")
     radii = c["radius"] if isinstance(c["radius"], list) else [c["radius"]]
     if not radii or not all(isinstance(r, (int, float)) and r > 0 for r in radii):
         raise SceneError(f"{key}.radius = {c['radius']!r}: must be a positive number or a list of them")
     frac = c["fraction"] if c["fraction"] is not None else [1.0 / len(radii)] * len(radii)
-    if not isinstance(frac, list) or len(frac) != len(radii) or any(f < 0 for f in frac) or sum(frac) <= 0:
+    if (not isinstance(frac, list) or len(frac) != len(radii)
+            or not all(isinstance(f, (int, float)) and not isinstance(f, bool) and f >= 0 for f in frac)
+            or sum(frac) <= 0):
         raise SceneError(f"{key}.fraction = {c['fraction']!r}: must be {len(radii)} non-negative numbers")
     from .scenes import lattice_discs
 
@@ -132,9 +137,14 @@ def _check(section: str, table: dict, schema: dict) -> dict:
             out[k] = v
         elif kind == "vec2":
             if (not isinstance(v, list) or len(v) != 2
-                    or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
-                raise SceneError(f"{key} = {v!r}: must be a list of two numbers [x, y]")
+                    or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
+                               for c in v)):
+                raise SceneError(f"{key} = {v!r}: must be a list of two finite numbers [x, y]")
             out[k] = [float(c) for c in v]
+        elif kind == "path":
+            if not isinstance(v, str) or not v:
+                raise SceneError(f"{key} = {v!r}: must be a file path (a string)")
+            out[k] = v
         else:
             out[k] = v
     return out
@@ -169,8 +179,16 @@ def read_particles_file(path: Path) -> list[dict]:
         import h5py
 
         with h5py.File(path, "r") as f:
+            for k in ("position", "radius", "density"):
+                if k not in f:
+                    raise SceneError(f"particles_file '{path}': dataset '{k}' missing "
+                                     "(needs position [N,2], radius [N], density [N])")
             pos = f["position"][...]
             n = len(pos)
+            for k in ("radius", "density", "velocity", "angular_velocity", "species", "layer"):
+                if k in f and len(f[k]) != n:
+                    raise SceneError(f"particles_file '{path}': dataset '{k}' has {len(f[k])} rows, "
+                                     f"position has {n}")
             get = lambda k, d: f[k][...] if k in f else np.broadcast_to(d, (n,) + np.shape(d))  # noqa: E731
             vel, om = get("velocity", [0.0, 0.0]), get("angular_velocity", 0.0)
             rad, rho = get("radius", np.nan), get("density", np.nan)
@@ -238,6 +256,8 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
         cfg["walls"].append(c)
     parts = raw.get("particles", [])
     if "particles_file" in raw:
+        if not isinstance(raw["particles_file"], str):
+            raise SceneError(f"particles_file = {raw['particles_file']!r}: must be a file path (a string)")
         if parts:
             raise SceneError("give either [[particles]] or particles_file, not both")
         pf = Path(raw["particles_file"])

@@ -39,6 +39,8 @@ class _OneDOF:
     """q'' = −K q − C q' as a Dynamics (unit mass), with C split explicit/implicit."""
 
     def __init__(self, K, C, implicit):
+        # ``implicit``: the integrator takes this mode's damping implicitly (normal modes
+        # under implicit-dashpot); tangential damping is always explicit.
         self.K, self.C, self.implicit = K, C, implicit
         self.inv_mass = 1.0
         self.mass = 1.0
@@ -48,14 +50,17 @@ class _OneDOF:
         return -self.K * q - c * u, carry, None
 
     def solve(self, aux, rhs, dt):
-        return rhs / (1.0 + dt * self.C)
+        return rhs / (1.0 + dt * (self.C if self.implicit else 0.0))
 
 
-def spectral_radius(integrator: str, K: float, C: float, dt: float, c_of_dt=None) -> float:
-    """Spectral radius of one step of ``integrator`` on q'' = −K q − C q'."""
+def spectral_radius(integrator: str, K: float, C: float, dt: float, c_of_dt=None,
+                    normal: bool = True) -> float:
+    """Spectral radius of one step of ``integrator`` on q'' = −K q − C q'.
+
+    ``normal``: a normal mode, whose dashpot the implicit scheme takes implicitly."""
     if c_of_dt is not None:
         C = c_of_dt(dt)
-    dyn = _OneDOF(K, C, integrate.implicit_damping(integrator))
+    dyn = _OneDOF(K, C, integrate.implicit_damping(integrator) and normal)
     cols = []
     for k in range(5):
         e = [0.0] * 5
@@ -67,14 +72,14 @@ def spectral_radius(integrator: str, K: float, C: float, dt: float, c_of_dt=None
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
-def stable_dt(integrator: str, K: float, C: float = 0.0, c_of_dt=None) -> float:
+def stable_dt(integrator: str, K: float, C: float = 0.0, c_of_dt=None, normal: bool = True) -> float:
     """Largest Δt (s) with spectral radius ≤ 1 (0 if none; the centred scheme with C > 0)."""
     if K <= 0 and C == 0 and c_of_dt is None:
         return math.inf
     omega = math.sqrt(K) if K > 0 else (C if C > 0 else 1.0)
     tol = 1e-10
     grid = np.geomspace(1e-8, 1e4, 480) / omega
-    ok = [spectral_radius(integrator, K, C, h, c_of_dt) <= 1 + tol for h in grid]
+    ok = [spectral_radius(integrator, K, C, h, c_of_dt, normal) <= 1 + tol for h in grid]
     if not ok[0]:
         return 0.0
     if all(ok):
@@ -83,7 +88,7 @@ def stable_dt(integrator: str, K: float, C: float = 0.0, c_of_dt=None) -> float:
     lo, hi = grid[i - 1], grid[i]
     for _ in range(60):
         mid = math.sqrt(lo * hi)
-        if spectral_radius(integrator, K, C, mid, c_of_dt) <= 1 + tol:
+        if spectral_radius(integrator, K, C, mid, c_of_dt, normal) <= 1 + tol:
             lo = mid
         else:
             hi = mid
@@ -141,11 +146,12 @@ def stability_report(integrator: str, dt, pp, pw, masses, has_walls=True, has_pa
     for mode in contact_modes(pp, pw, list(masses), has_walls, has_pairs):
         out = {}
         for label, lam in (("pair", 1.0), ("bed", BED_FACTOR)):
+            normal = "normal" in mode.name
             if mode.viscous_dt:
                 v = mode.viscous_dt * lam
-                out[label] = stable_dt(integrator, 0.0, 0.0, c_of_dt=lambda h, v=v: v * h)
+                out[label] = stable_dt(integrator, 0.0, 0.0, c_of_dt=lambda h, v=v: v * h, normal=False)
             else:
-                out[label] = stable_dt(integrator, mode.K * lam, mode.C * lam)
+                out[label] = stable_dt(integrator, mode.K * lam, mode.C * lam, normal=normal)
         rows.append({"mode": mode.name, "dt_pair": out["pair"], "dt_bed": out["bed"], **mode.info})
     dt_bound = min([r["dt_bed"] for r in rows], default=math.inf)
     limiting = min(rows, key=lambda r: r["dt_bed"])["mode"] if rows else None

@@ -76,3 +76,26 @@ def test_vmap_over_params_equals_separate_runs():
                                        rtol=1e-10, atol=1e-12)
     # the members differ from each other: the batch really varied the params
     assert float(jnp.max(jnp.abs(batched.integ.q[0] - batched.integ.q[2]))) > 1e-7
+
+
+def test_grad_through_implicit_dashpot_is_finite_and_right():
+    """The CG solve of the implicit dashpot: gradients finite and equal to differences."""
+    law = materials.make_law(1e4, 5e3, 0.3, damping_ratio=5.0)
+    y0 = 0.005 - 1033.0 * math.pi * 0.005**2 * 7.5e-3 * 9.81 / 1e4
+    sc, prm, s0 = build([[0.0, y0 - 2e-6]], 0.005, density=1033.0, pw=law, walls=[((-1, 0), (1, 0))],
+                        bins=(1,), gravity=(0, -9.81), dt=2e-5, integrator="implicit-dashpot")
+
+    def f(kn, zeta):
+        p = prm.replace(pw=prm.pw.replace(kn=kn, damping=zeta))
+        return runner.rollout(sc, p, s0, 300).integ.q[0, 1]
+
+    g = jax.grad(f, argnums=(0, 1))(prm.pw.kn, prm.pw.damping)
+    assert all(bool(jnp.isfinite(x)) for x in g)
+    for i, x in enumerate((prm.pw.kn, prm.pw.damping)):
+        h = 1e-4 * float(x)
+        args_p = [prm.pw.kn, prm.pw.damping]
+        args_m = list(args_p)
+        args_p[i] = x + h
+        args_m[i] = x - h
+        fd = (float(f(*args_p)) - float(f(*args_m))) / (2 * h)
+        assert float(g[i]) == pytest.approx(fd, rel=1e-3, abs=1e-15)

@@ -170,3 +170,17 @@ def test_centred_scheme_refused_and_blows_up():
         dev[integ] = abs(float(end.position[0, 1]) - y0)
     assert dev["velocity-verlet"] < 2e-8
     assert dev["centred"] > 100 * 1e-8
+
+
+def test_implicit_scheme_keeps_tangential_damping_explicit_in_the_guard():
+    """Only the normal dashpot is implicit: the thesis friction law (viscous k_t Δt v_t)
+    and a tangential dashpot keep their explicit bounds under implicit-dashpot."""
+    for model, kw in (("thesis", {}), ("cundall-strack", {"damping_t": 5.0})):
+        law = materials.make_law(KN, 0.8 * KN, 0.3, damping_ratio=2.0, model=model, **kw)
+        imex = stability.stability_report("implicit-dashpot", 1e-6, law, law, [M])
+        vv = stability.stability_report("velocity-verlet", 1e-6, law, law, [M])
+        t_imex = [r["dt_bed"] for r in imex["modes"] if "tangential" in r["mode"]]
+        t_vv = [r["dt_bed"] for r in vv["modes"] if "tangential" in r["mode"]]
+        assert all(math.isfinite(t) for t in t_imex)
+        # symplectic Euler and velocity Verlet share the explicit damping bound
+        np.testing.assert_allclose(t_imex, t_vv, rtol=1e-6)

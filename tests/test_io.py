@@ -106,6 +106,31 @@ def test_unstable_run_stops_with_diagnosis(tmp_path):
     np.testing.assert_array_equal(np.asarray(restored.integ.q), np.asarray(e.state.integ.q))
 
 
+def test_blow_up_with_cell_list_is_reported_not_reallocated(tmp_path):
+    """A blown-up chunk also overflows the cell list; the runner reports the failure."""
+    scene, params, st = scenes.vertical_bin(60, width=0.05, neighbor="cell-list", dt=2e-4)
+    with pytest.raises(runner.SimulationUnstable):
+        runner.run(scene, params, st, 0.2, sample_every=0.01, guard=False, progress=False, log=None)
+
+
+def test_resume_refuses_another_scene(tmp_path, small_bin):
+    scene, params, st = small_bin
+    ck = tmp_path / "ck.npz"
+    runner.run(scene, params, st, 0.005, sample_every=0.005, checkpoint=ck, progress=False)
+    other = scene.replace(max_overlap=0.4)
+    with pytest.raises(ValueError, match="another scene"):
+        runner.run(other, params, st, 0.01, sample_every=0.005, checkpoint=ck, resume=True, progress=False)
+
+
+def test_float32_cell_list_rebuilds_and_keeps_time(small_bin):
+    scene, params, st = scenes.vertical_bin(60, width=0.05, neighbor="cell-list", dtype="float32", skin=2e-4)
+    assert st.integ.q.dtype == jnp.float32
+    end = runner.rollout(scene, params, st, 3000)
+    assert int(end.n_rebuilds) > 0 and int(end.fail_code) == 0
+    assert end.integ.q.dtype == jnp.float32
+    assert float(end.time) == pytest.approx(3000 * scene.dt, rel=1e-6)
+
+
 def test_guard_refuses_before_running():
     law = materials.make_law(1e4, model="frictionless", damping=0.0)
     scene, params, st = build([[0.0, 0.0], [0.0099, 0.0]], 0.005, pp=law, dt=2e-3)

@@ -88,11 +88,13 @@ def test_help_is_quick_and_lists_commands():
     (("t_end = 0.01\n", ""), "scene.t_end is missing"),
     (("thickness = 0.0075", 'thickness = 0.0075\nintegrator = "rk4"'), "scene.integrator = 'rk4': allowed values"),
     (("end = [0.05, 0.0]", "end = [-0.05, 0.0]"), "a wall needs length > 0"),
-    (("gravity = [0.0, -9.81]", "gravity = [0.0]"), "scene.gravity = [0.0]: must be a list of two numbers"),
+    (("gravity = [0.0, -9.81]", "gravity = [0.0]"), "scene.gravity = [0.0]: must be a list of two finite numbers"),
     (("radius = 0.005\ndensity = 1000.0\n\n[[particles]]", "radius = 0.0\ndensity = 1000.0\n\n[[particles]]"),
      "particles[0].radius = 0.0 is out of range"),
     (("every = 0.002", "every = 1.0"), "output.every = 1.0 is longer than scene.t_end"),
     (("[output]", "[outputs]"), "unknown top-level key 'outputs'"),
+    (("position = [0.0, 0.016]", "position = [0.0, nan]"), "particles[1].position = [0.0, nan]: must be a list of two finite"),
+    (("every = 0.002", "every = 0.002\ncheckpoint = 5"), "output.checkpoint = 5: must be a file path"),
 ])
 def test_bad_input_names_key_value_range(tmp_path, change, needle):
     text = BASE.replace(*change)
