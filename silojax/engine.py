@@ -373,8 +373,9 @@ def init_state(
         fail_particle=jnp.zeros((), jnp.int32),
     )
     dyn = DEMDynamics(scene, params, st)
-    integ, (hp, hw), _ = integrate.init(scene.integrator, q, u, dyn, (st.hist_pp, st.hist_pw), scene.dt)
-    # The first force evaluation must not count as a step of tangential history.
+    # The first force evaluation must not count as a step of tangential history: its
+    # springs are dropped.
+    integ, _, _ = integrate.init(scene.integrator, q, u, dyn, (st.hist_pp, st.hist_pw), scene.dt)
     return st.replace(integ=integ)
 
 

@@ -290,8 +290,6 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
 
 def setup(cfg: dict) -> SceneSetup:
     """Scene, params and initial state from a normalised config (``parse``)."""
-    import jax.numpy as jnp
-
     from . import engine, stability
 
     sc = cfg["scene"]
@@ -327,7 +325,6 @@ def setup(cfg: dict) -> SceneSetup:
         park=park)
     cfg = json.loads(json.dumps(cfg))
     cfg["scene"]["dt_used"] = dt
-    del jnp
     return SceneSetup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg["output"],
                       cfg, rep)
 

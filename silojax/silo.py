@@ -1,0 +1,78 @@
+"""Silo geometry (SPEC §1, thesis Fig. 4.5) as a traced function of (W, H, α, D).
+
+A vertical-sided silo of width W with a symmetric hopper: two straight walls at the bottom
+angle α *from the horizontal* meet an outlet of width D, centred at x = W/2, y = 0. The
+hopper rises to h = (W − D)/2 · tan α; the vertical walls run from y = h to y = H (H is the
+height of the silo's top above the outlet). The outlet is closed by a gate segment.
+
+Walls, in order along one continuous path (so the C→D sensor bins are contiguous):
+
+    0 left vertical   (0, H) → (0, h)
+    1 left hopper     C = (0, h) → (W/2 − D/2, 0)
+    2 gate            (W/2 − D/2, 0) → (W/2 + D/2, 0)
+    3 right hopper    (W/2 + D/2, 0) → D = (W, h)
+    4 right vertical  (W, h) → (W, H)
+
+Each hopper wall and the gate carry ``n_hopper`` / ``n_gate`` equal sensor bins (10 in
+the thesis), the vertical walls ``n_vertical``. Everything is jnp, so the end points can be
+vmapped over α and differentiated; the bin counts are static.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+
+import jax.numpy as jnp
+
+WALL_NAMES = ("left vertical", "left hopper", "gate", "right hopper", "right vertical")
+
+
+class GeometryError(ValueError):
+    pass
+
+
+def silo_walls(width, height, alpha_deg, outlet):
+    """Wall end points ``(a [5, 2], b [5, 2])`` in m for bottom angle ``alpha_deg`` (degrees)."""
+    W, H, D = (jnp.asarray(v) for v in (width, height, outlet))
+    al = jnp.deg2rad(jnp.asarray(alpha_deg))
+    h = 0.5 * (W - D) * jnp.tan(al)
+    xl, xr = 0.5 * (W - D), 0.5 * (W + D)
+    z = jnp.zeros_like(h)
+    pts = [((z, H + z), (z, h)), ((z, h), (xl + z, z)), ((xl + z, z), (xr + z, z)),
+           ((xr + z, z), (W + z, h)), ((W + z, h), (W + z, H + z))]
+    a = jnp.stack([jnp.stack(p[0]) for p in pts])
+    b = jnp.stack([jnp.stack(p[1]) for p in pts])
+    return a, b
+
+
+def hopper_wall_length(width, alpha_deg, outlet):
+    """(W − D)/2 / cos α: the length of one hopper wall, m."""
+    return 0.5 * (jnp.asarray(width) - outlet) / jnp.cos(jnp.deg2rad(jnp.asarray(alpha_deg)))
+
+
+def wall_bins(n_vertical: int = 10, n_hopper: int = 10, n_gate: int = 10) -> tuple:
+    return (n_vertical, n_hopper, n_gate, n_hopper, n_vertical)
+
+
+def cd_bins(bins: tuple) -> slice:
+    """Indices of the sensor bins along C→D (left hopper, gate, right hopper)."""
+    return slice(bins[0], bins[0] + bins[1] + bins[2] + bins[3])
+
+
+def check_geometry(width: float, height: float, alpha_deg: float, outlet: float,
+                   max_diameter: float | None = None) -> None:
+    """Clear errors for impossible silos; a warning for an outlet narrower than a particle."""
+    if not 0.0 < alpha_deg < 90.0:
+        raise GeometryError(f"silo.angle = {alpha_deg!r} degrees: allowed (0, 90), measured from the horizontal")
+    if not width > 0:
+        raise GeometryError(f"silo.width = {width!r} m: allowed (0, inf)")
+    if not 0.0 < outlet < width:
+        raise GeometryError(f"silo.outlet = {outlet!r} m: allowed (0, width = {width})")
+    h = 0.5 * (width - outlet) * math.tan(math.radians(alpha_deg))
+    if not height > h:
+        raise GeometryError(
+            f"silo.height = {height!r} m: the hopper alone is {h:.4g} m high at angle {alpha_deg} degrees; "
+            f"allowed ({h:.4g}, inf) — lower the angle or raise the silo")
+    if max_diameter is not None and outlet < max_diameter:
+        warnings.warn(f"silo.outlet = {outlet} m is narrower than the largest particle "
+                      f"({max_diameter} m): nothing will flow out", stacklevel=2)

@@ -1,0 +1,77 @@
+"""Silo geometry (SPEC §1): hopper lengths, exact tiling by sensor bins, traced in α."""
+import math
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from silojax import engine, materials, runner, silo
+
+
+@pytest.mark.parametrize("alpha,D", [(15, 0.08), (30, 0.06), (45, 0.08), (60, 0.04)])
+def test_hopper_wall_length(alpha, D):
+    a, b = silo.silo_walls(0.4, 1.2, alpha, D)
+    L = np.linalg.norm(np.asarray(b - a), axis=1)
+    ref = (0.4 - D) / 2 / math.cos(math.radians(alpha))
+    assert L[1] == pytest.approx(ref, rel=1e-12) and L[3] == pytest.approx(ref, rel=1e-12)
+    assert L[2] == pytest.approx(D, rel=1e-12)
+    assert float(silo.hopper_wall_length(0.4, alpha, D)) == pytest.approx(ref, rel=1e-12)
+
+
+def test_appendix_lengths():
+    """SPEC §1: 16.5644 cm at 15°/8 cm, 22.6274 cm at 45°/8 cm, 19.6299 cm at 30°/6 cm."""
+    for alpha, D, cm in ((15, 0.08, 16.5644), (45, 0.08, 22.6274), (30, 0.06, 19.6299)):
+        assert float(silo.hopper_wall_length(0.4, alpha, D)) * 100 == pytest.approx(cm, abs=1e-4)
+
+
+def test_bins_tile_the_walls_exactly():
+    bins = silo.wall_bins(8, 10, 10)
+    a, b = silo.silo_walls(0.4, 1.2, 45.0, 0.08)
+    scene, _ = engine.make_scene(1, 1e-5, radius=0.003, positions=[[0.2, 0.5]], wall_a=a, wall_b=b,
+                                 wall_bins=bins, neighbor="all-pairs")
+    law = materials.make_law(1e4)
+    params = engine.make_params(scene, law, law, wall_a=a, wall_b=b)
+    st = runner.wall_static(scene, params)
+    bs, be, bw = st["walls/bin_start"], st["walls/bin_end"], st["walls/bin_wall"]
+    for w in range(5):
+        sel = np.where(bw == w)[0]
+        np.testing.assert_allclose(bs[sel[0]], np.asarray(a[w]), atol=1e-15)
+        np.testing.assert_allclose(be[sel[-1]], np.asarray(b[w]), atol=1e-15)
+        np.testing.assert_allclose(bs[sel[1:]], be[sel[:-1]], atol=1e-15)  # no gap, no overlap
+        L = np.linalg.norm(np.asarray(b[w] - a[w]))
+        np.testing.assert_allclose(st["walls/bin_length"][sel], L / len(sel), rtol=1e-12)
+    # the path is continuous: each wall starts where the previous ends, C→D bins contiguous
+    np.testing.assert_allclose(np.asarray(a[1:]), np.asarray(b[:-1]), atol=1e-15)
+    cd = silo.cd_bins(bins)
+    assert set(bw[cd]) == {1, 2, 3}
+
+
+def test_traced_in_angle():
+    f = lambda al: silo.silo_walls(0.4, 1.2, al, 0.08)[0][1, 1]  # noqa: E731 (hopper height h)
+    al = 40.0
+    g = float(jax.grad(f)(al))
+    ref = 0.5 * 0.32 / math.cos(math.radians(al)) ** 2 * math.pi / 180
+    assert g == pytest.approx(ref, rel=1e-10)
+    hs = jax.vmap(f)(jnp.array([15.0, 45.0, 60.0]))
+    np.testing.assert_allclose(np.asarray(hs), [0.16 * math.tan(math.radians(x)) for x in (15, 45, 60)], rtol=1e-12)
+
+
+@pytest.mark.parametrize("args,needle", [
+    ((0.4, 1.2, 0.0, 0.08), "silo.angle = 0.0"),
+    ((0.4, 1.2, 90.0, 0.08), "silo.angle = 90.0"),
+    ((0.4, 1.2, 45.0, 0.0), "silo.outlet = 0.0"),
+    ((0.4, 1.2, 45.0, 0.4), "silo.outlet = 0.4"),
+    ((0.4, 1.2, 89.0, 0.08), "the hopper alone is"),
+])
+def test_bad_geometry(args, needle):
+    with pytest.raises(silo.GeometryError, match=needle.replace(".", r"\.")):
+        silo.check_geometry(*args)
+
+
+def test_narrow_outlet_warns():
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        silo.check_geometry(0.4, 1.2, 30.0, 0.005, max_diameter=0.0075)
+    assert any("narrower than the largest particle" in str(x.message) for x in w)
