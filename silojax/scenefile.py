@@ -60,7 +60,11 @@ _BLOCK = {"lower": ("vec2", -INF, INF, None), "upper": ("vec2", -INF, INF, None)
           "density": ("num", 0.0, INF, None), "count": ("int", 1, 10**7, None),
           "velocity": ("vec2", -INF, INF, [0.0, 0.0]), "seed": ("int", 0, 2**31, 0),
           "species": ("int", 0, 1 << 30, None)}
-_TOP = {"scene", "contact", "wall_contact", "walls", "particles", "particles_file", "particle_blocks",
+_SILO = {"width": ("num", 0.0, INF, 0.4), "height": ("num", 0.0, INF, 1.2),
+         "angle": ("num", 0.0, 90.0, None), "outlet": ("num", 0.0, INF, 0.08),
+         "gate": ("bool", None, None, True), "hopper_segments": ("int", 1, 10000, 10),
+         "gate_segments": ("int", 1, 10000, 10), "vertical_segments": ("int", 1, 10000, 10)}
+_TOP = {"scene", "contact", "wall_contact", "walls", "silo", "particles", "particles_file", "particle_blocks",
         "neighbors", "output"}
 
 
@@ -211,6 +215,23 @@ def read_particles_file(path: Path) -> list[dict]:
     return rows
 
 
+def silo_walls_config(c: dict) -> dict:
+    """``[silo]``: the walls of SPEC §1's silo (``silojax.silo``), appended to ``[[walls]]``."""
+    from . import silo
+
+    if c["angle"] is None:
+        raise SceneError("silo.angle is missing: bottom angle from the horizontal in degrees, allowed (0, 90)")
+    try:
+        silo.check_geometry(c["width"], c["height"], c["angle"], c["outlet"])
+    except silo.GeometryError as e:
+        raise SceneError(str(e)) from None
+    a, b = silo.silo_walls(c["width"], c["height"], c["angle"], c["outlet"])
+    bins = silo.wall_bins(c["vertical_segments"], c["hopper_segments"], c["gate_segments"])
+    walls = [{"start": [float(v) for v in a[k]], "end": [float(v) for v in b[k]], "segments": bins[k],
+              "name": silo.WALL_NAMES[k]} for k in range(5) if c["gate"] or k != 2]
+    return dict(c, walls=walls)
+
+
 @dataclass
 class SceneSetup:
     scene: object
@@ -254,6 +275,9 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
         if c["start"] == c["end"]:
             raise SceneError(f"walls[{i}]: start = end = {c['start']}: a wall needs length > 0")
         cfg["walls"].append(c)
+    if "silo" in raw:
+        cfg["silo"] = silo_walls_config(_check("silo", raw["silo"], _SILO))
+        cfg["walls"] += cfg["silo"]["walls"]
     parts = raw.get("particles", [])
     if "particles_file" in raw:
         if not isinstance(raw["particles_file"], str):

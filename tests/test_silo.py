@@ -75,3 +75,70 @@ def test_narrow_outlet_warns():
         warnings.simplefilter("always")
         silo.check_geometry(0.4, 1.2, 30.0, 0.005, max_diameter=0.0075)
     assert any("narrower than the largest particle" in str(x.message) for x in w)
+
+
+SILO_SCENE = """
+[scene]
+t_end = 0.45
+dt = "auto"
+
+[contact]
+kn = 2.8322e4
+kt = 2.5740e4
+friction = 0.33
+restitution = 0.3
+
+[wall_contact]
+kn = 5.6645e4
+kt = 4.5314e4
+friction = 0.35
+restitution = 0.3
+
+[silo]
+width = 0.1
+height = 0.3
+angle = 45.0
+outlet = 0.02
+
+[[particle_blocks]]
+lower = [0.0, 0.045]
+upper = [0.1, 0.3]
+radius = [0.003, 0.00375]
+fraction = [0.4667, 0.5333]
+density = 1033.0
+count = 120
+
+[output]
+every = 0.05
+"""
+
+
+def test_static_bed_in_silo_walls_carry_the_weight(tmp_path):
+    """Filling issue groundwork: a bed at rest on a closed hopper — the vertical components
+    of all wall forces (normal and friction) balance the particles' weight within 1 %."""
+    from silojax.scenefile import load_scene
+
+    p = tmp_path / "silo.toml"
+    p.write_text(SILO_SCENE)
+    s = load_scene(p)
+    assert s.scene.n_walls == 5 and s.scene.wall_bins == (10, 10, 10, 10, 10)
+    res = s.run(progress=False)
+    weight = float(np.sum(np.asarray(res.state.mass))) * 9.81
+    fy = res.samples["walls/force"][-1][:, 1].sum()
+    assert -fy == pytest.approx(weight, rel=1e-2)
+    P = res.samples["walls/pressure"][-1]
+    cd = silo.cd_bins(s.scene.wall_bins)
+    assert np.all(P[cd] >= 0) and P[cd].sum() > 0   # the bed presses on hopper and gate
+    assert np.all(np.asarray(res.state.position)[:, 1] > 0)  # nothing went through the gate
+
+
+def test_silo_section_errors(tmp_path):
+    from silojax.scenefile import SceneError, load_scene
+
+    p = tmp_path / "bad.toml"
+    p.write_text(SILO_SCENE.replace("angle = 45.0", "angle = 95.0"))
+    with pytest.raises(SceneError, match=r"silo\.angle = 95\.0 is out of range"):
+        load_scene(p)
+    p.write_text(SILO_SCENE.replace("outlet = 0.02", "outlet = 0.2"))
+    with pytest.raises(SceneError, match=r"silo\.outlet = 0\.2 m: allowed \(0, width = 0\.1\)"):
+        load_scene(p)
