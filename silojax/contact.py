@@ -1,7 +1,8 @@
 """Contact geometry and force laws (SPEC §3; thesis §4.2, eqs 4.5–4.20).
 
 Everything here acts elementwise on arrays of contacts, so the same functions serve
-particle–particle slots ``[N, K]`` and particle–wall pairs ``[N, W]``.
+particle–particle slots ``[N, K]`` and particle–wall pairs ``[N, W]``; x and y are
+separate arrays throughout (see ``frame_xy``).
 
 Sign conventions (2D, ẑ out of the plane). For a contact of body i with body j:
 - n is the unit normal from j to i; the overlap is δ = R_i + R_j − |r_i − r_j| (4.6);
@@ -23,18 +24,6 @@ def safe_norm(d, axis=-1):
     sq = jnp.sum(d * d, axis=axis)
     safe = jnp.where(sq > _TINY, sq, 1.0)
     return jnp.where(sq > _TINY, jnp.sqrt(safe), 0.0)
-
-
-def closest_point_on_segment(x, a, b):
-    """Closest point of segments a→b to points x, and its parameter s in [0, 1].
-
-    Clamping s gives the rounded ends of the wall, i.e. the three cases (i)–(iii) of
-    thesis §4.2.2 in one expression. Shapes broadcast: x [..., 2], a, b [..., 2].
-    """
-    ab = b - a
-    L2 = jnp.sum(ab * ab, axis=-1)
-    s = jnp.clip(jnp.sum((x - a) * ab, axis=-1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-    return a + s[..., None] * ab, s
 
 
 def normal_force(delta, vn, kn, eta, limit_damping: bool = False):
@@ -91,17 +80,12 @@ def frame_xy(dx, dy):
 
 
 def closest_point_xy(x, y, ax, ay, bx, by):
-    """``closest_point_on_segment`` component-wise: (p_x, p_y, s)."""
+    """Closest point (p_x, p_y) of segments a→b to points (x, y), and its parameter s in [0, 1].
+
+    Clamping s gives the rounded ends of the wall, i.e. the three cases (i)–(iii) of
+    thesis §4.2.2 in one expression. Arguments broadcast component-wise.
+    """
     ex, ey = bx - ax, by - ay
     L2 = ex * ex + ey * ey
     s = jnp.clip(((x - ax) * ex + (y - ay) * ey) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
     return ax + s * ex, ay + s * ey, s
-
-
-def contact_frame(ri, rj_or_point):
-    """Unit normal n (from j to i), tangent t and distance for contact pairs."""
-    d = ri - rj_or_point
-    dist = safe_norm(d)
-    n = d / jnp.where(dist > 0, dist, 1.0)[..., None]
-    t = jnp.stack([-n[..., 1], n[..., 0]], axis=-1)
-    return n, t, dist

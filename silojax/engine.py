@@ -53,21 +53,43 @@ def _apply_law(scene: Scene, law, delta, vn, vt, eta, hist, touch, nx, ny, R, im
     return F, tau, fn, ft, xi, ratio
 
 
+def _gather(st: State, columns):
+    """Partner values per slot, [N, K] each, from one gather of a [C, N+1] table; ``columns``
+    are (per-particle array, value behind empty slots) pairs."""
+    one = jnp.ones((1,), columns[0][0].dtype)
+    table = jnp.stack([jnp.concatenate([c, f * one]) for c, f in columns])
+    return table[:, st.nbr_idx]
+
+
+def _pair_overlap(st: State, x, y, xj, yj, Rj):
+    """Normal (from j to i), distance, overlap and contact mask of every slot.
+
+    Empty slots point at a sentinel far away, and inactive particles wait at parking
+    spots 1.5 cutoffs apart outside the domain, so a pair touches only if both are active:
+    no mask of the partner is needed.
+    """
+    nx, ny, dist = contact.frame_xy(x[:, None] - xj, y[:, None] - yj)
+    delta = st.radius[:, None] + Rj - dist
+    return nx, ny, dist, delta, st.active[:, None] & (delta > 0)
+
+
+def _wall_overlap(params: Params, st: State, x, y):
+    """Contact parameter s, normal, distance, overlap and mask of every particle–wall pair,
+    x and y as [N, 1]."""
+    a, b = params.wall_a, params.wall_b
+    px, py, s = contact.closest_point_xy(x, y, a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
+    nx, ny, dist = contact.frame_xy(x - px, y - py)
+    delta = st.radius[:, None] - dist
+    return s, nx, ny, dist, delta, st.active[:, None] & (delta > 0) & (dist > 0)
+
+
 def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
     """Particle–particle contacts over the slots [N, K] (component-wise arrays)."""
-    n = scene.n
     x, y, vx, vy, w = q[:, 0], q[:, 1], u[:, 0], u[:, 1], u[:, 2]
     R, m = st.radius, st.mass
-    one = jnp.ones((1,), q.dtype)
-    # One gather of a [7, N+1] table; column N is the sentinel behind empty slots, far away.
-    # Inactive particles wait at parking spots 1.5 cutoffs apart, outside the domain, so a
-    # pair touches only if both are active: no mask column is needed.
-    table = jnp.stack([jnp.concatenate([c, f * one]) for c, f in
-                       ((x, _FAR), (y, _FAR), (vx, 0.0), (vy, 0.0), (w, 0.0), (R, 0.0), (m, 1.0))])
-    xj, yj, vxj, vyj, wj, Rj, mj = table[:, st.nbr_idx]
-    nx, ny, dist = contact.frame_xy(x[:, None] - xj, y[:, None] - yj)
-    delta = R[:, None] + Rj - dist
-    touch = st.active[:, None] & (delta > 0)
+    xj, yj, vxj, vyj, wj, Rj, mj = _gather(
+        st, ((x, _FAR), (y, _FAR), (vx, 0.0), (vy, 0.0), (w, 0.0), (R, 0.0), (m, 1.0)))
+    nx, ny, dist, delta, touch = _pair_overlap(st, x, y, xj, yj, Rj)
     dvx, dvy = vx[:, None] - vxj, vy[:, None] - vyj
     vn = dvx * nx + dvy * ny
     vt = dvy * nx - dvx * ny - (R[:, None] * w[:, None] + Rj * wj)
@@ -85,10 +107,7 @@ def _wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit
     x, y, vx, vy, w = q[:, 0:1], q[:, 1:2], u[:, 0:1], u[:, 1:2], u[:, 2:3]
     R, m = st.radius[:, None], st.mass[:, None]
     a, b = params.wall_a, params.wall_b
-    px, py, s = contact.closest_point_xy(x, y, a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
-    nx, ny, dist = contact.frame_xy(x - px, y - py)
-    delta = R - dist
-    touch = st.active[:, None] & (delta > 0) & (dist > 0)
+    s, nx, ny, dist, delta, touch = _wall_overlap(params, st, x, y)
     vn = vx * nx + vy * ny
     vt = vy * nx - vx * ny - R * w
     eta = params.pw.eta_n(m)  # [N, 1]: one square root per particle, not per wall
@@ -428,19 +447,13 @@ def energies(scene: Scene, params: Params, st: State) -> dict:
     ke_r = jnp.sum(jnp.where(act, 0.5 * st.inertia * u[:, 2] ** 2, 0.0))
     pe_g = -jnp.sum(jnp.where(act, st.mass * (x @ params.gravity), 0.0))
     el = jnp.zeros((), x.dtype)
-    n = scene.n
-    if n > 1 and st.nbr_idx.shape[1] > 0:
-        xj = jnp.concatenate([x, jnp.full((1, 2), _FAR, x.dtype)], 0)[st.nbr_idx]
-        Rj = jnp.concatenate([st.radius, jnp.zeros((1,), x.dtype)])[st.nbr_idx]
-        aj = jnp.concatenate([act, jnp.zeros((1,), bool)])[st.nbr_idx]
-        delta = st.radius[:, None] + Rj - contact.safe_norm(x[:, None, :] - xj)
-        touch = act[:, None] & aj & (delta > 0) & (st.nbr_idx < n)
+    if scene.n > 1 and st.nbr_idx.shape[1] > 0:
+        xj, yj, Rj = _gather(st, ((x[:, 0], _FAR), (x[:, 1], _FAR), (st.radius, 0.0)))
+        *_, delta, touch = _pair_overlap(st, x[:, 0], x[:, 1], xj, yj, Rj)
         e = 0.5 * params.pp.kn * delta**2 + 0.5 * params.pp.kt * st.hist_pp**2
         el = el + 0.5 * jnp.sum(jnp.where(touch, e, 0.0))  # each pair sits in two slots
     if scene.n_walls:
-        p, _ = contact.closest_point_on_segment(x[:, None, :], params.wall_a[None], params.wall_b[None])
-        delta = st.radius[:, None] - contact.safe_norm(x[:, None, :] - p)
-        touch = act[:, None] & (delta > 0)
+        *_, delta, touch = _wall_overlap(params, st, x[:, 0:1], x[:, 1:2])
         e = 0.5 * params.pw.kn * delta**2 + 0.5 * params.pw.kt * st.hist_pw**2
         el = el + jnp.sum(jnp.where(touch, e, 0.0))
     return {"kinetic_translational": ke_t, "kinetic_rotational": ke_r,

@@ -91,10 +91,6 @@ class ResultWriter:
             else:
                 c.unlink()
 
-    @property
-    def n_chunks(self) -> int:
-        return len(self.chunks)
-
     def _note(self, c: Path):
         with h5py.File(c, "r") as f:
             def visit(name, obj):

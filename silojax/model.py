@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
-from . import integrate, neighbors
+from . import integrate
 from ._pytree import pytree_dataclass
 from .materials import ContactLaw
 

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from silojax import engine, materials, runner
+from silojax import materials, runner
 from conftest import build
 
 TH = math.radians(30)

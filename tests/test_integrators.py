@@ -1,13 +1,11 @@
 """Integrators and the stability guard (SPEC §4)."""
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from silojax import engine, materials, runner, stability
-from silojax.model import Params
 from conftest import build
 
 R, RHO, KN = 0.005, 1000.0, 1e4
