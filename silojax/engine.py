@@ -16,12 +16,13 @@ the steps of each sample interval.
 from __future__ import annotations
 
 import functools
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import contact, integrate, neighbors
+from . import contact, inlet, integrate, neighbors
 from .model import Params, Scene, State, layout, real_dtype
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
@@ -251,8 +252,17 @@ def kinetic_energy_per_particle(st: State, u=None):
     return jnp.where(st.active, ke, 0.0)
 
 
+class StepFunctions(NamedTuple):
+    needs_rebuild: Callable
+    rebuild: Callable
+    advance: Callable
+    step: Callable
+    inlet_due: Callable  # state -> bool (False without an inlet)
+    insert: Callable  # (params, state) -> state (identity without an inlet)
+
+
 @functools.lru_cache(maxsize=64)
-def make_step(scene: Scene):
+def make_step(scene: Scene) -> StepFunctions:
     """Pure step functions for ``scene`` (cached so jit caches are shared)."""
     implicit = integrate.implicit_damping(scene.integrator)
     cell = scene.neighbor == "cell-list"
@@ -316,11 +326,21 @@ def make_step(scene: Scene):
             fail_particle=jnp.where(first, who, st.fail_particle).astype(st.fail_particle.dtype),
         )
 
+    def inlet_due(st: State):
+        return inlet.due(scene, st) if scene.has_inlet else jnp.asarray(False)
+
+    def insert(params: Params, st: State):
+        return inlet.insert(scene, params, st) if scene.has_inlet else st
+
     def step(params: Params, st: State):
         st = jax.lax.cond(needs_rebuild(st), rebuild, lambda s: s, st)
-        return advance(params, st)
+        st = advance(params, st)
+        if scene.has_inlet:
+            # inserted discs left their parking spots, so the next step rebuilds the list
+            st = jax.lax.cond(inlet_due(st), lambda s: insert(params, s), lambda s: s, st)
+        return st
 
-    return needs_rebuild, rebuild, advance, step
+    return StepFunctions(needs_rebuild, rebuild, advance, step, inlet_due, insert)
 
 
 # --------------------------------------------------------------------------- set-up
@@ -338,11 +358,13 @@ def init_state(
     angle=None,
     park=None,
     ke_limit=None,
+    inlet_seed: int = 0,
 ) -> State:
     """Initial state for ``scene``: masses from ρ π r² t, first force, neighbour table.
 
     Arrays are per particle (capacity ``scene.n``); ``active`` defaults to all True.
     ``park`` (the parking spots of inactive particles) comes from ``model.layout``.
+    With an inlet, the inactive slots after the last active one are its queue.
     """
     dt_ = real_dtype(scene)
     n = scene.n
@@ -390,6 +412,7 @@ def init_state(
         max_overlap_seen=zero, cg_residual=zero,
         fail_code=jnp.zeros((), jnp.int32), fail_step=jnp.zeros_like(step0),
         fail_particle=jnp.zeros((), jnp.int32),
+        inlet=inlet.init_state(np.asarray(act), inlet_seed, dt_) if scene.has_inlet else None,
     )
     dyn = DEMDynamics(scene, params, st)
     # The first force evaluation must not count as a step of tangential history: its
@@ -426,12 +449,19 @@ def make_scene(
     return scene, park
 
 
-def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=None) -> Params:
+def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=None,
+                inlet_params=None) -> Params:
+    """Traced parameters; ``inlet_params`` (``silojax.inlet.make_params``) when the scene
+    has an inlet."""
     dt_ = real_dtype(scene)
+    if scene.has_inlet != (inlet_params is not None):
+        raise ValueError("inlet parameters are needed exactly when the scene has an inlet "
+                         f"(scene.inlet_every = {scene.inlet_every})")
     wa = jnp.zeros((0, 2), dt_) if wall_a is None else jnp.asarray(wall_a, dt_).reshape(-1, 2)
     wb = jnp.zeros((0, 2), dt_) if wall_b is None else jnp.asarray(wall_b, dt_).reshape(-1, 2)
     cast = lambda law: jax.tree.map(lambda a: jnp.asarray(a, dt_), law)  # noqa: E731
-    return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb)
+    ip = None if inlet_params is None else jax.tree.map(lambda a: jnp.asarray(a, dt_), inlet_params)
+    return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb, ip)
 
 
 # --------------------------------------------------------------------------- energies

@@ -55,6 +55,11 @@ class Scene:
     max_overlap: float = 0.5
     thickness: float = 7.5e-3
     dtype: str = "float64"
+    # inlet (silojax.inlet): an attempt block every ``inlet_every`` steps (0: no inlet),
+    # at most ``inlet_tries`` insertions per block; what a crowded band does
+    inlet_every: int = 0
+    inlet_tries: int = 8
+    inlet_blocked: str = "throttle"
 
     @property
     def n_walls(self) -> int:
@@ -64,7 +69,16 @@ class Scene:
     def n_bins(self) -> int:
         return int(sum(self.wall_bins))
 
+    @property
+    def has_inlet(self) -> bool:
+        return self.inlet_every > 0
+
     def __post_init__(self):
+        if self.inlet_blocked not in ("throttle", "stop"):
+            raise ValueError(f"scene.inlet_blocked = {self.inlet_blocked!r}: allowed ['throttle', 'stop']")
+        if self.inlet_every < 0 or self.inlet_tries < 1:
+            raise ValueError(f"scene.inlet_every = {self.inlet_every}, inlet_tries = {self.inlet_tries}: "
+                             "allowed inlet_every >= 0 (0 = no inlet), inlet_tries >= 1")
         if self.limit_damping and self.integrator == "implicit-dashpot":
             raise ValueError("scene.limit_damping = true is not available with integrator = "
                              "'implicit-dashpot' (the implicit dashpot may pull); use one or the other")
@@ -80,6 +94,7 @@ class Params:
     gravity: jnp.ndarray  # [2] m/s²
     wall_a: jnp.ndarray  # [W, 2] m
     wall_b: jnp.ndarray  # [W, 2] m
+    inlet: object = None  # silojax.inlet.InletParams when the scene has an inlet
 
 
 @pytree_dataclass
@@ -108,6 +123,7 @@ class State:
     fail_code: jnp.ndarray
     fail_step: jnp.ndarray
     fail_particle: jnp.ndarray
+    inlet: object = None  # silojax.inlet.InletState when the scene has an inlet
 
     @property
     def position(self):

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import engine, io, neighbors, stability
+from . import engine, inlet, io, neighbors, sensors, stability
 from .model import FAIL_CODES, Params, Scene, State
 
 
@@ -96,6 +96,14 @@ def sample_record(scene: Scene, params: Params, st: State, particles: bool = Tru
         mean = st.sensor_acc / jnp.maximum(st.sensor_steps, 1).astype(st.sensor_acc.dtype)
         rec.update({"walls/normal_force": mean[:, 0], "walls/tangential_force": mean[:, 1],
                     "walls/force": mean[:, 2:4]})
+    below = jnp.inf
+    if scene.has_inlet:
+        ins, ip = st.inlet, params.inlet
+        below = ip.lower[1]
+        rec.update({"inlet/inserted": ins.inserted, "inlet/inserted_volume": ins.inserted_volume,
+                    "inlet/refused_volume": ins.refused_volume, "inlet/failed_attempts": ins.failed_attempts,
+                    "inlet/target_volume": inlet.target_volume(ip, st.time)})
+    rec["bed/height"] = sensors.bed_height(st, below)
     for k, v in engine.energies(scene, params, st).items():
         rec[f"energy/{k}"] = v
     return rec
@@ -137,12 +145,16 @@ def batched_steps_function(scene: Scene, n_steps: int):
     it), so it stays a real ``lax.cond``: vmapping jax-md's own update would turn its cond
     into a select and rebuild every member every step (PERF-NOTES "vmap trap").
     """
-    needs, rebuild, advance, _ = engine.make_step(scene)
-    vneeds, vrebuild, vadvance = jax.vmap(needs), jax.vmap(rebuild), jax.vmap(advance)
+    fns = engine.make_step(scene)
+    vneeds, vrebuild, vadvance = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild), jax.vmap(fns.advance)
+    vdue, vinsert = jax.vmap(fns.inlet_due), jax.vmap(fns.insert)
 
     def step(pb, sb):
         sb = jax.lax.cond(jnp.any(vneeds(sb)), vrebuild, lambda s: s, sb)
-        return vadvance(pb, sb)
+        sb = vadvance(pb, sb)
+        if scene.has_inlet:  # members share the step count, so they share the decision
+            sb = jax.lax.cond(jnp.any(vdue(sb)), lambda s: vinsert(pb, s), lambda s: s, sb)
+        return sb
 
     return jax.jit(lambda pb, sb: jax.lax.fori_loop(0, n_steps, lambda i, s: step(pb, s), sb))
 
@@ -303,6 +315,8 @@ def run(
             if keep_samples:
                 for k, v in rec.items():
                     collected.setdefault(k, []).append(v)
+            if scene.has_inlet:
+                _inlet_check(scene, start, new, writer, checkpoint, log)
             state = new
             done += ns
             steps_done += ns * sps
@@ -321,6 +335,23 @@ def run(
     samples = {k: np.concatenate(v) for k, v in collected.items()}
     return RunResult(state=state, samples=samples, path=str(out) if out else None,
                      wall_time=t_wall, steps=steps_done, reallocations=reallocs, report=rep)
+
+
+def _inlet_check(scene, start, new, writer, checkpoint, log):
+    """Say when the inlet throttled during the chunk; stop if the scene asks to."""
+    refused = float(new.inlet.refused_volume) - float(start.inlet.refused_volume)
+    if refused <= 0:
+        return
+    msg = (f"inlet throttled between t = {float(start.time):.4g} and {float(new.time):.4g} s: "
+           f"{refused * 1e6:.4g} ml not inserted ({float(new.inlet.refused_volume) * 1e6:.4g} ml in all) "
+           "because the band was crowded (or the bed reached it); no particle was placed overlapping")
+    if scene.inlet_blocked == "stop":
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, scene, new, writer.n_samples if writer else 0)
+        raise inlet.InletBlocked(msg + ". Stopped (scene.inlet_blocked = 'stop'); the state at "
+                                 f"t = {float(new.time):.4g} s is kept", state=new)
+    if log:
+        log("warning: " + msg)
 
 
 def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_samples):

@@ -1,0 +1,154 @@
+"""The inlet (SPEC §2, §5 filling): rate, no overlaps, throttling, mass accounting, and a
+vmapped sweep over bottom angles and inlet rates equal to the runs done one by one."""
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from silojax import engine, inlet, presets, runner, sensors, silo
+
+SMALL = dict(outlet=0.02, width=0.1, height=0.2, variant="fast", band_height=0.04)
+
+
+def _pair_gaps(st):
+    act = np.asarray(st.active)
+    x = np.asarray(st.position)[act]
+    R = np.asarray(st.radius)[act]
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1) - (R[:, None] + R[None])
+    return d[np.triu_indices(len(x), 1)]
+
+
+def test_size_mix_is_exact():
+    R, sp = inlet.size_mix(7500, (0.003, 0.00375), (3500 / 7500, 4000 / 7500), seed=3)
+    assert (sp == 0).sum() == 3500 and (sp == 1).sum() == 4000
+    assert set(np.unique(R)) == {0.003, 0.00375}
+    assert 0.3 < np.mean(sp[:100]) < 0.7  # shuffled, not sorted
+
+
+def test_rate_accounting_and_containment():
+    """Inserted volume follows Q t within a few per cent; inserted = active = in the silo;
+    nothing passes the closed gate."""
+    Q = 30.0
+    s = presets.silo_fill(45.0, Q, n=60, t_end=0.6, sample_every=0.05, **SMALL)
+    res = s.run(progress=False)
+    d = res.samples
+    t, vin, target = d["time"], d["inlet/inserted_volume"], d["inlet/target_volume"]
+    np.testing.assert_allclose(target, Q * 1e-6 * t, rtol=1e-9)
+    late = (t >= 0.15) & (d["inlet/inserted"] < s.scene.n)  # while the queue lasts
+    assert late.sum() >= 6
+    rel = np.abs(vin[late] - target[late]) / target[late]
+    assert rel.max() < 0.03, rel
+    vmax = np.pi * 0.00375**2 * s.scene.thickness
+    assert np.all(vin <= target + 1e-15) and np.all((target - vin)[late] <= 2 * vmax)  # never ahead, < 2 discs behind
+    assert np.all(d["inlet/refused_volume"] == 0)
+    np.testing.assert_array_equal(d["inlet/inserted"], d["counts/active"])
+    poly = np.concatenate([np.asarray(s.params.wall_a), np.asarray(s.params.wall_b)[-1:]])
+    for k in range(len(t)):
+        act = d["particles/active"][k]
+        inside = sensors.inside_polygon(d["particles/position"][k][act], poly)
+        assert inside.all(), f"sample {k}: {np.sum(~inside)} particles outside the silo"
+    # sum of inserted volumes equals the volumes of the active particles
+    act = np.asarray(res.state.active)
+    vol = np.pi * np.asarray(res.state.radius)[act] ** 2 * s.scene.thickness
+    assert vol.sum() == pytest.approx(vin[-1], rel=1e-12)
+    assert np.all(_pair_gaps(res.state) > -0.2 * 0.003)  # a bed, not a blow-up
+
+
+def test_never_inserts_overlapping_and_throttles():
+    """A band two discs high and an absurd rate: the inlet refuses what it cannot place,
+    every inserted disc is clear of the others and of the walls at insertion."""
+    with pytest.warns(UserWarning, match="will throttle"):
+        s = presets.silo_fill(45.0, 5000.0, n=64, t_end=0.05, sample_every=0.01, band_height=0.008,
+                              outlet=0.02, width=0.1, height=0.2, variant="fast", inlet_tries=40)
+    scene, params, st = s.scene, s.params, s.state
+    fns = engine.make_step(scene)
+    ins = jax.jit(fns.insert)
+    for _ in range(20):  # attempt blocks with no motion in between: the band only fills
+        st = ins(params, st)
+        gaps = _pair_gaps(st)
+        assert gaps.size == 0 or gaps.min() > 0
+    act = np.asarray(st.active)
+    x, R = np.asarray(st.position)[act], np.asarray(st.radius)[act]
+    a, b = np.asarray(params.wall_a), np.asarray(params.wall_b)
+    for w in range(len(a)):
+        e = b[w] - a[w]
+        sw = np.clip(((x - a[w]) @ e) / (e @ e), 0, 1)
+        dist = np.linalg.norm(x - (a[w] + sw[:, None] * e), axis=1)
+        assert np.all(dist > R)
+    assert 0 < act.sum() < 64
+    assert float(st.inlet.refused_volume) > 0 and int(st.inlet.failed_attempts) > 0
+    assert np.all(np.asarray(st.position)[act][:, 1] >= 0.2 - 0.008)
+
+
+def test_crowded_band_refused_or_warned():
+    kw = dict(n=50, t_end=0.1, sample_every=0.05, band_height=0.01, outlet=0.02, width=0.1,
+              height=0.2, variant="fast")
+    with pytest.raises(inlet.InletError, match="area fraction"):
+        presets.silo_fill(45.0, 400.0, blocked="stop", **kw)
+    with pytest.warns(UserWarning, match="throttle"):
+        presets.silo_fill(45.0, 400.0, blocked="throttle", **kw)
+    with pytest.raises(inlet.InletError, match="smaller than the largest particle"):
+        presets.silo_fill(45.0, 10.0, **dict(kw, band_height=0.005))
+    with pytest.raises(inlet.InletError, match="attempts"):
+        presets.silo_fill(45.0, 100.0, inlet_tries=1, inlet_interval=0.01, **dict(kw, band_height=0.05))
+
+
+def test_runner_stops_when_asked():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = presets.silo_fill(45.0, 3000.0, n=64, t_end=0.2, sample_every=0.02, band_height=0.008,
+                              outlet=0.02, width=0.1, height=0.2, variant="fast", inlet_tries=30,
+                              blocked="throttle")
+    scene = s.scene.replace(inlet_blocked="stop")
+    with pytest.raises(inlet.InletBlocked, match="ml not inserted") as e:
+        runner.run(scene, s.params, s.state, s.t_end, sample_every=s.sample_every, progress=False, log=None)
+    assert float(e.value.state.inlet.refused_volume) > 0
+
+
+def test_bad_inlet_input():
+    with pytest.raises(inlet.InletError, match="inlet.lower"):
+        inlet.make_params(10.0, (0.1, 0.1), (0.0, 0.2))
+    with pytest.raises(inlet.InletError, match="inlet.rate"):
+        inlet.make_params(-1.0, (0.0, 0.1), (0.1, 0.2))
+    with pytest.raises(ValueError, match="angle"):
+        presets.silo_fill(95.0, 10.0)
+    with pytest.raises(ValueError, match="variant"):
+        presets.silo_fill(45.0, 10.0, variant="soft")
+
+
+def test_vmap_over_angles_and_rates_equals_single_runs():
+    """jax.vmap of a short fill over 3 bottom angles × 2 inlet rates = the 6 runs one by one
+    (float64, 1e-10): the batched sweeps rest on this."""
+    angles, rates = (15.0, 45.0, 60.0), (60.0, 150.0)
+    base = presets.silo_fill(45.0, 60.0, n=40, t_end=1.0, outlet=0.02, width=0.1, height=0.15,
+                             variant="fast", band_height=0.03, sample_every=0.5)
+    scene, p0, st0 = base.scene, base.params, base.state
+    assert scene.neighbor == "all-pairs"
+    n_steps = int(round(0.16 / scene.dt))
+
+    def params_for(al, q):
+        a, b = silo.silo_walls(0.1, 0.15, al, 0.02)
+        return p0.replace(wall_a=a, wall_b=b, inlet=p0.inlet.replace(rate=jnp.asarray(q * 1e-6)))
+
+    plist = [params_for(al, q) for al in angles for q in rates]
+    pb = runner.stack(plist)
+    sb = runner.stack([st0] * len(plist))
+    fn = runner.steps_function(scene, n_steps)
+    batched = jax.jit(jax.vmap(fn))(pb, sb)
+    counts = []
+    for i, p in enumerate(plist):
+        one = fn(p, st0)
+        bi = jax.tree.map(lambda x: x[i], batched)
+        np.testing.assert_array_equal(np.asarray(bi.active), np.asarray(one.active))
+        np.testing.assert_allclose(np.asarray(bi.integ.q), np.asarray(one.integ.q), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(bi.sensor_acc), np.asarray(one.sensor_acc), rtol=1e-10, atol=1e-10)
+        counts.append(int(one.inlet.inserted))
+        assert int(one.fail_code) == 0
+    # the sweep did something: the higher rate inserted more, and discs reached the hopper
+    assert all(counts[2 * k + 1] > counts[2 * k] for k in range(3)), counts
+    assert float(jnp.abs(batched.sensor_acc[:, :, 0]).sum()) > 0
+    # the batched runner (one rebuild/insert decision per batch) agrees too
+    rb = runner.batched_rollout(scene, pb, sb, n_steps)
+    np.testing.assert_allclose(np.asarray(rb.integ.q), np.asarray(batched.integ.q), rtol=0, atol=1e-10)
