@@ -1,4 +1,8 @@
-"""Command line: ``silojax run | info | plot`` (no module imports this one)."""
+"""Command line: ``silojax run | info | plot | presets`` (no module imports this one).
+
+``silojax run`` takes a TOML scene file or a preset name (``silojax presets`` lists them),
+e.g. ``silojax run thesis-fill --angle 45 --rate 32 -o fill.h5``.
+"""
 from __future__ import annotations
 
 import argparse
@@ -6,10 +10,34 @@ import sys
 from pathlib import Path
 
 
-def _load(path):
-    from .scenefile import load_scene
+PRESET_OPTIONS = ("angle", "rate", "variant", "outlet", "n", "t_end", "every", "dtype", "seed")
 
+
+def _load(path, args=None):
+    from . import presets
+    from .scenefile import SceneError, load_scene
+
+    given = {k: getattr(args, k) for k in PRESET_OPTIONS if args is not None and getattr(args, k, None) is not None}
+    if path in presets.PRESETS:
+        if "every" in given:
+            given["sample_every"] = given.pop("every")
+        try:
+            return presets.PRESETS[path]["build"](**given)
+        except ValueError as e:
+            raise SceneError(f"preset {path}: {e}") from None
+    if given:
+        raise SceneError(f"options {', '.join('--' + k.replace('_', '-') for k in given)} belong to presets "
+                         f"({', '.join(presets.PRESETS)}); '{path}' is a scene file — set them in it")
+    if not Path(path).exists() and not path.endswith(".toml"):
+        raise SceneError(f"'{path}' is neither a scene file nor a preset; presets: {', '.join(presets.PRESETS)}")
     return load_scene(path)
+
+
+def cmd_presets(args) -> int:
+    from .presets import describe
+
+    print(describe())
+    return 0
 
 
 def cmd_info(args) -> int:
@@ -17,7 +45,7 @@ def cmd_info(args) -> int:
 
     from .stability import format_report
 
-    s = _load(args.scene)
+    s = _load(args.scene, args)
     st = s.state
     R = np.asarray(st.radius)
     m = np.asarray(st.mass)
@@ -29,6 +57,8 @@ def cmd_info(args) -> int:
               f"inertia {np.asarray(st.inertia)[sel][0]:.4e} kg m^2")
     print(f"  t_end = {s.t_end} s, output every {s.sample_every} s, thickness {s.scene.thickness} m")
     print(format_report(s.report))
+    for note in getattr(s, "notes", []):
+        print("note: " + note)
     if not s.report["stable"]:
         from .stability import refuse_message
 
@@ -40,16 +70,20 @@ def cmd_info(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from .inlet import InletBlocked
     from .runner import SimulationUnstable
     from .stability import format_report
 
-    s = _load(args.scene)
+    s = _load(args.scene, args)
     print(format_report(s.report), file=sys.stderr)
+    for note in getattr(s, "notes", []):
+        print("note: " + note, file=sys.stderr)
     out = Path(args.output)
-    ck = args.checkpoint or s.options.get("checkpoint") or str(out.with_suffix(".checkpoint.npz"))
+    opts = getattr(s, "options", {})
+    ck = args.checkpoint or opts.get("checkpoint") or str(out.with_suffix(".checkpoint.npz"))
     try:
         res = s.run(out=out, checkpoint=ck, resume=args.resume, progress=not args.no_progress)
-    except SimulationUnstable as e:
+    except (SimulationUnstable, InletBlocked) as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
     print(f"wrote {out} and {out.with_suffix('.xdmf')} (open the .xdmf in ParaView); "
@@ -67,23 +101,40 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def _preset_args(p):
+    g = p.add_argument_group("preset options (see `silojax presets`)")
+    g.add_argument("--angle", type=float, help="bottom angle from the horizontal, degrees")
+    g.add_argument("--rate", type=float, help="inlet rate Q, ml/s of solid")
+    g.add_argument("--variant", help="contact variant: verbatim | fast")
+    g.add_argument("--outlet", type=float, help="outlet width D, m")
+    g.add_argument("-n", "--n", type=int, help="number of particles")
+    g.add_argument("--t-end", dest="t_end", type=float, help="end time, s")
+    g.add_argument("--every", type=float, help="output interval, s")
+    g.add_argument("--dtype", help="float64 | float32")
+    g.add_argument("--seed", type=int, help="random seed (size mix, inlet positions)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="silojax", description="Differentiable DEM for silos (JAX).")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("run", help="run a scene file and write HDF5 results")
-    p.add_argument("scene", help="scene TOML file")
+    p = sub.add_parser("run", help="run a scene file or a preset and write HDF5 results")
+    p.add_argument("scene", help="scene TOML file, or a preset name (see `silojax presets`)")
+    _preset_args(p)
     p.add_argument("-o", "--output", required=True, help="results file (.h5)")
     p.add_argument("--checkpoint", help="checkpoint file (default OUT.checkpoint.npz)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_run)
     p = sub.add_parser("info", help="masses, collision time, damping and stable dt of a scene")
-    p.add_argument("scene")
+    p.add_argument("scene", help="scene TOML file or preset name")
+    _preset_args(p)
     p.set_defaults(fn=cmd_info)
     p = sub.add_parser("plot", help="figures from a results file")
     p.add_argument("results")
     p.add_argument("-o", "--output", default=None, help="folder for the PNGs (default: beside the file)")
     p.set_defaults(fn=cmd_plot)
+    p = sub.add_parser("presets", help="list the ready-made thesis scenes and their options")
+    p.set_defaults(fn=cmd_presets)
     args = ap.parse_args(argv)
     from .scenefile import SceneError
     from .stability import UnstableSetup

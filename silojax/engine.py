@@ -359,12 +359,15 @@ def init_state(
     park=None,
     ke_limit=None,
     inlet_seed: int = 0,
+    neighbor_slots: int = 0,
 ) -> State:
     """Initial state for ``scene``: masses from ρ π r² t, first force, neighbour table.
 
     Arrays are per particle (capacity ``scene.n``); ``active`` defaults to all True.
     ``park`` (the parking spots of inactive particles) comes from ``model.layout``.
     With an inlet, the inactive slots after the last active one are its queue.
+    ``neighbor_slots``: cell-list slots to allocate beyond what the initial positions
+    need (a silo filled from empty starts with none, and would otherwise grow by overflow).
     """
     dt_ = real_dtype(scene)
     n = scene.n
@@ -386,7 +389,7 @@ def init_state(
     ly = jnp.zeros((n,), jnp.int32) if layer is None else jnp.asarray(layer, jnp.int32)
     if scene.neighbor == "cell-list":
         nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
-        nbrs = nfn.allocate(pos - jnp.asarray(scene.origin, dt_))
+        nbrs = nfn.allocate(pos - jnp.asarray(scene.origin, dt_), extra_capacity=int(neighbor_slots))
         idx = nbrs.idx
     else:
         nbrs = None

@@ -1,4 +1,6 @@
-"""Figures from a results file (matplotlib, Agg): snapshots, wall pressure, energies."""
+"""Figures from a results file (matplotlib, Agg): snapshots, wall pressure, energies, and
+for silo runs the thesis's figures: the filling pattern at four times (Figs 4.7–4.8),
+average pressure along C→D (Fig 4.9) and pressure against time on chosen segments (4.10)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -39,6 +41,99 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+THESIS_FILL_TIMES = (0.0, 30.0, 70.0, 110.0)  # Figs 4.7–4.8
+THESIS_SEGMENTS = (4, 5, 14, 25, 27)  # Fig 4.10, numbered along C→D
+
+
+def _nearest(t, times):
+    return [int(np.argmin(np.abs(t - x))) for x in times]
+
+
+def fill_pattern(ax_row, d, times, walls):
+    """Particles coloured by species at the samples nearest ``times``."""
+    t = d["time"]
+    for ax, i in zip(ax_row, _nearest(t, times)):
+        draw_particles(ax, d["particles/position"][i], d["particles/radius"][i],
+                       d["particles/active"][i], d["particles/species"][i] * 3, walls)
+        ax.set_title(f"t = {t[i]:.3g} s, {int(d['counts/active'][i])} particles", fontsize=9)
+        ax.set_xlabel("x (m)")
+        if walls is not None:
+            ax.set_xlim(walls[0][:, 0].min() - 0.01, walls[0][:, 0].max() + 0.01)
+            ax.set_ylim(walls[0][:, 1].min() - 0.01, walls[0][:, 1].max() + 0.01)
+    ax_row[0].set_ylabel("y (m)")
+
+
+def cd_pressure(ax, runs, t0=0.0, t1=np.inf, styles=("-", "--", ":", "-.")):
+    """Average normal pressure along C→D for several runs: ``runs`` = [(label, data)]."""
+    from .sensors import cd_profile
+
+    for k, (label, d) in enumerate(runs):
+        s, p = cd_profile(d, t0, t1)
+        ax.plot(s, p / 1e3, styles[k % len(styles)], color="k" if len(runs) <= 4 else None,
+                lw=2, label=label)
+    ax.set_xlabel("normalised distance from C to D")
+    ax.set_ylabel("average normal wall pressure (kPa)")
+    ax.legend()
+
+
+def segment_pressure(ax, d, segments=THESIS_SEGMENTS):
+    from .sensors import segment_series
+
+    t = d["time"]
+    for k, p in segment_series(d, segments).items():
+        ax.plot(t, p / 1e3, lw=0.9, label=f"segment {k}")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("normal wall pressure (kPa)")
+    ax.legend(fontsize=8)
+
+
+def _is_silo(d) -> bool:
+    names = [w.get("name", "") for w in d["scene"].get("walls", [])]
+    return all(w in names for w in ("left hopper", "gate", "right hopper"))
+
+
+def plot_fill(d, outdir: Path, stem: str) -> list[Path]:
+    """The filling figures (thesis Figs 4.7–4.10) of one silo run."""
+    plt, _, _ = _mpl()
+    t = d["time"]
+    walls = (d["walls/a"], d["walls/b"])
+    written = []
+    times = THESIS_FILL_TIMES if t[-1] >= THESIS_FILL_TIMES[-1] else tuple(
+        np.asarray(THESIS_FILL_TIMES) / 110.0 * t[-1])
+    if "particles/position" in d:
+        span = np.ptp(np.concatenate([walls[0], walls[1]]), axis=0)
+        fig, axs = plt.subplots(1, 4, figsize=(12, 3.0 * span[1] / span[0] + 1.2), squeeze=False)
+        fill_pattern(axs[0], d, times, walls)
+        q = d["scene"].get("inlet", {}).get("rate_ml_s")
+        fig.suptitle(f"filling pattern{f' at Q = {q:g} ml/s' if q is not None else ''} "
+                     "(blue: 6 mm, red: 7.5 mm)")
+        written.append(_save(fig, outdir / f"{stem}_fill_pattern.png"))
+    from .sensors import cd_bins, cd_profile
+
+    fig, axs = plt.subplots(1, 3, figsize=(16, 4.3))
+    cd_pressure(axs[0], [("whole run", d)])
+    if len(t) >= 10:  # the end state, beside the thesis's whole-run average
+        t_late = t[int(0.9 * len(t)) - 1]
+        s_, p_ = cd_profile(d, t_late)
+        axs[0].plot(s_, p_ / 1e3, "--", color="0.5", lw=2, label=f"t > {t_late:.3g} s")
+        axs[0].legend()
+    axs[0].set_title("average pressure along C→D (Fig 4.9)")
+    segs = [k for k in THESIS_SEGMENTS if k <= len(cd_bins(d))]
+    segment_pressure(axs[1], d, segs)
+    axs[1].set_title("pressure on hopper segments (Fig 4.10)")
+    ax = axs[2]
+    if "bed/height" in d:
+        ax.plot(t, d["bed/height"], "k-", label="bed height (m)")
+        ax.set_ylabel("bed height (m)")
+        ax.set_xlabel("t (s)")
+        ax2 = ax.twinx()
+        ax2.plot(t, d["counts/active"], "C1-", label="particles in the silo")
+        ax2.set_ylabel("particles in the silo", color="C1")
+        ax.set_title("bed height and particle count")
+    written.append(_save(fig, outdir / f"{stem}_fill_pressure.png"))
+    return written
 
 
 def plot_results(path, outdir=None) -> list[Path]:
@@ -82,6 +177,8 @@ def plot_results(path, outdir=None) -> list[Path]:
         axs[1].set_xlabel("t (s)")
         axs[1].set_ylabel("pressure on each bin (Pa)")
         written.append(_save(fig, outdir / f"{stem}_wall_pressure.png"))
+    if _is_silo(d) and "walls/pressure" in d and len(t):
+        written += plot_fill(d, outdir, stem)
     if "energy/kinetic_translational" in d and len(t):
         fig, ax = plt.subplots(figsize=(6, 4))
         for k in ("kinetic_translational", "kinetic_rotational", "elastic"):

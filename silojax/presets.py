@@ -87,6 +87,7 @@ def silo_fill(
     band_height: float = 0.05,
     band_width: float | None = None,
     inlet_velocity=(0.0, 0.0),
+    inlet_stop: float = math.inf,
     sample_every: float = 0.5,
     radii=TABLE_4_1_RADII,
     fractions=TABLE_4_1_FRACTIONS,
@@ -104,7 +105,7 @@ def silo_fill(
     """A silo filled from empty at Q = ``rate`` ml/s (see the module docstring).
 
     ``n`` is the number of particles the inlet inserts (its queue), in the size mix
-    ``radii``/``fractions``. The band spans ``band_width`` (default: the whole silo width)
+    ``radii``/``fractions``; it stops when they are all in or at ``inlet_stop`` (s). The band spans ``band_width`` (default: the whole silo width)
     centred, ``band_height`` below the top. ``dt`` "auto" takes the guard's Δt (velocity
     Verlet) or the thesis's Δt (verbatim), snapped to divide ``sample_every``.
     """
@@ -118,13 +119,14 @@ def silo_fill(
         raise ValueError(f"n = {n!r}: allowed integers >= 1")
     if variant not in VARIANTS:
         raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
+    R, species = inlet.size_mix(n, radii, fractions, seed)
     try:
         silo.check_geometry(width, height, angle, outlet, max_diameter=2 * max(radii))
+        silo.check_capacity(width, height - band_height, angle, outlet, R)
     except silo.GeometryError as e:
         raise ValueError(str(e)) from None
     notes = []
     pp, pw = laws if laws is not None else contact_laws(variant)
-    R, species = inlet.size_mix(n, radii, fractions, seed)
     masses = np.unique(np.round(SOYBEAN_DENSITY * np.pi * np.asarray(radii) ** 2 * thickness, 15))
     if integrator is None:
         integrator = "velocity-verlet"
@@ -164,17 +166,17 @@ def silo_fill(
         inlet_blocked=blocked)
     from .model import real_dtype
 
-    ip = inlet.make_params(rate, lower, upper, inlet_velocity, dtype=real_dtype(scene))
+    ip = inlet.make_params(rate, lower, upper, inlet_velocity, t_stop=inlet_stop, dtype=real_dtype(scene))
     params = engine.make_params(scene, pp, pw, (0.0, -9.81), a, b, ip)
     state = engine.init_state(scene, params, centre, radius=R, density=SOYBEAN_DENSITY,
                               active=np.zeros(n, bool), species=species, park=park,
-                              inlet_seed=seed)
+                              inlet_seed=seed, neighbor_slots=10)
     fill_time = n * float(np.mean(np.pi * R**2 * thickness)) / (rate * 1e-6) if rate > 0 else math.inf
     config = {
         "preset": "silo-fill", "variant": variant,
         "silo": {"width": width, "height": height, "angle": angle, "outlet": outlet, "gate": True},
         "inlet": {"rate_ml_s": rate, "lower": list(lower), "upper": list(upper),
-                  "velocity": list(inlet_velocity), "count": n, "seed": seed, "blocked": blocked,
+                  "velocity": list(inlet_velocity), "count": n, "t_stop": inlet_stop, "seed": seed, "blocked": blocked,
                   "band_fill_fraction": band["fill_fraction"], "time_to_insert_all": fill_time},
         "scene": {"t_end": t_end, "dt_used": dt_used, "integrator": integrator, "dtype": dtype,
                   "thickness": thickness},

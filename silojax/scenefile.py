@@ -64,8 +64,15 @@ _SILO = {"width": ("num", 0.0, INF, 0.4), "height": ("num", 0.0, INF, 1.2),
          "angle": ("num", 0.0, 90.0, None), "outlet": ("num", 0.0, INF, 0.08),
          "gate": ("bool", None, None, True), "hopper_segments": ("int", 1, 10000, 10),
          "gate_segments": ("int", 1, 10000, 10), "vertical_segments": ("int", 1, 10000, 10)}
+_INLET = {"rate": ("num0", 0.0, INF, None), "lower": ("vec2", -INF, INF, None),
+          "upper": ("vec2", -INF, INF, None), "velocity": ("vec2", -INF, INF, [0.0, 0.0]),
+          "t_start": ("num0", 0.0, INF, 0.0), "t_stop": ("num", 0.0, INF, INF),
+          "count": ("int", 1, 10**7, None), "radius": ("any", None, None, None),
+          "fraction": ("any", None, None, None), "density": ("num", 0.0, INF, None),
+          "seed": ("int", 0, 2**31, 0), "blocked": ("str", ("throttle", "stop"), None, "throttle"),
+          "interval": ("num", 0.0, INF, 1e-4), "tries": ("int", 1, 1000, 8)}
 _TOP = {"scene", "contact", "wall_contact", "walls", "silo", "particles", "particles_file", "particle_blocks",
-        "neighbors", "output"}
+        "neighbors", "output", "inlet"}
 
 
 def block_particles(i: int, c: dict) -> list[dict]:
@@ -292,8 +299,10 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
     parts = list(parts)
     for i, b in enumerate(blocks):
         parts += block_particles(i, _check(f"particle_blocks[{i}]", b, _BLOCK))
-    if not isinstance(parts, list) or not parts:
-        raise SceneError("no particles: give [[particles]] tables or particles_file")
+    if "inlet" in raw:
+        cfg["inlet"] = _inlet_config(_check("inlet", raw["inlet"], _INLET))
+    if not isinstance(parts, list) or (not parts and "inlet" not in cfg):
+        raise SceneError("no particles: give [[particles]] tables, particles_file or an [inlet]")
     cfg["particles"] = []
     for i, p in enumerate(parts):
         c = _check(f"particles[{i}]", p, _PARTICLE)
@@ -312,12 +321,41 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
     return cfg
 
 
+def _inlet_config(c: dict) -> dict:
+    """``[inlet]``: Q ml/s through the band lower..upper; ``count`` discs of ``radius`` (a
+    number or a list, with ``fraction``) queued after the listed particles."""
+    for k in ("rate", "lower", "upper", "count", "radius", "density"):
+        if c[k] is None:
+            raise SceneError(f"inlet.{k} is missing")
+    if not (c["lower"][0] < c["upper"][0] and c["lower"][1] < c["upper"][1]):
+        raise SceneError(f"inlet: lower = {c['lower']} must be below and left of upper = {c['upper']}")
+    if not c["t_stop"] > c["t_start"]:
+        raise SceneError(f"inlet.t_stop = {c['t_stop']} must be after inlet.t_start = {c['t_start']}")
+    radii = c["radius"] if isinstance(c["radius"], list) else [c["radius"]]
+    if not radii or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and r > 0 for r in radii):
+        raise SceneError(f"inlet.radius = {c['radius']!r}: must be a positive number or a list of them")
+    frac = c["fraction"] if c["fraction"] is not None else [1.0 / len(radii)] * len(radii)
+    if (not isinstance(frac, list) or len(frac) != len(radii) or sum(frac) <= 0
+            or not all(isinstance(f, (int, float)) and not isinstance(f, bool) and f >= 0 for f in frac)):
+        raise SceneError(f"inlet.fraction = {c['fraction']!r}: must be {len(radii)} non-negative numbers")
+    return dict(c, radius=[float(r) for r in radii], fraction=[float(f) for f in frac])
+
+
 def setup(cfg: dict) -> SceneSetup:
     """Scene, params and initial state from a normalised config (``parse``)."""
     from . import engine, stability
 
+    from . import inlet
+
     sc = cfg["scene"]
-    P = cfg["particles"]
+    P = list(cfg["particles"])
+    ic = cfg.get("inlet")
+    n_active = len(P)
+    if ic is not None:  # the inlet's queue: parked slots after the listed particles
+        Rq, sq = inlet.size_mix(ic["count"], ic["radius"], ic["fraction"], ic["seed"])
+        centre = [0.5 * (ic["lower"][0] + ic["upper"][0]), 0.5 * (ic["lower"][1] + ic["upper"][1])]
+        P += [{"position": centre, "velocity": [0.0, 0.0], "angular_velocity": 0.0, "radius": float(r),
+               "density": ic["density"], "species": int(k), "layer": 0} for r, k in zip(Rq, sq)]
     n = len(P)
     pos = np.array([p["position"] for p in P])
     R = np.array([p["radius"] for p in P])
@@ -335,18 +373,36 @@ def setup(cfg: dict) -> SceneSetup:
         dt = every / math.ceil(every / dt)
         rep["dt"] = dt
     nb = cfg["neighbors"]
+    inlet_kw = {}
+    if ic is not None:
+        every = max(1, int(round(ic["interval"] / dt)))
+        inlet_kw = dict(inlet_every=every, inlet_tries=ic["tries"], inlet_blocked=ic["blocked"])
+        try:
+            band = inlet.check_band(ic["rate"], ic["lower"], ic["upper"], ic["velocity"], sc["gravity"],
+                                    R[n_active:], sc["thickness"], mode=ic["blocked"],
+                                    interval=every * dt, tries=ic["tries"])
+        except inlet.InletError as e:
+            raise SceneError(str(e)) from None
+        cfg["inlet"]["estimate"] = band
     scene, park = engine.make_scene(
         n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
         wall_bins=tuple(w["segments"] for w in walls), neighbor=nb["strategy"], skin=nb["skin"],
         capacity_multiplier=nb["capacity_multiplier"], integrator=sc["integrator"],
         limit_damping=sc["limit_damping"], cg_iterations=sc["cg_iterations"],
-        max_overlap=sc["max_overlap"], thickness=sc["thickness"], dtype=sc["dtype"])
-    params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb)
+        max_overlap=sc["max_overlap"], thickness=sc["thickness"], dtype=sc["dtype"], **inlet_kw)
+    ip = None
+    if ic is not None:
+        from .model import real_dtype
+
+        ip = inlet.make_params(ic["rate"], ic["lower"], ic["upper"], ic["velocity"], ic["t_start"],
+                               ic["t_stop"], dtype=real_dtype(scene))
+    params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip)
+    active = np.arange(n) < n_active
     state = engine.init_state(
         scene, params, pos, np.array([p["velocity"] for p in P]),
-        np.array([p["angular_velocity"] for p in P]), R, rho,
+        np.array([p["angular_velocity"] for p in P]), R, rho, active=active,
         species=np.array([p["species"] for p in P]), layer=np.array([p["layer"] for p in P]),
-        park=park)
+        park=park, inlet_seed=ic["seed"] if ic else 0, neighbor_slots=10 if ic else 0)
     cfg = json.loads(json.dumps(cfg))
     cfg["scene"]["dt_used"] = dt
     return SceneSetup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg["output"],

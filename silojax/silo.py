@@ -59,9 +59,26 @@ def cd_bins(bins: tuple) -> slice:
     return slice(bins[0], bins[0] + bins[1] + bins[2] + bins[3])
 
 
+def area(width: float, height: float, alpha_deg: float, outlet: float) -> float:
+    """Area inside the silo up to its top, m² (hopper trapezoid + vertical section)."""
+    h = 0.5 * (width - outlet) * math.tan(math.radians(alpha_deg))
+    return 0.5 * (width + outlet) * h + width * (height - h)
+
+
+def check_capacity(width, height, alpha_deg, outlet, radii, packing: float = 0.8) -> None:
+    """A clear error when the particles (radii, m) cannot fit in the silo at ``packing``."""
+    need = float(sum(math.pi * r * r for r in radii)) / packing
+    have = area(width, height, alpha_deg, outlet)
+    if need > have:
+        raise GeometryError(f"the silo ({have:.4g} m² inside) is too small for {len(radii)} particles: "
+                            f"they need about {need:.4g} m² at a packing fraction of {packing}; "
+                            "fewer particles or a taller silo")
+
+
 def check_geometry(width: float, height: float, alpha_deg: float, outlet: float,
                    max_diameter: float | None = None) -> None:
-    """Clear errors for impossible silos; a warning for an outlet narrower than a particle."""
+    """Clear errors for impossible silos (also one too narrow for the particles); a warning
+    for an outlet narrower than a particle."""
     if not 0.0 < alpha_deg < 90.0:
         raise GeometryError(f"silo.angle = {alpha_deg!r} degrees: allowed (0, 90), measured from the horizontal")
     if not width > 0:
@@ -73,6 +90,9 @@ def check_geometry(width: float, height: float, alpha_deg: float, outlet: float,
         raise GeometryError(
             f"silo.height = {height!r} m: the hopper alone is {h:.4g} m high at angle {alpha_deg} degrees; "
             f"allowed ({h:.4g}, inf) — lower the angle or raise the silo")
+    if max_diameter is not None and width <= 2 * max_diameter:
+        raise GeometryError(f"silo.width = {width!r} m is too small for particles of diameter {max_diameter} m; "
+                            f"allowed ({2 * max_diameter:.4g}, inf)")
     if max_diameter is not None and outlet < max_diameter:
         warnings.warn(f"silo.outlet = {outlet} m is narrower than the largest particle "
                       f"({max_diameter} m): nothing will flow out", stacklevel=2)

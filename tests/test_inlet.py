@@ -152,3 +152,17 @@ def test_vmap_over_angles_and_rates_equals_single_runs():
     # the batched runner (one rebuild/insert decision per batch) agrees too
     rb = runner.batched_rollout(scene, pb, sb, n_steps)
     np.testing.assert_allclose(np.asarray(rb.integ.q), np.asarray(batched.integ.q), rtol=0, atol=1e-10)
+
+
+def test_silo_too_small_and_stop_time():
+    with pytest.raises(ValueError, match="too small for 400 particles"):
+        presets.silo_fill(45.0, 10.0, n=400, **SMALL)
+    with pytest.raises(ValueError, match="silo.width"):
+        presets.silo_fill(45.0, 10.0, n=2, outlet=0.005, width=0.012, height=0.2, variant="fast",
+                          band_height=0.03)
+    s = presets.silo_fill(45.0, 60.0, n=60, t_end=0.3, sample_every=0.05, inlet_stop=0.1, **SMALL)
+    d = s.run(progress=False, log=None).samples
+    after = d["time"] > 0.1 + 1e-4 * 2
+    assert np.all(d["inlet/inserted"][after] == d["inlet/inserted"][after][0])
+    assert d["inlet/target_volume"][-1] == pytest.approx(60e-6 * 0.1, rel=1e-9)
+    assert abs(d["inlet/inserted_volume"][-1] - 60e-6 * 0.1) < 2 * np.pi * 0.00375**2 * 7.5e-3

@@ -137,3 +137,33 @@ def test_dt_auto_and_particles_file(tmp_path):
     with pytest.raises(SceneError, match="give either"):
         parse({"scene": {"t_end": 1.0}, "contact": {"kn": 1.0}, "particles_file": "p.csv",
                "particles": [{"position": [0, 0], "radius": 1.0, "density": 1.0}]})
+
+
+def test_inlet_section(tmp_path):
+    """[inlet] in a scene file: validated, queued after the listed particles, and it fills."""
+    from pathlib import Path
+    import tomllib
+
+    src = Path(__file__).resolve().parents[1] / "silojax" / "scenes" / "silo-fill-small.toml"
+    raw = tomllib.loads(src.read_text())
+    bad = dict(raw, inlet=dict(raw["inlet"], rat=3.0))
+    with pytest.raises(SceneError, match="unknown key 'inlet.rat'"):
+        parse(bad)
+    bad = dict(raw, inlet={k: v for k, v in raw["inlet"].items() if k != "rate"})
+    with pytest.raises(SceneError, match="inlet.rate is missing"):
+        parse(bad)
+    bad = dict(raw, inlet=dict(raw["inlet"], fraction=[1.0]))
+    with pytest.raises(SceneError, match="inlet.fraction"):
+        parse(bad)
+    from silojax.scenefile import setup
+
+    crowded = dict(raw, inlet=dict(raw["inlet"], rate=400.0, upper=[0.1, 0.17], blocked="stop"))
+    with pytest.raises(SceneError, match="area fraction"):
+        setup(parse(crowded))
+    short = dict(raw, scene=dict(raw["scene"], t_end=0.2), output={"every": 0.05})
+    s = setup(parse(short))
+    assert s.scene.n == 60 and s.scene.has_inlet and not np.asarray(s.state.active).any()
+    d = s.run(progress=False, log=None).samples
+    target = 30e-6 * d["time"]
+    assert np.all(np.abs(d["inlet/inserted_volume"] - target) <= 2 * np.pi * 0.00375**2 * 0.0075)
+    np.testing.assert_array_equal(d["inlet/inserted"], d["counts/active"])

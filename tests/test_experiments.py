@@ -1,0 +1,36 @@
+"""The quick experiments run end to end and write their figures and numbers."""
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fill_angle_rate_quick(tmp_path):
+    mod = _load("fill_angle_rate")
+    summary = mod.main(["--quick", "--results", str(tmp_path), "--no-progress"])
+    out = tmp_path / "quick"
+    for f in ("fig4_9_fast.png", "fig4_9_verbatim.png", "variants_a45_q60.png", "summary.md", "summary.json"):
+        assert (out / f).stat().st_size > 0, f
+    figs = {p.name for p in (out / "figures").glob("*.png")}
+    for v, a, q in [("fast", 15, 20), ("fast", 60, 60), ("verbatim", 45, 60)]:
+        assert f"{v}_a{a}_q{q}_fill_pattern.png" in figs and f"{v}_a{a}_q{q}_fill_pressure.png" in figs
+    s = json.loads((out / "summary.json").read_text())
+    assert len(s["cases"]) == 7 and s["variant_effect"]
+    for c in s["cases"]:
+        assert c["inserted"] == 40 and c["refused_ml"] == 0
+        assert c["mean_hopper_pressure_Pa"] > 0 and c["mean_gate_pressure_Pa"] > 0
+        # the bed is near rest by the end: the walls carry its weight to a few per cent
+        assert abs(c["balance_final"]["relative_error"]) < 0.05, c
+    assert {f["finding"] for f in s["findings"]} >= {"higher Q -> higher base pressure",
+                                                      "larger angle -> higher base pressure"}
+    assert np.isfinite(summary["variant_effect"][0]["relative_difference_of_means"])
