@@ -168,13 +168,14 @@ def _series(f) -> dict:
 
     def visit(name, obj):
         if isinstance(obj, h5py.Dataset) and name != "scene" and obj.ndim and obj.shape[0] == T \
-                and (name == "time" or name.split("/")[0] in ("particles", "energy", "counts")
+                and (name == "time" or name.split("/")[0] in SERIES_GROUPS
                      or name.startswith("walls/") and name.split("/")[1] in SERIES_WALL_KEYS):
             out[name] = obj[()]
     f.visititems(visit)
     return out
 
 
+SERIES_GROUPS = ("particles", "energy", "counts", "inlet", "bed")  # per-sample groups
 SERIES_WALL_KEYS = ("normal_force", "tangential_force", "force", "pressure", "shear_stress")
 
 

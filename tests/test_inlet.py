@@ -166,3 +166,22 @@ def test_silo_too_small_and_stop_time():
     assert np.all(d["inlet/inserted"][after] == d["inlet/inserted"][after][0])
     assert d["inlet/target_volume"][-1] == pytest.approx(60e-6 * 0.1, rel=1e-9)
     assert abs(d["inlet/inserted_volume"][-1] - 60e-6 * 0.1) < 2 * np.pi * 0.00375**2 * 7.5e-3
+
+
+def test_resume_mid_fill_equals_uninterrupted(tmp_path):
+    """A fill stopped and resumed from its checkpoint (inlet queue, owed volume and random
+    key included) ends exactly where the uninterrupted run does."""
+    kw = dict(n=40, sample_every=0.02, **SMALL)
+    full = presets.silo_fill(45.0, 60.0, t_end=0.16, **kw).run(progress=False, log=None)
+    ck = tmp_path / "fill.npz"
+    presets.silo_fill(45.0, 60.0, t_end=0.08, **kw).run(out=tmp_path / "a.h5", checkpoint=ck,
+                                                       progress=False, log=None)
+    rest = presets.silo_fill(45.0, 60.0, t_end=0.16, **kw).run(out=tmp_path / "a.h5", checkpoint=ck,
+                                                              resume=True, progress=False, log=None)
+    assert int(rest.state.inlet.inserted) == int(full.state.inlet.inserted) > 0
+    np.testing.assert_array_equal(np.asarray(rest.state.integ.q), np.asarray(full.state.integ.q))
+    np.testing.assert_array_equal(np.asarray(rest.state.inlet.key), np.asarray(full.state.inlet.key))
+    from silojax.io import read_results
+
+    d = read_results(tmp_path / "a.h5")
+    np.testing.assert_allclose(d["inlet/inserted_volume"], full.samples["inlet/inserted_volume"], rtol=0, atol=0)
