@@ -136,16 +136,34 @@ def analyse(outdir: Path) -> dict:
             figs.append(plot._save(fig, outdir / f"variants_a{a:g}_q{q:g}.png"))
             sv, pv = cd_profile(d, t_late, t_end)
             sf, pf = cd_profile(runs[("fast", a, q)], t_late, t_end)
+            parts = lambda p: {k: float(p[sl].mean()) for k, sl in _wall_slices(d).items()}  # noqa: E731
             summary.setdefault("variant_effect", []).append({
                 "angle": a, "rate_ml_s": q, "window_s": [t_late, t_end],
                 "mean_cd_pressure_verbatim_Pa": float(pv.mean()), "mean_cd_pressure_fast_Pa": float(pf.mean()),
                 "relative_difference_of_means": float((pf.mean() - pv.mean()) / pv.mean()),
-                "rms_difference_over_mean": float(np.sqrt(np.mean((pf - pv) ** 2)) / pv.mean())})
+                "per_wall_verbatim_Pa": parts(pv), "per_wall_fast_Pa": parts(pf),
+                "rms_difference_over_mean": float(np.sqrt(np.mean((pf - pv) ** 2)) / pv.mean()),
+                # the same measure between a run's left and mirrored right hopper wall: the
+                # noise of one realisation, against which the variant effect is judged
+                "left_right_rms_over_mean_verbatim": mirror_noise(pv, d),
+                "left_right_rms_over_mean_fast": mirror_noise(pf, d)})
     summary["findings"] = findings(summary["cases"])
     (outdir / "summary.json").write_text(json.dumps(summary, indent=1))
     write_markdown(outdir / "summary.md", summary)
     summary["figures"] = [str(f) for f in figs]
     return summary
+
+
+def _wall_slices(d: dict) -> dict:
+    nh, ng = int(d["walls/bins"][1]), int(d["walls/bins"][2])
+    return {"left hopper": slice(0, nh), "gate": slice(nh, nh + ng), "right hopper": slice(nh + ng, 2 * nh + ng)}
+
+
+def mirror_noise(p, d) -> float:
+    """rms(left hopper − mirrored right hopper) / mean over both, of a C→D profile ``p``."""
+    w = _wall_slices(d)
+    left, right = p[w["left hopper"]], p[w["right hopper"]][::-1]
+    return float(np.sqrt(np.mean((left - right) ** 2)) / np.mean(np.r_[left, right]))
 
 
 def fluctuation(p) -> float:
@@ -161,18 +179,18 @@ def findings(cases: list) -> list:
     """The thesis's three filling findings, checked on the cases at hand."""
     out = []
     by = {(c["variant"], c["angle"], c["rate_ml_s"]): c for c in cases}
-    for variant, a in sorted({(c["variant"], c["angle"]) for c in cases}):
-        qs = sorted(q for v, aa, q in by if v == variant and aa == a)
-        if len(qs) > 1:
-            p = [by[(variant, a, q)]["mean_gate_pressure_Pa"] for q in qs]
-            out.append({"finding": "higher Q -> higher base pressure", "variant": variant, "angle": a,
-                        "rates": qs, "mean_gate_pressure_Pa": p, "holds": bool(np.all(np.diff(p) > 0))})
-    for variant, q in sorted({(c["variant"], c["rate_ml_s"]) for c in cases}):
-        al = sorted(aa for v, aa, qq in by if v == variant and qq == q)
-        if len(al) > 1:
-            p = [by[(variant, x, q)]["mean_gate_pressure_Pa"] for x in al]
-            out.append({"finding": "larger angle -> higher base pressure", "variant": variant, "rate": q,
-                        "angles": al, "mean_gate_pressure_Pa": p, "holds": bool(np.all(np.diff(p) > 0))})
+    # (finding, the parameter held fixed, the one varied): key positions in ``by``
+    for finding, fixed, varied in (("higher Q -> higher base pressure", 1, 2),
+                                   ("larger angle -> higher base pressure", 2, 1)):
+        for variant, x in sorted({(k[0], k[fixed]) for k in by}):
+            keys = sorted((k for k in by if k[0] == variant and k[fixed] == x), key=lambda k: k[varied])
+            if len(keys) > 1:
+                p = [by[k]["mean_gate_pressure_Pa"] for k in keys]
+                out.append({"finding": finding, "variant": variant, ("angle", "rate")[fixed - 1]: x,
+                            ("angles", "rates")[varied - 1]: [k[varied] for k in keys],
+                            "mean_gate_pressure_Pa": p,
+                            "mean_hopper_pressure_Pa": [by[k]["mean_hopper_pressure_Pa"] for k in keys],
+                            "holds": bool(np.all(np.diff(p) > 0))})
     for c in cases:
         e, l_ = c["fluctuation_early"], c["fluctuation_after_fill"]
         if np.isfinite(e) and np.isfinite(l_):
@@ -194,12 +212,11 @@ def write_markdown(path: Path, s: dict):
     L += ["", "| thesis finding | case | ours | holds |", "|---|---|---|---|"]
     for f in s["findings"]:
         case = ", ".join(f"{k} {f[k]:g}" for k in ("angle", "rate") if k in f) + f" ({f['variant']})"
-        if "rates" in f:
-            ours = "gate p " + ", ".join(f"{p:.4g}" for p in f["mean_gate_pressure_Pa"]) + \
-                   " Pa for Q = " + ", ".join(f"{q:g}" for q in f["rates"])
-        elif "angles" in f:
-            ours = "gate p " + ", ".join(f"{p:.4g}" for p in f["mean_gate_pressure_Pa"]) + \
-                   " Pa for α = " + ", ".join(f"{a:g}" for a in f["angles"])
+        if "rates" in f or "angles" in f:
+            label, xs = ("Q", f["rates"]) if "rates" in f else ("α", f["angles"])
+            ours = (f"for {label} = " + ", ".join(f"{x:g}" for x in xs) + ": gate p "
+                    + ", ".join(f"{p:.4g}" for p in f["mean_gate_pressure_Pa"]) + " Pa, hopper p "
+                    + ", ".join(f"{p:.4g}" for p in f["mean_hopper_pressure_Pa"]) + " Pa")
         else:
             ours = f"fluctuation {f['fluctuation_early']:.3g} while filling, {f['fluctuation_after_fill']:.3g} after"
         L.append(f"| {f['finding']} | {case} | {ours} | {'yes' if f['holds'] else 'no'} |")
@@ -207,7 +224,11 @@ def write_markdown(path: Path, s: dict):
         L.append(f"\nfast vs verbatim at α = {v['angle']:g}°, Q = {v['rate_ml_s']:g} ml/s over t in "
                  f"{v['window_s'][0]:.3g}..{v['window_s'][1]:.3g} s: mean C→D pressure {v['mean_cd_pressure_fast_Pa']:.4g} "
                  f"vs {v['mean_cd_pressure_verbatim_Pa']:.4g} Pa ({v['relative_difference_of_means']:+.1%}), "
-                 f"rms difference {v['rms_difference_over_mean']:.1%} of the mean")
+                 f"rms difference bin by bin {v['rms_difference_over_mean']:.1%} of the mean (left against "
+                 f"mirrored right hopper wall within one run: {v['left_right_rms_over_mean_verbatim']:.1%} verbatim, "
+                 f"{v['left_right_rms_over_mean_fast']:.1%} fast); per wall, verbatim → fast: "
+                 + ", ".join(f"{k} {v['per_wall_verbatim_Pa'][k]:.4g} → {v['per_wall_fast_Pa'][k]:.4g} Pa"
+                             for k in v["per_wall_verbatim_Pa"]))
     path.write_text("\n".join(L) + "\n")
 
 

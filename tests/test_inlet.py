@@ -31,7 +31,7 @@ def test_rate_accounting_and_containment():
     """Inserted volume follows Q t within a few per cent; inserted = active = in the silo;
     nothing passes the closed gate."""
     Q = 30.0
-    s = presets.silo_fill(45.0, Q, n=60, t_end=0.6, sample_every=0.05, **SMALL)
+    s = presets.silo_fill(45.0, Q, n=60, t_end=1.0, sample_every=0.05, **SMALL)
     res = s.run(progress=False)
     d = res.samples
     t, vin, target = d["time"], d["inlet/inserted_volume"], d["inlet/target_volume"]
@@ -54,6 +54,11 @@ def test_rate_accounting_and_containment():
     vol = np.pi * np.asarray(res.state.radius)[act] ** 2 * s.scene.thickness
     assert vol.sum() == pytest.approx(vin[-1], rel=1e-12)
     assert np.all(_pair_gaps(res.state) > -0.2 * 0.003)  # a bed, not a blow-up
+    # the filled bed at rest: vertical wall forces (normal + friction) carry its weight to 1 %
+    weight = float(np.sum(np.asarray(res.state.mass)[act])) * 9.81
+    carried = -float(d["walls/force"][-1][:, 1].sum())
+    assert carried == pytest.approx(weight, rel=0.01)
+    assert d["energy/kinetic_translational"][-1] < 1e-6 * weight * 0.1
 
 
 def test_never_inserts_overlapping_and_throttles():
