@@ -240,7 +240,7 @@ def main(argv=None):
     ap.add_argument("--variants", nargs="+", default=["fast"], choices=presets.VARIANTS)
     ap.add_argument("--n", type=int, default=7500)
     ap.add_argument("--t-end", type=float, default=130.0)
-    ap.add_argument("--every", type=float, default=0.5, help="output interval, s")
+    ap.add_argument("--every", type=float, default=0.2, help="output interval, s")
     ap.add_argument("--tag", default=None, help="results sub-folder (default: quick | full)")
     ap.add_argument("--results", default="results/fill")
     ap.add_argument("--resume", action="store_true")

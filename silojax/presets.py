@@ -88,7 +88,7 @@ def silo_fill(
     band_width: float | None = None,
     inlet_velocity=(0.0, 0.0),
     inlet_stop: float = math.inf,
-    sample_every: float = 0.5,
+    sample_every: float = 0.2,  # the thesis input file: 5 samples per second
     radii=TABLE_4_1_RADII,
     fractions=TABLE_4_1_FRACTIONS,
     thickness: float = 7.5e-3,
@@ -212,7 +212,7 @@ PRESETS = {
                                "fast (k/10, restitution 0.3, velocity Verlet)",
                     "outlet": "outlet (gate) width D, m (0.08)",
                     "n": "particles to insert (7500)", "t_end": "end time, s (130)",
-                    "every": "output interval, s (0.5)"},
+                    "every": "output interval, s (0.2, as the thesis)"},
     },
 }
 

@@ -8,19 +8,26 @@ of each segment's pressure, the left hopper wall, gate and right hopper wall lai
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 V_REST = 0.1  # m/s: a disc slower than this counts as part of the bed
 
 
-def bed_height(st, below=jnp.inf, v_rest: float = V_REST):
-    """Top of the bed, m: the highest y + r among active discs slower than ``v_rest`` and
-    lower than ``below`` (the inlet band, where new discs start at rest). 0 if none."""
+BED_RANK = 5  # the bed top is the 5th-highest resting disc: one at the apex of a bounce is not the bed
+
+
+def bed_height(st, below=jnp.inf, v_rest: float = V_REST, rank: int = BED_RANK):
+    """Top of the bed, m: the ``rank``-th highest y + r among active discs slower than
+    ``v_rest`` and lower than ``below`` (the inlet band, where new discs start at rest);
+    0 with fewer such discs."""
     y = st.position[:, 1]
     speed2 = jnp.sum(st.velocity**2, -1)
     sel = st.active & (speed2 < v_rest**2) & (y < below)
-    return jnp.max(jnp.where(sel, y + st.radius, 0.0))
+    top = jnp.where(sel, y + st.radius, 0.0)
+    k = min(rank, top.shape[0])
+    return jax.lax.top_k(top, k)[0][k - 1]
 
 
 def inside_polygon(points, poly) -> np.ndarray:

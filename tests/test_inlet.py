@@ -190,3 +190,15 @@ def test_resume_mid_fill_equals_uninterrupted(tmp_path):
 
     d = read_results(tmp_path / "a.h5")
     np.testing.assert_allclose(d["inlet/inserted_volume"], full.samples["inlet/inserted_volume"], rtol=0, atol=0)
+
+
+def test_bed_height_ignores_a_lone_bouncer():
+    from conftest import build
+
+    xs = np.arange(10) * 0.0061 + 0.003
+    pos = np.concatenate([np.stack([xs, np.full(10, 0.003)], 1), [[0.03, 0.1]]])
+    _, _, st = build(pos, 0.003)
+    assert float(sensors.bed_height(st)) == pytest.approx(0.006, rel=1e-12)
+    assert float(sensors.bed_height(st, below=0.002)) == 0.0
+    moving = st.replace(integ=st.integ.replace(u=st.integ.u.at[:5, 1].set(-1.0)))
+    assert float(sensors.bed_height(moving)) == pytest.approx(0.006)  # 5 at rest + the lone one
