@@ -93,9 +93,14 @@ def cmd_run(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plot import plot_results
+    from .plot import compare_cd, plot_results
 
-    paths = plot_results(args.results, args.output)
+    paths = []
+    for r in args.results:
+        paths += plot_results(r, args.output)
+    if len(args.results) > 1:  # several silo runs: their C→D profiles side by side (Fig 4.9)
+        out = Path(args.output or Path(args.results[0]).parent) / "compare_cd.png"
+        paths.append(compare_cd(args.results, out))
     for p in paths:
         print(f"wrote {p}")
     return 0
@@ -129,8 +134,8 @@ def main(argv=None) -> int:
     p.add_argument("scene", help="scene TOML file or preset name")
     _preset_args(p)
     p.set_defaults(fn=cmd_info)
-    p = sub.add_parser("plot", help="figures from a results file")
-    p.add_argument("results")
+    p = sub.add_parser("plot", help="figures from results files (several silo runs: also compare_cd.png)")
+    p.add_argument("results", nargs="+")
     p.add_argument("-o", "--output", default=None, help="folder for the PNGs (default: beside the file)")
     p.set_defaults(fn=cmd_plot)
     p = sub.add_parser("presets", help="list the ready-made thesis scenes and their options")

@@ -136,6 +136,33 @@ def plot_fill(d, outdir: Path, stem: str) -> list[Path]:
     return written
 
 
+def _label(d) -> str:
+    sc = d["scene"]
+    parts = []
+    if "silo" in sc and "angle" in sc["silo"]:
+        parts.append(f"α = {sc['silo']['angle']:g}°")
+    if "inlet" in sc:
+        parts.append(f"Q = {sc['inlet'].get('rate_ml_s', sc['inlet'].get('rate')):g} ml/s")
+    if "variant" in sc:
+        parts.append(sc["variant"])
+    return ", ".join(parts)
+
+
+def compare_cd(paths, out: Path) -> Path:
+    """Average pressure along C→D of several silo runs in one figure (as Fig 4.9)."""
+    from .io import read_results
+
+    plt, _, _ = _mpl()
+    runs = []
+    for p in paths:
+        d = read_results(p)
+        runs.append((_label(d) or Path(p).stem, d))
+    fig, ax = plt.subplots(figsize=(7, 4.3))
+    cd_pressure(ax, runs)
+    ax.set_title("average over each run")
+    return _save(fig, out)
+
+
 def plot_results(path, outdir=None) -> list[Path]:
     from .io import read_results
 

@@ -163,7 +163,14 @@ def test_inlet_section(tmp_path):
     short = dict(raw, scene=dict(raw["scene"], t_end=0.2), output={"every": 0.05})
     s = setup(parse(short))
     assert s.scene.n == 60 and s.scene.has_inlet and not np.asarray(s.state.active).any()
-    d = s.run(progress=False, log=None).samples
+    d = s.run(out=tmp_path / "a.h5", progress=False, log=None).samples
     target = 30e-6 * d["time"]
     assert np.all(np.abs(d["inlet/inserted_volume"] - target) <= 2 * np.pi * 0.00375**2 * 0.0075)
     np.testing.assert_array_equal(d["inlet/inserted"], d["counts/active"])
+    # `silojax plot` on silo runs: the fill figures, and with several files their C→D profiles
+    import shutil
+
+    shutil.copy(tmp_path / "a.h5", tmp_path / "b.h5")
+    assert cli.main(["plot", str(tmp_path / "a.h5"), str(tmp_path / "b.h5"), "-o", str(tmp_path / "fig")]) == 0
+    for f in ("a_fill_pattern.png", "a_fill_pressure.png", "b_fill_pattern.png", "compare_cd.png"):
+        assert (tmp_path / "fig" / f).stat().st_size > 0
