@@ -56,6 +56,13 @@ def cmd_info(args) -> int:
         print(f"  radius {r:.5g} m: {sel.sum()} particles, mass {m[sel][0]:.4e} kg, "
               f"inertia {np.asarray(st.inertia)[sel][0]:.4e} kg m^2")
     print(f"  t_end = {s.t_end} s, output every {s.sample_every} s, thickness {s.scene.thickness} m")
+    ic = getattr(s, "config", {}).get("inlet")
+    if ic:
+        est = ic.get("estimate", ic)
+        rate = ic.get("rate_ml_s", ic.get("rate"))
+        print(f"  inlet: Q = {rate:g} ml/s through {ic['lower']} .. {ic['upper']} m, {ic['count']} particles, "
+              f"band fill fraction ~{est['band_fill_fraction' if 'band_fill_fraction' in est else 'fill_fraction']:.3g}"
+              + (f", all in after {ic['time_to_insert_all']:.3g} s" if "time_to_insert_all" in ic else ""))
     print(format_report(s.report))
     for note in getattr(s, "notes", []):
         print("note: " + note)

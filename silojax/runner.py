@@ -6,7 +6,8 @@ Between chunks it
 - checks the in-run diagnostics (NaN/inf, overlap, kinetic-energy blow-up, leaving the
   box); on failure it recomputes the last good state, writes what came before, saves a
   checkpoint and raises ``SimulationUnstable`` with time, step, particle and check;
-- writes the chunk's samples (``io.ResultWriter``), a checkpoint, and the progress bar.
+- writes the chunk's samples (``io.ResultWriter``), a checkpoint, and the progress bar;
+- with an inlet, says when it throttled during the chunk (or stops, ``inlet.InletBlocked``).
 A run resumed from a checkpoint ends with the same result as an uninterrupted one.
 """
 from __future__ import annotations
