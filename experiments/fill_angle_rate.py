@@ -45,7 +45,7 @@ def run_case(outdir: Path, variant: str, angle: float, rate: float, args, geomet
     path = outdir / f"{variant}_a{angle:g}_q{rate:g}.h5"
     ck = path.with_suffix(".checkpoint.npz")
     s = presets.thesis_fill(angle, rate, variant, n=args.n, t_end=args.t_end,
-                            sample_every=args.every, **geometry)
+                            sample_every=args.every, seed=args.seed, **geometry)
     for note in s.notes:
         print("note:", note)
     resume = args.resume and ck.exists()
@@ -241,6 +241,8 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=7500)
     ap.add_argument("--t-end", type=float, default=130.0)
     ap.add_argument("--every", type=float, default=0.2, help="output interval, s")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="random seed of the size mix and the inlet (another realisation of the same case)")
     ap.add_argument("--tag", default=None, help="results sub-folder (default: quick | full)")
     ap.add_argument("--results", default="results/fill")
     ap.add_argument("--resume", action="store_true")

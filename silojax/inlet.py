@@ -51,7 +51,9 @@ class InletBlocked(RuntimeError):
 
 @pytree_dataclass
 class InletParams:
-    """Traced inlet numbers (vmappable, differentiable in the rate where that makes sense)."""
+    """Traced inlet numbers, so a batch may sweep them. Q only sets *when* discs appear (a
+    discrete schedule), so gradients with respect to it are zero almost everywhere; the
+    gradients of a fill are those through the contacts (stiffness, friction, geometry)."""
 
     rate: jnp.ndarray  # Q, m³/s of solid (1 ml/s = 1e-6 m³/s)
     lower: jnp.ndarray  # [2] m, lower-left corner of the band
