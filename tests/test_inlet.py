@@ -202,3 +202,24 @@ def test_bed_height_ignores_a_lone_bouncer():
     assert float(sensors.bed_height(st, below=0.002)) == 0.0
     moving = st.replace(integ=st.integ.replace(u=st.integ.u.at[:5, 1].set(-1.0)))
     assert float(sensors.bed_height(moving)) == pytest.approx(0.006)  # 5 at rest + the lone one
+
+
+def test_forward_derivative_through_a_fill():
+    """d(mean wall load over a 0.1 s fill)/d(wall k_n) by jax.jvp — through the inlet's
+    insertions, impacts and friction — equals a central difference (h = 1e-5 k_n). (With
+    h = 1e-3 k_n the impacts' sensitivity already makes the difference quotient unreliable.)"""
+    s = presets.silo_fill(45.0, 60.0, n=30, t_end=1.0, outlet=0.02, width=0.1, height=0.08,
+                          variant="fast", band_height=0.03, sample_every=0.5)
+    scene, p0, st0 = s.scene, s.params, s.state
+    fn = runner.steps_function(scene, int(round(0.1 / scene.dt)))
+
+    def load(kn):
+        out = fn(p0.replace(pw=p0.pw.replace(kn=kn)), st0)
+        return jnp.sum(out.sensor_acc[:, 0]) / out.sensor_steps
+
+    k0 = p0.pw.kn
+    v, dv = jax.jvp(load, (k0,), (jnp.ones_like(k0),))
+    h = 1e-5 * float(k0)
+    fd = (load(k0 + h) - load(k0 - h)) / (2 * h)
+    assert float(v) > 0 and np.isfinite(float(dv)) and float(dv) != 0
+    assert float(dv) == pytest.approx(float(fd), rel=1e-4)
