@@ -366,8 +366,9 @@ def init_state(
     Arrays are per particle (capacity ``scene.n``); ``active`` defaults to all True.
     ``park`` (the parking spots of inactive particles) comes from ``model.layout``.
     With an inlet, the inactive slots after the last active one are its queue.
-    ``neighbor_slots``: cell-list slots to allocate beyond what the initial positions
-    need (a silo filled from empty starts with none, and would otherwise grow by overflow).
+    ``neighbor_slots``: neighbour slots to allocate beyond what the initial positions need,
+    with a cell capacity for a dense bed (a silo filled from empty starts with no contacts,
+    and would otherwise grow by overflow).
     """
     dt_ = real_dtype(scene)
     n = scene.n
@@ -389,7 +390,8 @@ def init_state(
     ly = jnp.zeros((n,), jnp.int32) if layer is None else jnp.asarray(layer, jnp.int32)
     if scene.neighbor == "cell-list":
         nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
-        nbrs = nfn.allocate(pos - jnp.asarray(scene.origin, dt_), extra_capacity=int(neighbor_slots))
+        dense = neighbors.dense_cell_capacity(scene.cutoff, float(jnp.min(R))) if neighbor_slots else 0
+        nbrs = neighbors.allocate(nfn, pos - jnp.asarray(scene.origin, dt_), neighbor_slots, dense)
         idx = nbrs.idx
     else:
         nbrs = None

@@ -17,7 +17,9 @@ every new (i, j) slot among i's old slots.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -58,8 +60,42 @@ def jaxmd_neighbor_fn(box: tuple, cutoff: float, capacity_multiplier: float):
     )
 
 
+def dense_cell_capacity(cutoff: float, r_min: float) -> int:
+    """Cell-list capacity for a dense bed: twice the discs of radius ``r_min`` that fit in a
+    cell (side ≈ the cutoff) at hexagonal packing (0.9069)."""
+    return max(2, math.ceil(2.0 * 0.9069 * (1.05 * cutoff) ** 2 / (math.pi * r_min**2)))
+
+
+def allocate(nfn, position, extra_slots: int = 0, min_cell_capacity: int = 0):
+    """``nfn.allocate`` with ``extra_slots`` more neighbour slots per particle (K) but the
+    cell capacity the positions need (at least ``min_cell_capacity``).
+
+    jax-md adds ``extra_capacity`` to the cell capacity as well as to K; every candidate
+    cell then holds that many more entries, and a rebuild at 7,500 discs went from 32 to
+    80 ms with 10 extra slots. The cell capacity is only a buffer size: too small shows as
+    an overflow, which the runner handles by re-allocating.
+    """
+    nb = nfn.allocate(position, extra_capacity=int(extra_slots))
+    if nb.cell_list_capacity is None:
+        return nb
+    natural = nfn.allocate(position).cell_list_capacity if extra_slots else nb.cell_list_capacity
+    # the 9 cells around a particle must offer at least K candidates
+    cap = max(natural, int(min_cell_capacity), math.ceil(nb.idx.shape[1] / 9))
+    if cap == nb.cell_list_capacity:
+        return nb
+    return dataclasses.replace(nb, cell_list_capacity=cap)
+
+
 def overflowed(nbrs) -> bool:
     return bool(nbrs.did_buffer_overflow)
+
+
+def overflow_kind(nbrs) -> tuple[bool, bool]:
+    """(neighbour slots K overflowed, cell list overflowed) from jax-md's error bits."""
+    from jax_md.partition import PartitionErrorCode as PEC
+
+    code = int(nbrs.error.code)
+    return bool(code & PEC.NEIGHBOR_LIST_OVERFLOW), bool(code & PEC.CELL_LIST_OVERFLOW)
 
 
 def remap_history(old_idx, old_hist, new_idx, n: int):

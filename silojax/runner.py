@@ -27,6 +27,9 @@ from . import engine, inlet, io, neighbors, sensors, stability
 from .model import FAIL_CODES, Params, Scene, State
 
 
+MAX_REGROW = 4  # neighbour-list re-allocations tried on a chunk that failed while overflowing
+
+
 class SimulationUnstable(RuntimeError):
     """A run stopped by an in-run check; ``state`` is the last good state."""
 
@@ -171,15 +174,18 @@ def stack(trees):
 
 
 # --------------------------------------------------------------------------- neighbours
-def grow_neighbor_list(scene: Scene, st: State) -> State:
-    """Re-allocate the cell list with more capacity at ``st``'s positions, carrying springs."""
+def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool = False) -> State:
+    """Re-allocate the cell list at ``st``'s positions with more neighbour slots (``slots``)
+    and/or a larger cell capacity (``cells``), carrying the springs to the new slots."""
     nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
     k_old = st.nbr_idx.shape[1]
     pos = st.position - jnp.asarray(scene.origin, st.position.dtype)
-    extra = max(2, k_old // 2)
+    cap_old = st.nbrs.cell_list_capacity or 0
+    cap = cap_old + max(1, cap_old // 2) if cells else cap_old
+    extra = max(2, k_old // 2) if slots else max(0, k_old - int(nfn.allocate(pos).idx.shape[1]))
     while True:
-        nb = nfn.allocate(pos, extra_capacity=extra)
-        if nb.idx.shape[1] > k_old or nb.idx.shape[1] >= scene.n - 1:
+        nb = neighbors.allocate(nfn, pos, extra, cap)
+        if not slots or nb.idx.shape[1] > k_old or nb.idx.shape[1] >= scene.n - 1:
             break
         extra *= 2
     hist = neighbors.remap_history(st.nbr_idx, st.hist_pp, nb.idx, scene.n)
@@ -286,26 +292,31 @@ def run(
         while done < n_samples:
             ns = min(per_chunk, n_samples - done)
             start = state
+            grown = 0
             while True:
                 fn = chunk_function(scene, sps, ns, particles)
                 t0 = _time.perf_counter()
                 new, rec = fn(params, start)
                 jax.block_until_ready(new)
                 t_wall += _time.perf_counter() - t0
-                # A failed chunk (NaN, escape) can also overflow the list: failure first,
-                # or the runner would keep growing the list for a run that has blown up.
-                if int(new.fail_code) == 0 and new.nbrs is not None and neighbors.overflowed(new.nbrs):
+                # An overflow drops contacts, which can itself make the chunk fail: grow and
+                # re-run. A run that blew up overflows too, so only a few tries per chunk.
+                if (new.nbrs is not None and neighbors.overflowed(new.nbrs)
+                        and (int(new.fail_code) == 0 or grown < MAX_REGROW)):
+                    grown += 1
                     k_before = start.nbr_idx.shape[1]
-                    start = grow_neighbor_list(scene, start)
+                    cap_before = start.nbrs.cell_list_capacity
+                    slots, cells = neighbors.overflow_kind(new.nbrs)
+                    start = grow_neighbor_list(scene, start, slots=slots or not cells, cells=cells)
                     reallocs += 1
-                    if start.nbr_idx.shape[1] <= k_before:
+                    if start.nbr_idx.shape[1] <= k_before and start.nbrs.cell_list_capacity <= cap_before:
                         raise RuntimeError(
                             f"neighbour list overflowed at capacity {k_before} and cannot grow "
                             f"(N = {scene.n}); the cell list itself overflowed — more particles "
                             "crowd into one cell than it can hold (particles piled up or out of the box)")
                     if log:
-                        log(f"neighbour list overflowed: capacity -> {start.nbr_idx.shape[1]}, "
-                            "chunk re-run from its start")
+                        log(f"neighbour list overflowed: slots -> {start.nbr_idx.shape[1]}, cell capacity -> "
+                            f"{start.nbrs.cell_list_capacity}, chunk re-run from its start")
                     continue
                 break
             rec = add_stresses({k: np.asarray(v) for k, v in rec.items()}, static, scene.thickness)
