@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from silojax import plot, presets, runner  # noqa: E402
 from silojax.io import read_results  # noqa: E402
+from silojax.scenes import SOYBEAN_DENSITY  # noqa: E402
 from silojax.sensors import cd_bins, cd_profile  # noqa: E402
 
 QUICK = dict(outlet=0.02, width=0.1, height=0.15, band_height=0.03)
@@ -67,7 +68,7 @@ def balance(d: dict) -> dict:
     fy = float(d["walls/force"][-1][:, 1].sum())
     act = d["particles/active"][-1]
     R = d["particles/radius"][-1][act]
-    w = float(np.sum(1033.0 * np.pi * R**2 * d["thickness"]) * 9.81)
+    w = float(np.sum(SOYBEAN_DENSITY * np.pi * R**2 * d["thickness"]) * 9.81)
     return {"wall_force_y_N": -fy, "weight_N": w, "relative_error": (-fy - w) / w if w else float("nan"),
             "kinetic_energy_J": float(d["energy/kinetic_translational"][-1])}
 

@@ -109,9 +109,6 @@ def silo_fill(
     centred, ``band_height`` below the top. ``dt`` "auto" takes the guard's Δt (velocity
     Verlet) or the thesis's Δt (verbatim), snapped to divide ``sample_every``.
     """
-    _check_range("angle", angle, 0.0, 90.0)
-    if angle >= 90.0:
-        raise ValueError(f"angle = {angle}: allowed (0, 90) degrees from the horizontal")
     _check_range("rate", rate, 0.0, 1e6)
     _check_range("t_end", t_end, 0.0, 1e7)
     _check_range("sample_every", sample_every, 0.0, t_end)

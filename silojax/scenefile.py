@@ -75,6 +75,20 @@ _TOP = {"scene", "contact", "wall_contact", "walls", "silo", "particles", "parti
         "neighbors", "output", "inlet"}
 
 
+def size_mix_config(key: str, c: dict):
+    """``radius`` (a number or a list) and ``fraction`` (one weight per radius, default
+    equal) of a particle block or an inlet, validated: (radii, fractions)."""
+    num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
+    radii = c["radius"] if isinstance(c["radius"], list) else [c["radius"]]
+    if not radii or not all(num(r) and r > 0 for r in radii):
+        raise SceneError(f"{key}.radius = {c['radius']!r}: must be a positive number or a list of them")
+    frac = c["fraction"] if c["fraction"] is not None else [1.0 / len(radii)] * len(radii)
+    if (not isinstance(frac, list) or len(frac) != len(radii)
+            or not all(num(f) and f >= 0 for f in frac) or sum(frac) <= 0):
+        raise SceneError(f"{key}.fraction = {c['fraction']!r}: must be {len(radii)} non-negative numbers")
+    return radii, frac
+
+
 def block_particles(i: int, c: dict) -> list[dict]:
     """``[[particle_blocks]]``: ``count`` discs on a square lattice in the box lower..upper,
     filled row by row from the bottom, radii drawn from ``radius`` (a number or a list)
@@ -86,14 +100,7 @@ def block_particles(i: int, c: dict) -> list[dict]:
     lo, hi = c["lower"], c["upper"]
     if not (lo[0] < hi[0] and lo[1] < hi[1]):
         raise SceneError(f"{key}: lower = {lo} must be below and left of upper = {hi}")
-    radii = c["radius"] if isinstance(c["radius"], list) else [c["radius"]]
-    if not radii or not all(isinstance(r, (int, float)) and r > 0 for r in radii):
-        raise SceneError(f"{key}.radius = {c['radius']!r}: must be a positive number or a list of them")
-    frac = c["fraction"] if c["fraction"] is not None else [1.0 / len(radii)] * len(radii)
-    if (not isinstance(frac, list) or len(frac) != len(radii)
-            or not all(isinstance(f, (int, float)) and not isinstance(f, bool) and f >= 0 for f in frac)
-            or sum(frac) <= 0):
-        raise SceneError(f"{key}.fraction = {c['fraction']!r}: must be {len(radii)} non-negative numbers")
+    radii, frac = size_mix_config(key, c)
     from .scenes import lattice_discs
 
     try:
@@ -331,13 +338,7 @@ def _inlet_config(c: dict) -> dict:
         raise SceneError(f"inlet: lower = {c['lower']} must be below and left of upper = {c['upper']}")
     if not c["t_stop"] > c["t_start"]:
         raise SceneError(f"inlet.t_stop = {c['t_stop']} must be after inlet.t_start = {c['t_start']}")
-    radii = c["radius"] if isinstance(c["radius"], list) else [c["radius"]]
-    if not radii or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and r > 0 for r in radii):
-        raise SceneError(f"inlet.radius = {c['radius']!r}: must be a positive number or a list of them")
-    frac = c["fraction"] if c["fraction"] is not None else [1.0 / len(radii)] * len(radii)
-    if (not isinstance(frac, list) or len(frac) != len(radii) or sum(frac) <= 0
-            or not all(isinstance(f, (int, float)) and not isinstance(f, bool) and f >= 0 for f in frac)):
-        raise SceneError(f"inlet.fraction = {c['fraction']!r}: must be {len(radii)} non-negative numbers")
+    radii, frac = size_mix_config("inlet", c)
     return dict(c, radius=[float(r) for r in radii], fraction=[float(f) for f in frac])
 
 
