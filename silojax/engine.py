@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import contact, inlet, integrate, neighbors
+from . import contact, discharge, inlet, integrate, neighbors
 from .model import Params, Scene, State, layout, real_dtype
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
@@ -81,7 +81,10 @@ def _wall_overlap(params: Params, st: State, x, y):
     px, py, s = contact.closest_point_xy(x, y, a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
     nx, ny, dist = contact.frame_xy(x - px, y - py)
     delta = st.radius[:, None] - dist
-    return s, nx, ny, dist, delta, st.active[:, None] & (delta > 0) & (dist > 0)
+    touch = st.active[:, None] & (delta > 0) & (dist > 0)
+    if params.wall_on is not None:  # an open gate takes no part
+        touch = touch & params.wall_on[None, :]
+    return s, nx, ny, dist, delta, touch
 
 
 def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
@@ -259,6 +262,8 @@ class StepFunctions(NamedTuple):
     step: Callable
     inlet_due: Callable  # state -> bool (False without an inlet)
     insert: Callable  # (params, state) -> state (identity without an inlet)
+    outlet_due: Callable  # state -> bool (False without an open outlet)
+    outlet: Callable  # (params, state) -> state: removal / re-entry (identity without)
 
 
 @functools.lru_cache(maxsize=64)
@@ -332,15 +337,23 @@ def make_step(scene: Scene) -> StepFunctions:
     def insert(params: Params, st: State):
         return inlet.insert(scene, params, st) if scene.has_inlet else st
 
+    def outlet_due(st: State):
+        return discharge.due(scene, st) if scene.has_outlet else jnp.asarray(False)
+
+    def outlet(params: Params, st: State):
+        return discharge.block(scene, params, st) if scene.has_outlet else st
+
     def step(params: Params, st: State):
         st = jax.lax.cond(needs_rebuild(st), rebuild, lambda s: s, st)
         st = advance(params, st)
         if scene.has_inlet:
             # inserted discs left their parking spots, so the next step rebuilds the list
             st = jax.lax.cond(inlet_due(st), lambda s: insert(params, s), lambda s: s, st)
+        if scene.has_outlet:
+            st = jax.lax.cond(outlet_due(st), lambda s: outlet(params, s), lambda s: s, st)
         return st
 
-    return StepFunctions(needs_rebuild, rebuild, advance, step, inlet_due, insert)
+    return StepFunctions(needs_rebuild, rebuild, advance, step, inlet_due, insert, outlet_due, outlet)
 
 
 # --------------------------------------------------------------------------- set-up
@@ -418,6 +431,7 @@ def init_state(
         fail_code=jnp.zeros((), jnp.int32), fail_step=jnp.zeros_like(step0),
         fail_particle=jnp.zeros((), jnp.int32),
         inlet=inlet.init_state(np.asarray(act), inlet_seed, dt_) if scene.has_inlet else None,
+        outlet=discharge.init_state(n, inlet_seed, dt_) if scene.has_outlet else None,
     )
     dyn = DEMDynamics(scene, params, st)
     # The first force evaluation must not count as a step of tangential history: its
@@ -455,9 +469,10 @@ def make_scene(
 
 
 def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=None,
-                inlet_params=None) -> Params:
+                inlet_params=None, outlet_params=None, wall_on=None) -> Params:
     """Traced parameters; ``inlet_params`` (``silojax.inlet.make_params``) when the scene
-    has an inlet."""
+    has an inlet, ``outlet_params`` (``silojax.discharge.make_params``) when it has an open
+    outlet; ``wall_on`` [W] bool marks the walls that take part (default all)."""
     dt_ = real_dtype(scene)
     if scene.has_inlet != (inlet_params is not None):
         raise ValueError("inlet parameters are needed exactly when the scene has an inlet "
@@ -465,8 +480,19 @@ def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=
     wa = jnp.zeros((0, 2), dt_) if wall_a is None else jnp.asarray(wall_a, dt_).reshape(-1, 2)
     wb = jnp.zeros((0, 2), dt_) if wall_b is None else jnp.asarray(wall_b, dt_).reshape(-1, 2)
     cast = lambda law: jax.tree.map(lambda a: jnp.asarray(a, dt_), law)  # noqa: E731
+    if scene.has_outlet != (outlet_params is not None):
+        raise ValueError("outlet parameters are needed exactly when the scene has an open outlet "
+                         f"(scene.outlet_every = {scene.outlet_every})")
     ip = None if inlet_params is None else jax.tree.map(lambda a: jnp.asarray(a, dt_), inlet_params)
-    return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb, ip)
+    op = None if outlet_params is None else outlet_params.replace(
+        y_cut=jnp.asarray(outlet_params.y_cut, dt_), lower=jnp.asarray(outlet_params.lower, dt_),
+        upper=jnp.asarray(outlet_params.upper, dt_), velocity=jnp.asarray(outlet_params.velocity, dt_))
+    on = None
+    if wall_on is not None:
+        on = jnp.asarray(wall_on, bool).reshape(-1)
+        if on.shape[0] != wa.shape[0]:
+            raise ValueError(f"wall_on has {on.shape[0]} entries for {wa.shape[0]} walls")
+    return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb, ip, op, on)
 
 
 # --------------------------------------------------------------------------- energies

@@ -117,6 +117,44 @@ def target_volume(params: InletParams, t):
     return params.rate * jnp.clip(t - params.t_start, 0.0, params.t_stop - params.t_start)
 
 
+def band_point(lower, upper, r, u01):
+    """A centre in the band [lower, upper] for a disc of radius r lying wholly inside it,
+    from two uniform numbers ``u01``."""
+    lo, hi = lower + r, upper - r
+    return lo + u01 * jnp.maximum(hi - lo, 0.0)
+
+
+def is_free(params, pos, active, radius, cand, r):
+    """Whether a disc of radius r at ``cand`` touches no active particle and no wall (an
+    insertion there creates no overlap)."""
+    d2 = jnp.sum((pos - cand) ** 2, -1)
+    free = jnp.all(~active | (d2 > (r + radius) ** 2))
+    a, b = params.wall_a, params.wall_b
+    if a.shape[0]:
+        px, py, _ = contact.closest_point_xy(cand[0], cand[1], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+        clear = (cand[0] - px) ** 2 + (cand[1] - py) ** 2 > r**2
+        if params.wall_on is not None:
+            clear = clear | ~params.wall_on
+        free = free & jnp.all(clear)
+    return free
+
+
+def place(scene, mass, gravity, integ, k, cand, velocity, ok):
+    """Integrator state with slot k put at ``cand`` moving at ``velocity`` where ``ok``; its
+    force is its weight alone (it touches nothing) and its previous levels are consistent."""
+    z = jnp.zeros((1,), cand.dtype)
+    q_new = jnp.concatenate([cand, z])
+    u_new = jnp.concatenate([velocity, z])
+    f_new = jnp.concatenate([mass[k] * gravity, z])
+
+    def put(x, v):
+        return x.at[k].set(jnp.where(ok, v, x[k]))
+
+    return integ.replace(q=put(integ.q, q_new), u=put(integ.u, u_new), f=put(integ.f, f_new),
+                         q_prev=put(integ.q_prev, q_new - scene.dt * u_new),
+                         u_prev=put(integ.u_prev, u_new - scene.dt * f_new / mass[k]))
+
+
 def insert(scene, params, st):
     """One attempt block: accrue Q Δt_b, then up to ``scene.inlet_tries`` insertions."""
     ip, ins = params.inlet, st.inlet
@@ -128,7 +166,6 @@ def insert(scene, params, st):
     key, sub = jax.random.split(ins.key)
     draws = jax.random.uniform(sub, (scene.inlet_tries, 2), dtype=st.radius.dtype)
     R = st.radius
-    a, b = params.wall_a, params.wall_b
     vol_all = particle_volume(scene, R)
     g = params.gravity
 
@@ -137,27 +174,12 @@ def insert(scene, params, st):
         k = jnp.minimum(nxt, n - 1)
         r = R[k]
         want = (nxt < n) & (owed >= vol_all[k])
-        lo, hi = ip.lower + r, ip.upper - r
-        cand = lo + draws[j] * jnp.maximum(hi - lo, 0.0)
-        d2 = jnp.sum((integ.q[:, :2] - cand) ** 2, -1)
-        free = jnp.all(~active | (d2 > (r + R) ** 2))
-        if a.shape[0]:
-            px, py, _ = contact.closest_point_xy(cand[0], cand[1], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
-            free = free & jnp.all((cand[0] - px) ** 2 + (cand[1] - py) ** 2 > r**2)
-        ok = want & free
-        q_new = jnp.concatenate([cand, jnp.zeros((1,), cand.dtype)])
-        u_new = jnp.concatenate([ip.velocity, jnp.zeros((1,), cand.dtype)])
-        f_new = jnp.concatenate([st.mass[k] * g, jnp.zeros((1,), cand.dtype)])  # touches nothing
-
-        def put(x, v):
-            return x.at[k].set(jnp.where(ok, v, x[k]))
-
-        integ = integ.replace(q=put(integ.q, q_new), u=put(integ.u, u_new), f=put(integ.f, f_new),
-                              q_prev=put(integ.q_prev, q_new - scene.dt * u_new),
-                              u_prev=put(integ.u_prev, u_new - scene.dt * f_new / st.mass[k]))
+        cand = band_point(ip.lower, ip.upper, r, draws[j])
+        ok = want & is_free(params, integ.q[:, :2], active, R, cand, r)
+        integ = place(scene, st.mass, g, integ, k, cand, ip.velocity, ok)
         active = active.at[k].set(active[k] | ok)
         v = jnp.where(ok, vol_all[k], 0.0)
-        return (integ, active, owed - v, nxt + ok, count + ok, vol_in + v, failed + (want & ~free))
+        return (integ, active, owed - v, nxt + ok, count + ok, vol_in + v, failed + (want & ~ok))
 
     c0 = (st.integ, st.active, owed, ins.next, ins.inserted, ins.inserted_volume, ins.failed_attempts)
     integ, active, owed, nxt, count, vol_in, failed = jax.lax.fori_loop(0, scene.inlet_tries, attempt, c0)

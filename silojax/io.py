@@ -175,7 +175,7 @@ def _series(f) -> dict:
     return out
 
 
-SERIES_GROUPS = ("particles", "energy", "counts", "inlet", "bed")  # per-sample groups
+SERIES_GROUPS = ("particles", "energy", "counts", "inlet", "bed", "outlet")  # per-sample groups
 SERIES_WALL_KEYS = ("normal_force", "tangential_force", "force", "pressure", "shear_stress")
 
 
@@ -241,7 +241,29 @@ def save_checkpoint(path, leaves: dict, meta: dict):
     os.replace(tmp, path)
 
 
+def save_state_h5(path, leaves: dict, meta: dict, extra: dict | None = None):
+    """A checkpoint as HDF5 (atomic): the state's arrays under ``state/`` (by their pytree
+    path), ``meta`` as a JSON attribute, and ``extra`` datasets for readers without silojax."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp, f = _atomic_h5(path)
+    with f:
+        f.attrs["meta"] = json.dumps(meta)
+        g = f.create_group("state")
+        for k, v in leaves.items():
+            g.create_dataset(k.replace("/", "|"), data=np.asarray(v))
+        for k, v in (extra or {}).items():
+            f.create_dataset(k, data=np.asarray(v), compression="gzip")
+    os.replace(tmp, path)
+
+
 def load_checkpoint(path):
+    """(leaves, meta) of a checkpoint: .npz (``save_checkpoint``) or .h5 (``save_state_h5``)."""
+    if Path(path).suffix in (".h5", ".hdf5"):
+        with h5py.File(path, "r") as f:
+            meta = json.loads(f.attrs["meta"])
+            leaves = {k.replace("|", "/"): f["state"][k][()] for k in f["state"]}
+        return leaves, meta
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["__meta__"]))
         leaves = {k: z[k] for k in z.files if k != "__meta__"}

@@ -60,6 +60,10 @@ class Scene:
     inlet_every: int = 0
     inlet_tries: int = 8
     inlet_blocked: str = "throttle"
+    # open outlet (silojax.discharge): a removal / re-entry block every ``outlet_every``
+    # steps (0: no outlet), at most ``outlet_tries`` re-entries per block
+    outlet_every: int = 0
+    outlet_tries: int = 4
 
     @property
     def n_walls(self) -> int:
@@ -73,12 +77,19 @@ class Scene:
     def has_inlet(self) -> bool:
         return self.inlet_every > 0
 
+    @property
+    def has_outlet(self) -> bool:
+        return self.outlet_every > 0
+
     def __post_init__(self):
         if self.inlet_blocked not in ("throttle", "stop"):
             raise ValueError(f"scene.inlet_blocked = {self.inlet_blocked!r}: allowed ['throttle', 'stop']")
         if self.inlet_every < 0 or self.inlet_tries < 1:
             raise ValueError(f"scene.inlet_every = {self.inlet_every}, inlet_tries = {self.inlet_tries}: "
                              "allowed inlet_every >= 0 (0 = no inlet), inlet_tries >= 1")
+        if self.outlet_every < 0 or self.outlet_tries < 1:
+            raise ValueError(f"scene.outlet_every = {self.outlet_every}, outlet_tries = {self.outlet_tries}: "
+                             "allowed outlet_every >= 0 (0 = no outlet), outlet_tries >= 1")
         if self.limit_damping and self.integrator == "implicit-dashpot":
             raise ValueError("scene.limit_damping = true is not available with integrator = "
                              "'implicit-dashpot' (the implicit dashpot may pull); use one or the other")
@@ -95,6 +106,8 @@ class Params:
     wall_a: jnp.ndarray  # [W, 2] m
     wall_b: jnp.ndarray  # [W, 2] m
     inlet: object = None  # silojax.inlet.InletParams when the scene has an inlet
+    outlet: object = None  # silojax.discharge.OutletParams when the scene has an open outlet
+    wall_on: object = None  # [W] bool: walls that take part (an open gate is off); None: all
 
 
 @pytree_dataclass
@@ -124,6 +137,7 @@ class State:
     fail_step: jnp.ndarray
     fail_particle: jnp.ndarray
     inlet: object = None  # silojax.inlet.InletState when the scene has an inlet
+    outlet: object = None  # silojax.discharge.OutletState when the scene has an open outlet
 
     @property
     def position(self):

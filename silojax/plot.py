@@ -143,6 +143,8 @@ def _label(d) -> str:
         parts.append(f"α = {sc['silo']['angle']:g}°")
     if "inlet" in sc:
         parts.append(f"Q = {sc['inlet'].get('rate_ml_s', sc['inlet'].get('rate')):g} ml/s")
+    if "discharge" in sc:
+        parts.append(f"D = {sc['silo']['outlet']:g} m, {sc['discharge']['mode']}")
     if "variant" in sc:
         parts.append(sc["variant"])
     return ", ".join(parts)
@@ -161,6 +163,183 @@ def compare_cd(paths, out: Path) -> Path:
     cd_pressure(ax, runs)
     ax.set_title("average over each run")
     return _save(fig, out)
+
+
+# ------------------------------------------------------------------- discharge
+THESIS_DISCHARGE_TIMES = (0.0, 20.0, 60.0, 100.0)  # Figs 4.11–4.14, 4.21–4.23
+LAYER_COLOURS = {0: (0.62, 0.62, 0.62), 1: (0.20, 0.62, 0.25), -1: (0.95, 0.55, 0.10)}  # grey, green, re-entered
+
+
+def _is_discharge(d) -> bool:
+    return d["scene"].get("preset") == "silo-discharge" or "outlet/removed" in d
+
+
+def layer_colours(layer):
+    return np.array([LAYER_COLOURS.get(int(k), (0.3, 0.3, 0.8)) for k in np.asarray(layer)])
+
+
+def draw_layers(ax, pos, rad, active, layer, walls=None, highlight=None):
+    """Particles in their band colours (grey/green; re-entered orange); ``highlight``: disc
+    indices drawn red (an arch)."""
+    plt, PatchCollection, Circle = _mpl()
+    sel = np.flatnonzero(np.asarray(active, bool))
+    col = layer_colours(np.asarray(layer)[sel])
+    if highlight:
+        hl = np.isin(sel, highlight)
+        col[hl] = (0.85, 0.1, 0.1)
+    pc = PatchCollection([Circle(pos[i], rad[i]) for i in sel], facecolors=col, lw=0)
+    ax.add_collection(pc)
+    if walls is not None:
+        for k, (a, b) in enumerate(zip(*walls)):
+            ax.plot([a[0], b[0]], [a[1], b[1]], "k-", lw=1.5)
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+
+
+def _silo_limits(ax, walls, top=None):
+    lo = np.minimum(walls[0].min(0), walls[1].min(0))
+    hi = np.maximum(walls[0].max(0), walls[1].max(0))
+    ax.set_xlim(lo[0] - 0.01, hi[0] + 0.01)
+    ax.set_ylim(lo[1] - 0.03, (top or hi[1]) + 0.01)
+
+
+def discharge_times(t_end: float, times=THESIS_DISCHARGE_TIMES):
+    """The thesis's snapshot times, scaled into a run shorter than 100 s."""
+    return times if t_end >= times[-1] else tuple(np.asarray(times) / times[-1] * t_end)
+
+
+def discharge_pattern(ax_row, d, times, walls):
+    t = d["time"]
+    for ax, i in zip(ax_row, _nearest(t, times)):
+        draw_layers(ax, d["particles/position"][i], d["particles/radius"][i], d["particles/active"][i],
+                    d["particles/layer"][i], walls)
+        ax.set_title(f"t = {t[i]:.3g} s, {int(d['counts/active'][i])} in the silo", fontsize=9)
+        _silo_limits(ax, walls)
+        ax.set_xlabel("x (m)")
+    ax_row[0].set_ylabel("y (m)")
+
+
+def field_axes(axs, d, fields, zones, walls):
+    """Velocity quiver (Fig 4.24), angular velocity (4.25) and flow zones (4.18)."""
+    from matplotlib.colors import ListedColormap
+
+    from .flow import ZONES
+
+    x, y, u, v = fields["x"], fields["y"], fields["u"], fields["v"]
+    sp = np.hypot(u, v)
+    ax = axs[0]
+    q = ax.quiver(x, y, u, v, sp, cmap="viridis", scale_units="xy", angles="xy",
+                  scale=np.nanmax(sp) / (0.9 * (x[0, 1] - x[0, 0])) if np.isfinite(sp).any() and np.nanmax(sp) > 0 else 1)
+    plt, _, _ = _mpl()
+    plt.colorbar(q, ax=ax, label="speed (m/s)", shrink=0.7)
+    ax.set_title(f"mean velocity, {fields['t0']:.3g}–{fields['t1']:.3g} s", fontsize=9)
+    ax = axs[1]
+    w = fields["omega"]
+    lim = np.nanpercentile(np.abs(w), 98) if np.isfinite(w).any() else 1.0
+    im = ax.pcolormesh(x, y, w, cmap="RdBu_r", vmin=-lim, vmax=lim, shading="nearest")
+    plt.colorbar(im, ax=ax, label="mean angular velocity (rad/s, + anticlockwise)", shrink=0.7)
+    ax.set_title("particle rotation", fontsize=9)
+    ax = axs[2]
+    z = np.where(zones["zone"] < 0, np.nan, zones["zone"])
+    cmap = ListedColormap(["0.35", "#9ecae1", "#fdae6b", "#e6550d"])
+    im = ax.pcolormesh(x, y, z, cmap=cmap, vmin=-0.5, vmax=3.5, shading="nearest")
+    cb = plt.colorbar(im, ax=ax, ticks=range(4), shrink=0.7)
+    cb.ax.set_yticklabels(ZONES)
+    ax.set_title(f"flow zones (plug speed {zones['plug_speed'] * 1e3:.3g} mm/s)", fontsize=9)
+    for ax in axs:
+        for a, b in zip(*walls):
+            ax.plot([a[0], b[0]], [a[1], b[1]], "k-", lw=1.5)
+        ax.set_aspect("equal")
+        _silo_limits(ax, walls, float(np.nanmax(np.where(np.isfinite(u), y, np.nan))) + 0.03)
+        ax.set_xlabel("x (m)")
+
+
+def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
+    """The discharge figures of one run: band pattern (Figs 4.11–4.14, 4.21–4.23), rate,
+    fields and zones (4.18, 4.24, 4.25), pressure (4.19/4.26, 4.20/4.27) and an arch (4.16)."""
+    from . import flow
+    from .sensors import cd_bins
+
+    plt, _, _ = _mpl()
+    t = d["time"]
+    walls = (d["walls/a"], d["walls/b"])
+    mode = d["scene"].get("mode", "")
+    written = []
+    if "particles/position" in d:
+        span = np.ptp(np.concatenate(walls), axis=0)
+        fig, axs = plt.subplots(1, 4, figsize=(12, 3.0 * span[1] / span[0] + 1.2), squeeze=False)
+        discharge_pattern(axs[0], d, discharge_times(float(t[-1])), walls)
+        fig.suptitle(f"{mode} mass-flow discharge, {_label(d)} (grey/green bands at t = 0"
+                     + ("; orange: re-entered" if mode == "constant" else "") + ")")
+        written.append(_save(fig, outdir / f"{stem}_pattern.png"))
+    fig, axs = plt.subplots(1, 3, figsize=(16, 4.3))
+    s = flow.discharge_series(d)
+    ax = axs[0]
+    ax.plot(t, s["removed_mass"], "k-", label="discharged mass (kg)")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("discharged mass (kg)")
+    try:
+        sr = flow.steady_rate(d)
+        t0, t1 = sr["window_s"]
+        ax.plot([t0, t1], np.interp([t0, t1], t, s["removed_mass"]), "r--", lw=2,
+                label=f"steady {sr['rate_kg_s']:.3g} kg/s ({sr['rate_particles_s']:.0f} /s)")
+    except ValueError:
+        pass
+    ax2 = ax.twinx()
+    ax2.plot(t, s["in_silo"], "C1-", label="particles in the silo")
+    ax2.set_ylabel("particles in the silo", color="C1")
+    ax.legend(loc="center right", fontsize=8)
+    ax.set_title("discharge")
+    segs = [k for k in THESIS_SEGMENTS if k <= len(cd_bins(d))]
+    segment_pressure(axs[1], d, segs)
+    axs[1].set_title("pressure on hopper segments (Figs 4.19, 4.26)")
+    horizon = 90.0 if mode != "constant" else 100.0
+    cd_pressure(axs[2], [(f"0–{min(horizon, float(t[-1])):.3g} s", d)], 0.0, horizon)
+    axs[2].set_title("average along C→D (Figs 4.20, 4.27)")
+    written.append(_save(fig, outdir / f"{stem}_pressure.png"))
+    if "particles/position" in d and len(t) > 2:
+        moving = float(t[-1]) if mode == "constant" else float(flow.steady_rate(d)["window_s"][1]) \
+            if _has_steady(d) else float(t[-1])
+        f = flow.grid_fields(d, 0.0, moving, cell=_cell(d))
+        z = flow.classify_zones(f)
+        span = np.ptp(np.concatenate(walls), axis=0)
+        fig, axs = plt.subplots(1, 3, figsize=(15, 2.6 * span[1] / span[0] + 1.0))
+        field_axes(axs, d, f, z, walls)
+        written.append(_save(fig, outdir / f"{stem}_fields.png"))
+    if "outlet/last_exit" in d and "particles/position" in d:
+        rep = flow.arch_report(d)
+        if rep["arched"] and rep["remaining"]:
+            fig, ax = plt.subplots(figsize=(5, 4))
+            i = len(t) - 1
+            draw_layers(ax, d["particles/position"][i], d["particles/radius"][i], d["particles/active"][i],
+                        d["particles/layer"][i], walls, highlight=rep["chain"])
+            c = np.asarray(rep["chain_positions"])
+            ax.plot(c[:, 0], c[:, 1], "r-", lw=1)
+            D = d["scene"]["silo"]["outlet"]
+            W = d["scene"]["silo"]["width"]
+            ax.set_xlim(W / 2 - 3 * D, W / 2 + 3 * D)
+            ax.set_ylim(-0.02, 4 * D)
+            ax.set_title(f"arch of {len(rep['chain'])} discs; flow stopped at t = {rep['t_arch']:.3g} s",
+                         fontsize=9)
+            written.append(_save(fig, outdir / f"{stem}_arch.png"))
+    return written
+
+
+def _has_steady(d) -> bool:
+    from .flow import steady_rate
+
+    try:
+        steady_rate(d)
+        return True
+    except ValueError:
+        return False
+
+
+def _cell(d) -> float:
+    """Grid cell of the fields: about 3 mean diameters, at least 8 cells across."""
+    W = d["scene"]["silo"]["width"]
+    r = float(np.mean(d["particles/radius"][0]))
+    return min(6 * r, W / 8)
 
 
 def plot_results(path, outdir=None) -> list[Path]:
@@ -204,7 +383,9 @@ def plot_results(path, outdir=None) -> list[Path]:
         axs[1].set_xlabel("t (s)")
         axs[1].set_ylabel("pressure on each bin (Pa)")
         written.append(_save(fig, outdir / f"{stem}_wall_pressure.png"))
-    if _is_silo(d) and "walls/pressure" in d and len(t):
+    if _is_discharge(d) and "walls/pressure" in d and len(t):
+        written += plot_discharge(d, outdir, stem)
+    elif _is_silo(d) and "walls/pressure" in d and len(t):
         written += plot_fill(d, outdir, stem)
     if "energy/kinetic_translational" in d and len(t):
         fig, ax = plt.subplots(figsize=(6, 4))

@@ -19,7 +19,9 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from . import engine, inlet, materials, silo, stability
@@ -70,6 +72,32 @@ def _check_range(name, v, lo, hi, open_lo=True):
     if not (isinstance(v, (int, float)) and math.isfinite(v) and ok):
         br = "(" if open_lo else "["
         raise ValueError(f"{name} = {v!r}: allowed {br}{lo}, {hi}]")
+
+
+def time_step(variant, dt, integrator, pp, pw, radii, thickness, sample_every, notes):
+    """(integrator, Δt, stability report) of a preset: the guard's Δt for velocity Verlet,
+    or for ``verbatim`` the thesis's Δt with the implicit dashpot when velocity Verlet is
+    unstable there (said in ``notes``); Δt snapped to divide ``sample_every``."""
+    masses = np.unique(np.round(SOYBEAN_DENSITY * np.pi * np.asarray(radii) ** 2 * thickness, 15))
+    if integrator is None:
+        integrator = "velocity-verlet"
+        if variant == "verbatim":
+            dt = THESIS_DT if dt == "auto" else dt
+            explicit = stability.stability_report("velocity-verlet", dt, pp, pw, masses)
+            if not explicit["stable"]:
+                integrator = "implicit-dashpot"
+                z = max(r.get("zeta", 0) for r in explicit["modes"])
+                notes.append(
+                    f"Table 4.1's dashpots are damping ratios up to zeta = {z:.3g}: velocity Verlet is "
+                    f"stable only below dt = {explicit['dt_stable']:.3g} s, not at the thesis's "
+                    f"{dt:.5g} s, so this preset takes the normal dashpot implicitly "
+                    "(integrator = implicit-dashpot), which is stable there.")
+    rep = stability.stability_report(integrator, dt, pp, pw, masses)
+    k = math.ceil(sample_every / rep["dt"] - 1e-9)
+    dt_used = sample_every / k
+    rep = stability.stability_report(integrator, dt_used, pp, pw, masses)
+    stability.check(rep)
+    return integrator, dt_used, rep
 
 
 def silo_fill(
@@ -124,26 +152,8 @@ def silo_fill(
         raise ValueError(str(e)) from None
     notes = []
     pp, pw = laws if laws is not None else contact_laws(variant)
-    masses = np.unique(np.round(SOYBEAN_DENSITY * np.pi * np.asarray(radii) ** 2 * thickness, 15))
-    if integrator is None:
-        integrator = "velocity-verlet"
-        if variant == "verbatim":
-            dt = THESIS_DT if dt == "auto" else dt
-            explicit = stability.stability_report("velocity-verlet", dt, pp, pw, masses)
-            if not explicit["stable"]:
-                integrator = "implicit-dashpot"
-                z = max(r.get("zeta", 0) for r in explicit["modes"])
-                notes.append(
-                    f"Table 4.1's dashpots are damping ratios up to zeta = {z:.3g}: velocity Verlet is "
-                    f"stable only below dt = {explicit['dt_stable']:.3g} s, not at the thesis's "
-                    f"{dt:.5g} s, so this preset takes the normal dashpot implicitly "
-                    "(integrator = implicit-dashpot), which is stable there.")
-    rep = stability.stability_report(integrator, dt, pp, pw, masses)
-    dt_used = rep["dt"]
-    k = math.ceil(sample_every / dt_used - 1e-9)
-    dt_used = sample_every / k
-    rep = stability.stability_report(integrator, dt_used, pp, pw, masses)
-    stability.check(rep)
+    integrator, dt_used, rep = time_step(variant, dt, integrator, pp, pw, radii, thickness,
+                                         sample_every, notes)
     a, b = silo.silo_walls(width, height, angle, outlet)
     a, b = np.asarray(a, float), np.asarray(b, float)
     bins = silo.wall_bins(*wall_segments)  # (vertical, hopper, gate)
@@ -198,6 +208,195 @@ def thesis_fill(angle: float = 45.0, rate: float = 32.0, variant: str = "verbati
     return silo_fill(angle, rate, variant=variant, **kw)
 
 
+@dataclass
+class DischargeSetup(PresetSetup):
+    """A discharge: the scene, its parameters with the gate open (``params``) and closed
+    (``params_closed``, for settling the bed), and where the settled bed is cached.
+    ``run`` makes or loads the bed, then discharges it."""
+
+    params_closed: object = None
+    bed_path: str | None = None
+    bed_config: dict | None = None
+    settle_time: float = 3.0
+    arch_window: float = 1.0
+    bed_state: object = None
+    bed_report: dict | None = None
+
+    def make_bed(self, progress: bool = True, log=print):
+        """The settled, colour-banded bed at t = 0 (from the cache when it is there)."""
+        if self.bed_state is not None:
+            return self.bed_state
+        from . import bed
+
+        path = Path(self.bed_path)
+        if path.exists():
+            st, meta = bed.load(path, self.state)
+            self.bed_report = meta["bed"]["settle"]
+            if log:
+                log(f"bed: {path} (settled in {self.bed_report['t_settle']:.3g} s simulated)")
+        else:
+            if log:
+                log(f"bed: settling {int(np.sum(np.asarray(self.state.active)))} discs in the closed silo "
+                    f"(at most {self.settle_time:g} s), to be cached in {path}")
+            st, rep = bed.settle(self.scene, self.params_closed, self.state, t_max=self.settle_time,
+                                 progress=progress, log=log, sample_every=self.sample_every)
+            st = st.replace(layer=jnp.asarray(bed.colour_bands(st.position, st.active, self.bed_config["band"])))
+            top = float(np.max(np.where(np.asarray(st.active), np.asarray(st.position[:, 1] + st.radius), -np.inf)))
+            rep["bed_top"] = top
+            band_low = float(self.params.outlet.lower[1])
+            if top > band_low:
+                raise ValueError(f"the settled bed reaches y = {top:.3g} m, into the re-entry band (from "
+                                 f"{band_low:.3g} m): fewer particles or a taller silo")
+            bed.save(path, self.scene, st, {"config": self.bed_config, "settle": rep})
+            self.bed_report = rep
+            if log:
+                log(f"bed: settled in {rep['t_settle']:.3g} s simulated ({rep['wall_time_s']:.0f} s), "
+                    f"top at {top:.3g} m; saved {path}")
+        self.bed_state = bed.restart(st)
+        return self.bed_state
+
+    def until(self):
+        """Ends a discharge when the silo is empty or nothing has left for ``arch_window``
+        seconds while discs remain in the hopper (an arch, or dead zones: ``flow.find_arch``
+        tells which)."""
+        h = float(self.config["silo"]["hopper_height"])
+        window = self.arch_window
+
+        def stop(st):
+            act = np.asarray(st.active)
+            if not act.any():
+                return "the silo is empty"
+            in_hopper = int(np.sum(act & (np.asarray(st.position[:, 1]) < h)))
+            quiet = float(st.time) - max(float(st.outlet.last_exit), 0.0)
+            if window > 0 and in_hopper and quiet >= window:
+                return (f"flow stopped: nothing left the silo for {quiet:.3g} s with {in_hopper} discs "
+                        "in the hopper")
+            return None
+
+        return stop
+
+    def run(self, out=None, **kw):
+        from . import runner
+
+        st = self.make_bed(progress=kw.get("progress", True), log=kw.get("log", print))
+        kw.setdefault("chunk_steps", 2000)
+        kw.setdefault("until", self.until())
+        kw.setdefault("record_start", True)
+        cfg = dict(self.config, bed=dict(self.bed_config, path=str(self.bed_path), settle=self.bed_report))
+        return runner.run(self.scene, self.params, st, self.t_end, sample_every=self.sample_every,
+                          out=out, scene_json=json.dumps(cfg), **kw)
+
+
+def silo_discharge(
+    angle: float = 30.0,
+    mode: str = "varied",
+    *,
+    outlet: float = 0.06,
+    width: float = 0.4,
+    height: float = 1.2,
+    n: int = 7500,
+    t_end: float = 100.0,
+    variant: str = "verbatim",
+    dt="auto",
+    integrator: str | None = None,
+    sample_every: float = 0.2,
+    radii=TABLE_4_1_RADII,
+    fractions=TABLE_4_1_FRACTIONS,
+    thickness: float = 7.5e-3,
+    dtype: str = "float64",
+    seed: int = 0,
+    skin: float = 1.5e-3,
+    band: float = 0.05,
+    reentry_height: float = 0.05,
+    outlet_interval: float = 1e-4,
+    outlet_tries: int = 4,
+    settle_time: float = 3.0,
+    arch_window: float = 1.0,
+    wall_segments: tuple = (10, 10, 10),
+    bed_cache=None,
+    neighbor: str = "auto",
+    laws=None,
+) -> DischargeSetup:
+    """Discharge of a settled bed of ``n`` discs through the outlet D = ``outlet`` (thesis
+    §4.3.2; see ``silojax.discharge`` and ``silojax.bed``). ``mode`` varied: what leaves is
+    gone; constant: it re-enters through a band ``reentry_height`` high at the top. A
+    particle has left when its centre is two largest diameters below the outlet. The bed is
+    cached under ``bed_cache`` (default ``results/beds``)."""
+    from . import bed, discharge
+
+    _check_range("t_end", t_end, 0.0, 1e7)
+    _check_range("sample_every", sample_every, 0.0, t_end)
+    _check_range("band", band, 0.0, height)
+    _check_range("reentry_height", reentry_height, 0.0, height)
+    if mode not in discharge.MODES:
+        raise ValueError(f"mode = {mode!r}: allowed {list(discharge.MODES)}")
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n = {n!r}: allowed integers >= 1")
+    if variant not in VARIANTS:
+        raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
+    R, species = inlet.size_mix(n, radii, fractions, seed)
+    try:
+        silo.check_geometry(width, height, angle, outlet, max_diameter=2 * max(radii))
+        silo.check_capacity(width, height - reentry_height, angle, outlet, R)
+    except silo.GeometryError as e:
+        raise ValueError(str(e)) from None
+    notes = []
+    pp, pw = laws if laws is not None else contact_laws(variant)
+    integrator, dt_used, rep = time_step(variant, dt, integrator, pp, pw, radii, thickness,
+                                         sample_every, notes)
+    a, b = silo.silo_walls(width, height, angle, outlet)
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    bins = silo.wall_bins(*wall_segments)
+    top = 1.5 * height
+    pos = bed.lattice_in_silo(R, width, height, angle, outlet, a, b, top=top)
+    y_cut = -4.0 * max(radii)
+    every = max(1, int(round(outlet_interval / dt_used)))
+    scene, park = engine.make_scene(
+        n, dt_used, radius=R, positions=pos, wall_a=a, wall_b=b, wall_bins=bins, neighbor=neighbor,
+        skin=skin, domain=((0.0, y_cut - 4 * max(radii)), (width, top)), integrator=integrator,
+        dtype=dtype, thickness=thickness, outlet_every=every, outlet_tries=outlet_tries)
+    from .model import real_dtype
+
+    lower, upper = (0.0, height - reentry_height), (width, height)
+    op = discharge.make_params(mode, y_cut, lower, upper, dtype=real_dtype(scene))
+    closed = engine.make_params(scene, pp, pw, (0.0, -9.81), a, b, outlet_params=op, wall_on=[True] * 5)
+    params = closed.replace(wall_on=jnp.asarray([True, True, False, True, True]))
+    state = engine.init_state(scene, params, pos, radius=R, density=SOYBEAN_DENSITY, species=species,
+                              park=park, inlet_seed=seed, neighbor_slots=10)
+    h = 0.5 * (width - outlet) * math.tan(math.radians(angle))
+    bed_config = {"n": n, "seed": seed, "silo": [width, height, angle, outlet], "radii": list(radii),
+                  "fractions": list(fractions), "thickness": thickness, "variant": variant,
+                  "contact": _law_dict(pp), "wall_contact": _law_dict(pw), "dt": dt_used,
+                  "integrator": integrator, "dtype": dtype, "band": band, "v_settle": bed.V_SETTLE,
+                  "lattice_gap": bed.LATTICE_GAP, "skin": skin}
+    cache = Path(bed_cache) if bed_cache is not None else Path("results") / "beds"
+    bed_path = cache / f"bed_a{angle:g}_D{outlet:g}_n{n}_{variant}_{bed.key(bed_config)}.h5"
+    config = {
+        "preset": "silo-discharge", "variant": variant, "mode": mode,
+        "silo": {"width": width, "height": height, "angle": angle, "outlet": outlet, "gate": False,
+                 "hopper_height": h},
+        "discharge": {"mode": mode, "y_cut": y_cut, "reentry_lower": list(lower), "reentry_upper": list(upper),
+                      "count": n, "arch_window": arch_window, "reentered_colour": discharge.REENTERED},
+        "scene": {"t_end": t_end, "dt_used": dt_used, "integrator": integrator, "dtype": dtype,
+                  "thickness": thickness, "density": SOYBEAN_DENSITY},
+        "contact": _law_dict(pp), "wall_contact": _law_dict(pw),
+        "walls": [{"start": a[i].tolist(), "end": b[i].tolist(), "segments": bins[i],
+                   "name": silo.WALL_NAMES[i]} for i in range(5)],
+        "output": {"every": sample_every},
+        "notes": notes,
+    }
+    return DischargeSetup(scene, params, state, t_end, sample_every, config, rep, notes,
+                          params_closed=closed, bed_path=str(bed_path), bed_config=bed_config,
+                          settle_time=settle_time, arch_window=arch_window)
+
+
+def thesis_discharge(angle: float = 30.0, mode: str = "varied", outlet: float = 0.06,
+                     variant: str = "verbatim", **kw) -> DischargeSetup:
+    """Thesis §4.3.2: α ∈ {15, 30, 45, 60}° (varied) and {30, 45, 60}° (constant), D = 0.06 m
+    (0.04 m at 15° for the arch), 7,500 particles, 0–100 s."""
+    return silo_discharge(angle, mode, outlet=outlet, variant=variant, **kw)
+
+
 PRESETS = {
     "thesis-fill": {
         "build": thesis_fill,
@@ -210,6 +409,18 @@ PRESETS = {
                     "outlet": "outlet (gate) width D, m (0.08)",
                     "n": "particles to insert (7500)", "t_end": "end time, s (130)",
                     "every": "output interval, s (0.2, as the thesis)"},
+    },
+    "thesis-discharge": {
+        "build": thesis_discharge,
+        "summary": "thesis §4.3.2: discharge a settled bed of 7,500 soybeans (made and cached on first "
+                   "use) through the outlet; varied or constant mass-flow; colour bands, wall pressure, "
+                   "discharge rate, arch detection",
+        "options": {"angle": "bottom angle from the horizontal, degrees (thesis: 15, 30, 45, 60)",
+                    "mode": "varied (what leaves is gone) | constant (it re-enters at the top)",
+                    "outlet": "outlet width D, m (thesis: 0.06; 0.04 at 15 degrees for the arch)",
+                    "variant": "verbatim | fast (as thesis-fill)",
+                    "n": "particles in the bed (7500)", "t_end": "end time, s (100)",
+                    "every": "output interval, s (0.2)"},
     },
 }
 

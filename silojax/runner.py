@@ -47,6 +47,7 @@ class RunResult:
     steps: int = 0
     reallocations: int = 0
     report: dict | None = None
+    stopped: str | None = None  # why ``until`` ended the run early
 
     @property
     def particle_steps_per_second(self) -> float:
@@ -107,6 +108,14 @@ def sample_record(scene: Scene, params: Params, st: State, particles: bool = Tru
         rec.update({"inlet/inserted": ins.inserted, "inlet/inserted_volume": ins.inserted_volume,
                     "inlet/refused_volume": ins.refused_volume, "inlet/failed_attempts": ins.failed_attempts,
                     "inlet/target_volume": inlet.target_volume(ip, st.time)})
+    if scene.has_outlet:
+        os_, op = st.outlet, params.outlet
+        below = jnp.minimum(below, op.lower[1])
+        rec.update({"outlet/removed": os_.removed, "outlet/removed_mass": os_.removed_mass,
+                    "outlet/removed_volume": os_.removed_volume, "outlet/reentered": os_.reentered,
+                    "outlet/waiting": jnp.sum(os_.waiting.astype(jnp.int32)),
+                    "outlet/last_exit": os_.last_exit,
+                    "outlet/mass_in_silo": jnp.sum(jnp.where(st.active, st.mass, 0.0))})
     rec["bed/height"] = sensors.bed_height(st, below)
     for k, v in engine.energies(scene, params, st).items():
         rec[f"energy/{k}"] = v
@@ -152,12 +161,15 @@ def batched_steps_function(scene: Scene, n_steps: int):
     fns = engine.make_step(scene)
     vneeds, vrebuild, vadvance = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild), jax.vmap(fns.advance)
     vdue, vinsert = jax.vmap(fns.inlet_due), jax.vmap(fns.insert)
+    vodue, voutlet = jax.vmap(fns.outlet_due), jax.vmap(fns.outlet)
 
     def step(pb, sb):
         sb = jax.lax.cond(jnp.any(vneeds(sb)), vrebuild, lambda s: s, sb)
         sb = vadvance(pb, sb)
         if scene.has_inlet:  # members share the step count, so they share the decision
             sb = jax.lax.cond(jnp.any(vdue(sb)), lambda s: vinsert(pb, s), lambda s: s, sb)
+        if scene.has_outlet:
+            sb = jax.lax.cond(jnp.any(vodue(sb)), lambda s: voutlet(pb, s), lambda s: s, sb)
         return sb
 
     return jax.jit(lambda pb, sb: jax.lax.fori_loop(0, n_steps, lambda i, s: step(pb, s), sb))
@@ -240,13 +252,19 @@ def run(
     particles: bool = True,
     keep_samples: bool = True,
     scene_json: str | None = None,
+    until=None,
+    record_start: bool = False,
     log=print,
 ) -> RunResult:
     """Advance ``state`` to time ``t_end`` (s); see the module docstring.
 
     ``sample_every`` (s) is the output interval (wall forces are averaged over it);
     ``out`` an HDF5 path; ``checkpoint`` a .npz path written after every chunk; with
-    ``resume`` the run continues from that checkpoint and appends to ``out``.
+    ``resume`` the run continues from that checkpoint and appends to ``out``. ``until``
+    (state -> reason or None) is asked after every chunk; a reason ends the run early
+    (``RunResult.stopped``), e.g. a settled bed or an arch over the outlet. With
+    ``record_start`` the start state is the first sample (its wall forces: those the state
+    carries from its last interval).
     """
     rep = guard_report(scene, params, state)
     if guard:
@@ -285,9 +303,19 @@ def run(
                    desc="simulated", bar_format="{l_bar}{bar}| {n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]")
     collected: dict[str, list] = {}
     reallocs = 0
+    stopped = None
     t_wall = 0.0
     steps_done = 0
     done = 0
+    if record_start and not resume:
+        rec0 = jax.jit(functools.partial(sample_record, scene), static_argnames="particles")(
+            params, state, particles=particles)
+        rec0 = add_stresses({k: np.asarray(v)[None] for k, v in rec0.items()}, static, scene.thickness)
+        if writer is not None:
+            writer.append(rec0)
+        if keep_samples:
+            for k, v in rec0.items():
+                collected.setdefault(k, []).append(v)
     try:
         while done < n_samples:
             ns = min(per_chunk, n_samples - done)
@@ -339,6 +367,12 @@ def run(
                 bar.set_postfix_str(f"{steps_done / max(t_wall, 1e-9):.3g} steps/s, "
                                     f"{int(rec['counts/active'][-1])} particles, "
                                     f"{int(state.n_rebuilds)} rebuilds")
+            if until is not None:
+                stopped = until(state)
+                if stopped:
+                    if log:
+                        log(f"run ended at t = {float(state.time):.4g} s: {stopped}")
+                    break
     finally:
         if bar is not None:
             bar.close()
@@ -346,7 +380,8 @@ def run(
             writer.finalize()
     samples = {k: np.concatenate(v) for k, v in collected.items()}
     return RunResult(state=state, samples=samples, path=str(out) if out else None,
-                     wall_time=t_wall, steps=steps_done, reallocations=reallocs, report=rep)
+                     wall_time=t_wall, steps=steps_done, reallocations=reallocs, report=rep,
+                     stopped=stopped)
 
 
 def _inlet_check(scene, start, new, writer, checkpoint, log):

@@ -1,0 +1,142 @@
+"""The initial bed of a discharge (thesis §4.3.2: "an assembly of 7,500 particles rests on the
+base of the silo"): made by raining the discs into the closed silo and letting them settle,
+coloured in horizontal bands, and cached so every discharge of that silo starts from it.
+
+Making it:
+
+1. ``lattice_in_silo``: the discs start at rest on a triangular lattice filling the silo
+   from the gate up (pitch 1.03 × the largest diameter, no disc closer than its radius to a
+   wall), the sizes in random order. Above the walls' top the lattice goes on; those discs
+   fall in. This is a *rain fill*: all discs fall at once, a few centimetres to tens of
+   centimetres, instead of entering through the inlet at Q ml/s, which costs two hours
+   here for 7,500 discs (experiments/README.md) and would be needed again for every α and D.
+2. ``settle``: the gate closed, the bed is run until its rms speed is below ``v_settle``.
+3. ``colour_bands``: ``State.layer`` = alternating 0/1 (grey/green) in horizontal bands of
+   ``band`` metres measured up from the outlet, at t = 0 of the discharge.
+
+The cache is one HDF5 file per bed holding the whole settled state (tangential springs
+and neighbour table included, so the discharge continues it exactly) and, for reading
+without silojax, its particles under ``bed/``. Its name carries a hash of everything
+that shapes the bed; a bed made with other numbers is never reused.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import io
+
+LATTICE_GAP = 1.03  # lattice pitch / largest diameter
+BAND = 0.05  # m, height of one colour band (about 7 diameters)
+V_SETTLE = 5e-3  # m/s, rms speed of a settled bed
+
+
+def hopper_floor(x, width, angle, outlet):
+    """Height of the hopper wall under x (0 over the outlet), m."""
+    return np.maximum(0.0, np.abs(np.asarray(x) - 0.5 * width) - 0.5 * outlet) * math.tan(math.radians(angle))
+
+
+def _segment_distance(p, a, b):
+    ab = b - a
+    s = np.clip(np.einsum("nwk,wk->nw", p[:, None, :] - a[None], ab) / np.sum(ab * ab, 1), 0.0, 1.0)
+    c = a[None] + s[..., None] * ab[None]
+    return np.linalg.norm(p[:, None, :] - c, axis=-1)
+
+
+def lattice_in_silo(radius, width, height, angle, outlet, wall_a, wall_b, top=None):
+    """Centres [n, 2] for discs of radii ``radius`` (in slot order) on a triangular lattice
+    inside the silo, lowest rows first; raises ValueError when they do not fit below ``top``
+    (default 1.5 × height)."""
+    R = np.asarray(radius, float)
+    n = len(R)
+    rmax = float(R.max())
+    pitch = 2 * rmax * LATTICE_GAP
+    dy = pitch * math.sqrt(3) / 2
+    top = 1.5 * height if top is None else top
+    ys = np.arange(rmax * LATTICE_GAP, top, dy)
+    pts = []
+    for k, y in enumerate(ys):
+        xs = np.arange(rmax * LATTICE_GAP + (pitch / 2 if k % 2 else 0.0), width - rmax, pitch)
+        pts.append(np.stack([xs, np.full_like(xs, y)], 1))
+    p = np.concatenate(pts)
+    ok = p[:, 1] > hopper_floor(p[:, 0], width, angle, outlet)
+    ok &= np.all(_segment_distance(p, np.asarray(wall_a), np.asarray(wall_b)) > rmax * LATTICE_GAP, 1)
+    ok &= (p[:, 0] > rmax) & (p[:, 0] < width - rmax)
+    p = p[ok]
+    if len(p) < n:
+        raise ValueError(f"n = {n} discs do not fit on the starting lattice of the silo below y = {top:.3g} m "
+                         f"(room for {len(p)}); fewer discs, a wider or taller silo")
+    order = np.lexsort((p[:, 0], p[:, 1]))
+    return p[order[:n]]
+
+
+def colour_bands(position, active, band: float = BAND):
+    """Alternating colours 0/1 in horizontal bands of ``band`` m from y = 0 (thesis: grey, green)."""
+    y = np.asarray(position)[:, 1]
+    return np.where(np.asarray(active), np.floor(y / band).astype(np.int32) % 2, 0).astype(np.int32)
+
+
+def key(config: dict) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def rms_speed(st) -> float:
+    act = np.asarray(st.active)
+    v = np.asarray(st.velocity)[act]
+    return float(np.sqrt(np.mean(np.sum(v**2, 1)))) if len(v) else 0.0
+
+
+def settle(scene, params, state, *, t_max: float, v_settle: float = V_SETTLE, t_min: float = 0.2,
+           progress: bool = True, log=print, chunk_steps: int = 2000, sample_every=None):
+    """Run the closed silo until the rms speed is below ``v_settle`` (after ``t_min``) or
+    ``t_max``; returns (state, report). With the discharge's ``sample_every`` and
+    ``chunk_steps`` the settling reuses the discharge's compiled chunk."""
+    from . import runner
+
+    def settled(st):
+        if float(st.time) < t_min:
+            return None
+        v = rms_speed(st)
+        return f"bed settled (rms speed {v:.3g} m/s < {v_settle:g} m/s)" if v < v_settle else None
+
+    res = runner.run(scene, params, state, t_max, sample_every=sample_every or scene.dt * chunk_steps,
+                     progress=progress, keep_samples=False, chunk_steps=chunk_steps, until=settled, log=log)
+    rep = {"t_settle": float(res.state.time), "rms_speed": rms_speed(res.state),
+           "settled": res.stopped is not None, "wall_time_s": res.wall_time, "steps": res.steps}
+    if not rep["settled"] and log:
+        log(f"warning: the bed is still moving after {t_max:g} s (rms speed {rep['rms_speed']:.3g} m/s)")
+    return res.state, rep
+
+
+def save(path, scene, st, meta: dict) -> Path:
+    """The settled state (all of it) and its particles, in one HDF5 file, atomically."""
+    from . import runner
+
+    path = Path(path)
+    leaves = runner._leaves(st)
+    full = dict(runner.checkpoint_meta(scene, st, 0), bed=meta)
+    act = np.asarray(st.active)
+    extra = {"bed/position": np.asarray(st.position), "bed/radius": np.asarray(st.radius),
+             "bed/species": np.asarray(st.species), "bed/layer": np.asarray(st.layer), "bed/active": act}
+    io.save_state_h5(path, leaves, full, extra)
+    return path
+
+
+def load(path, template):
+    """(state, meta) of a bed saved by ``save``; ``template`` gives the state's structure."""
+    from . import runner
+
+    return runner.load_checkpoint(path, template)
+
+
+def restart(st):
+    """The settled state as the start of a discharge: clock and checks at zero (the wall
+    sensors keep the settled bed's last interval: the pressure at t = 0)."""
+    z = jnp.zeros_like(st.time)
+    return st.replace(time=z, step=jnp.zeros_like(st.step), max_overlap_seen=z,
+                      cg_residual=z, fail_code=jnp.zeros_like(st.fail_code))
