@@ -10,7 +10,8 @@ import sys
 from pathlib import Path
 
 
-PRESET_OPTIONS = ("angle", "rate", "variant", "outlet", "n", "t_end", "every", "dtype", "seed")
+PRESET_OPTIONS = ("angle", "rate", "mode", "variant", "outlet", "n", "t_end", "every", "dtype", "seed")
+COMMON_OPTIONS = ("dtype", "seed")
 
 
 def _load(path, args=None):
@@ -19,6 +20,11 @@ def _load(path, args=None):
 
     given = {k: getattr(args, k) for k in PRESET_OPTIONS if args is not None and getattr(args, k, None) is not None}
     if path in presets.PRESETS:
+        allowed = set(presets.PRESETS[path]["options"]) | set(COMMON_OPTIONS)
+        wrong = [k for k in given if k not in allowed]
+        if wrong:
+            raise SceneError(f"preset {path} takes no {', '.join('--' + k.replace('_', '-') for k in wrong)}; "
+                             f"its options: {', '.join('--' + k.replace('_', '-') for k in sorted(allowed))}")
         if "every" in given:
             given["sample_every"] = given.pop("every")
         try:
@@ -56,6 +62,13 @@ def cmd_info(args) -> int:
         print(f"  radius {r:.5g} m: {sel.sum()} particles, mass {m[sel][0]:.4e} kg, "
               f"inertia {np.asarray(st.inertia)[sel][0]:.4e} kg m^2")
     print(f"  t_end = {s.t_end} s, output every {s.sample_every} s, thickness {s.scene.thickness} m")
+    dc = getattr(s, "config", {}).get("discharge")
+    if dc:
+        from pathlib import Path as _P
+
+        cached = "cached" if _P(s.bed_path).exists() else "made and cached on the first run"
+        print(f"  discharge: {dc['mode']} mass-flow through D = {s.config['silo']['outlet']} m; a disc has left "
+              f"below y = {dc['y_cut']:.3g} m; initial bed {s.bed_path} ({cached})")
     ic = getattr(s, "config", {}).get("inlet")
     if ic:
         est = ic.get("estimate", ic)
@@ -93,6 +106,10 @@ def cmd_run(args) -> int:
     except (SimulationUnstable, InletBlocked) as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
+    if res.stopped:
+        print(f"ended early: {res.stopped}")
+    if getattr(s, "bed_path", None):
+        print(f"initial bed: {s.bed_path}")
     print(f"wrote {out} and {out.with_suffix('.xdmf')} (open the .xdmf in ParaView); "
           f"checkpoint {ck}")
     print(f"{res.steps} steps in {res.wall_time:.1f} s: {res.particle_steps_per_second:.3g} particle-steps/s")
@@ -117,6 +134,7 @@ def _preset_args(p):
     g = p.add_argument_group("preset options (see `silojax presets`)")
     g.add_argument("--angle", type=float, help="bottom angle from the horizontal, degrees")
     g.add_argument("--rate", type=float, help="inlet rate Q, ml/s of solid")
+    g.add_argument("--mode", help="discharge: varied | constant mass-flow")
     g.add_argument("--variant", help="contact variant: verbatim | fast")
     g.add_argument("--outlet", type=float, help="outlet width D, m")
     g.add_argument("-n", "--n", type=int, help="number of particles")

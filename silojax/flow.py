@@ -149,8 +149,12 @@ def arch_report(d: dict, sample: int = -1, window: float | None = None) -> dict:
 
 # --------------------------------------------------------------------------- fields
 def grid_fields(d: dict, t0: float = 0.0, t1: float = np.inf, cell: float = 0.02, bounds=None,
-                min_count: int = 3) -> dict:
-    """Time- and cell-averaged velocity (mass-weighted, m/s) and angular velocity (rad/s)."""
+                min_count: int = 3, bed_only: bool = True) -> dict:
+    """Time- and cell-averaged velocity (mass-weighted, m/s) and angular velocity (rad/s).
+
+    With ``bed_only`` only discs below the bed's top (``bed/height`` of each sample) count:
+    in a constant mass-flow silo the re-entered discs falling freely onto the bed are not
+    part of its flow."""
     t = d["time"]
     sel = np.flatnonzero((t >= t0) & (t <= t1))
     if not len(sel):
@@ -171,6 +175,9 @@ def grid_fields(d: dict, t0: float = 0.0, t1: float = np.inf, cell: float = 0.02
         p, v = d["particles/position"][s][act], d["particles/velocity"][s][act]
         w = d["particles/angular_velocity"][s][act]
         m = d["particles/radius"][s][act] ** 2  # mass ∝ r² (one density)
+        if bed_only and "bed/height" in d and d["bed/height"][s] > 0:
+            below = p[:, 1] <= d["bed/height"][s]
+            p, v, w, m = p[below], v[below], w[below], m[below]
         ix = np.clip(np.searchsorted(ex, p[:, 0]) - 1, 0, nx - 1)
         iy = np.searchsorted(ey, p[:, 1]) - 1
         ok = (iy >= 0) & (iy < ny)

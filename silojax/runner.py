@@ -48,11 +48,12 @@ class RunResult:
     reallocations: int = 0
     report: dict | None = None
     stopped: str | None = None  # why ``until`` ended the run early
+    particle_steps: float = 0.0  # Σ over chunks of steps × active particles (mean of its ends)
 
     @property
     def particle_steps_per_second(self) -> float:
-        n = int(np.sum(np.asarray(self.state.active)))
-        return n * self.steps / self.wall_time if self.wall_time > 0 else float("nan")
+        ps = self.particle_steps or int(np.sum(np.asarray(self.state.active))) * self.steps
+        return ps / self.wall_time if self.wall_time > 0 else float("nan")
 
 
 # --------------------------------------------------------------------------- guard
@@ -304,6 +305,7 @@ def run(
     collected: dict[str, list] = {}
     reallocs = 0
     stopped = None
+    particle_steps = 0.0
     t_wall = 0.0
     steps_done = 0
     done = 0
@@ -357,6 +359,8 @@ def run(
                     collected.setdefault(k, []).append(v)
             if scene.has_inlet:
                 _inlet_check(scene, start, new, writer, checkpoint, log)
+            n_act = 0.5 * (int(jnp.sum(start.active)) + int(jnp.sum(new.active)))
+            particle_steps += n_act * ns * sps
             state = new
             done += ns
             steps_done += ns * sps
@@ -381,7 +385,7 @@ def run(
     samples = {k: np.concatenate(v) for k, v in collected.items()}
     return RunResult(state=state, samples=samples, path=str(out) if out else None,
                      wall_time=t_wall, steps=steps_done, reallocations=reallocs, report=rep,
-                     stopped=stopped)
+                     stopped=stopped, particle_steps=particle_steps)
 
 
 def _inlet_check(scene, start, new, writer, checkpoint, log):

@@ -1,0 +1,137 @@
+"""What the discharge experiments share: running one case of the ``thesis-discharge`` preset
+into ``<results>/<tag>/<mode>_a<angle>_D<outlet>.h5`` (a checkpoint beside it, the bed cached in
+``<results>/beds``), the quick geometry, and the command-line options."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from silojax import bed, flow, presets  # noqa: E402
+
+# A 0.1 m wide silo with 150 discs of the Table 4.1 mix: every quick case (any angle, outlet
+# or mode) is one compiled scene, since those are traced numbers.
+QUICK = dict(width=0.1, height=0.3, n=150, sample_every=0.02, settle_time=1.0, arch_window=0.2)
+QUICK_T_END = 0.3
+
+
+def case_name(mode: str, angle: float, outlet: float) -> str:
+    return f"{mode}_a{angle:g}_D{outlet:g}"
+
+
+def parse_name(stem: str) -> dict:
+    mode, a, D = stem.split("_")
+    return {"mode": mode, "angle": float(a[1:]), "outlet": float(D[1:])}
+
+
+def add_options(ap, t_end: float):
+    ap.add_argument("--quick", action="store_true", help="small silo, short runs (for the tests)")
+    ap.add_argument("--variant", default="fast", choices=presets.VARIANTS,
+                    help="contact variant (fast: see experiments/README.md for what it changes)")
+    ap.add_argument("--n", type=int, default=7500, help="discs in the bed")
+    ap.add_argument("--t-end", type=float, default=t_end, help="end time, s (a varied run ends when empty)")
+    ap.add_argument("--every", type=float, default=0.2, help="output interval, s")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tag", default=None, help="results sub-folder (default: quick | full)")
+    ap.add_argument("--results", default="results/discharge")
+    ap.add_argument("--resume", action="store_true", help="continue killed runs from their checkpoints")
+    ap.add_argument("--force", action="store_true", help="re-run cases whose results exist")
+    ap.add_argument("--analyse-only", action="store_true")
+    ap.add_argument("--no-progress", action="store_true")
+
+
+def setup_args(args):
+    """Geometry and the output folder; quick mode fixes the small silo."""
+    geometry = {}
+    if args.quick:
+        geometry = dict(QUICK)
+        args.n, args.every = geometry.pop("n"), geometry.pop("sample_every")
+        args.t_end = min(args.t_end, QUICK_T_END)
+    outdir = Path(args.results) / (args.tag or ("quick" if args.quick else "full"))
+    outdir.mkdir(parents=True, exist_ok=True)
+    return geometry, outdir
+
+
+def build(args, geometry, mode, angle, outlet, **kw):
+    return presets.thesis_discharge(angle, mode, outlet, args.variant, n=args.n, t_end=args.t_end,
+                                    sample_every=args.every, seed=args.seed,
+                                    bed_cache=Path(args.results) / "beds", **geometry, **kw)
+
+
+def run_case(outdir: Path, args, geometry: dict, mode: str, angle: float, outlet: float, until=None, **kw) -> dict:
+    """Run one case unless its results exist (``--force`` re-runs, ``--resume`` continues)."""
+    path = outdir / f"{case_name(mode, angle, outlet)}.h5"
+    ck = path.with_suffix(".checkpoint.npz")
+    resume = args.resume and ck.exists()
+    if path.exists() and not resume and not args.force:
+        print(f"{path} exists: analysed as it is (--force to re-run, --resume to continue)")
+        return {}
+    s = build(args, geometry, mode, angle, outlet, **kw)
+    for note in s.notes:
+        print("note:", note)
+    t0 = time.perf_counter()
+    s.make_bed(progress=not args.no_progress)
+    t_bed = time.perf_counter() - t0
+    extra = {} if until is None else {"until": until(s)}
+    res = s.run(out=path, checkpoint=ck, resume=resume, progress=not args.no_progress, **extra)
+    wall = time.perf_counter() - t0 - t_bed
+    info = {"file": path.name, "wall_time_s": wall, "bed_wall_time_s": t_bed, "steps": res.steps,
+            "dt": s.scene.dt, "integrator": s.scene.integrator, "stopped": res.stopped,
+            "particle_steps_per_s": res.particle_steps_per_second, "bed": s.bed_report,
+            "bed_path": s.bed_path, "t_end_reached": float(res.state.time)}
+    path.with_suffix(".run.json").write_text(json.dumps(info, indent=1))
+    print(f"{path}: {res.steps} steps in {wall:.1f} s ({res.particle_steps_per_second:.3g} particle-steps/s)"
+          + (f"; {res.stopped}" if res.stopped else ""))
+    return info
+
+
+def run_info(path: Path) -> dict:
+    p = path.with_suffix(".run.json")
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def hopper_pressure(d: dict, t1: float) -> float:
+    """Mean normal pressure on the two hopper walls (C→D less the gate) over 0 < t ≤ t1, Pa."""
+    from silojax.sensors import cd_bins
+
+    idx = cd_bins(d)
+    gate = set(np.flatnonzero(d["walls/bin_wall"] == 2))
+    hop = [i for i in idx if i not in gate]
+    sel = (d["time"] > 0) & (d["time"] <= t1)
+    return float(d["walls/pressure"][sel][:, hop].mean())
+
+
+def rate_or_none(d: dict):
+    try:
+        return flow.steady_rate(d)
+    except ValueError:
+        return None
+
+
+def v_depth(d: dict, fraction: float = 0.3, band: float = bed.BAND):
+    """How V-shaped the bands' interfaces are when ``fraction`` of the mass has left: for the
+    band that started at mid-height of the bed, the mean height of its discs near the walls
+    (outer 20 % of the width) less that of its discs near the centre line (middle 20 %), m.
+    Returns (depth, time) or (nan, nan) if the run never got there."""
+    m = d["outlet/removed_mass"]
+    m0 = m[0] + d["outlet/mass_in_silo"][0]
+    k = np.flatnonzero(m >= fraction * m0)
+    if not len(k):
+        return float("nan"), float("nan")
+    i = int(k[0])
+    W = d["scene"]["silo"]["width"]
+    act0 = d["particles/active"][0]
+    b0 = np.floor(d["particles/position"][0][:, 1] / band).astype(int)
+    mid = int(np.median(b0[act0]))
+    act = d["particles/active"][i] & act0 & (b0 == mid)
+    x, y = d["particles/position"][i][act].T
+    off = np.abs(x - W / 2)
+    wall, centre = off > 0.3 * W, off < 0.1 * W
+    if wall.sum() < 2 or centre.sum() < 2:
+        return float("nan"), float(d["time"][i])
+    return float(y[wall].mean() - y[centre].mean()), float(d["time"][i])
