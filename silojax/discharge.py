@@ -111,5 +111,10 @@ def block(scene, params, st):
         reentered=back.astype(jnp.int32), waiting=waiting,
         last_exit=jnp.where(n_out > 0, st.time, os_.last_exit), key=key,
         failed_attempts=failed.astype(jnp.int32))
-    return st.replace(integ=integ, active=active, layer=layer, outlet=new,
+    # A parked disc needs no new neighbour list (it touches nothing where it waits, and
+    # stale slots pointing at it see it far away): its reference position moves with it, so
+    # a removal does not force a rebuild. A re-entered disc keeps the parking spot as its
+    # reference, so its jump into the band does.
+    ref = jnp.where(out[:, None], st.park, st.ref_pos)
+    return st.replace(integ=integ, active=active, layer=layer, outlet=new, ref_pos=ref,
                       hist_pw=jnp.where(out[:, None], 0.0, st.hist_pw))
