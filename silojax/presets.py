@@ -100,6 +100,32 @@ def time_step(variant, dt, integrator, pp, pw, radii, thickness, sample_every, n
     return integrator, dt_used, rep
 
 
+def _silo_common(angle, outlet, width, height, n, t_end, sample_every, variant, radii, fractions,
+                 seed, headroom, laws, dt, integrator, thickness, wall_segments):
+    """What the silo presets share: checked inputs, the size mix, contact laws, integrator
+    and Δt, walls and sensor bins. ``headroom``: the band at the top the bed must stay below."""
+    _check_range("t_end", t_end, 0.0, 1e7)
+    _check_range("sample_every", sample_every, 0.0, t_end)
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n = {n!r}: allowed integers >= 1")
+    if variant not in VARIANTS:
+        raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
+    R, species = inlet.size_mix(n, radii, fractions, seed)
+    try:
+        silo.check_geometry(width, height, angle, outlet, max_diameter=2 * max(radii))
+        silo.check_capacity(width, height - headroom, angle, outlet, R)
+    except silo.GeometryError as e:
+        raise ValueError(str(e)) from None
+    notes = []
+    pp, pw = laws if laws is not None else contact_laws(variant)
+    integrator, dt_used, rep = time_step(variant, dt, integrator, pp, pw, radii, thickness,
+                                         sample_every, notes)
+    a, b = silo.silo_walls(width, height, angle, outlet)
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    bins = silo.wall_bins(*wall_segments)  # (vertical, hopper, gate)
+    return R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins
+
+
 def silo_fill(
     angle: float = 45.0,
     rate: float = 32.0,
@@ -138,25 +164,9 @@ def silo_fill(
     Verlet) or the thesis's Δt (verbatim), snapped to divide ``sample_every``.
     """
     _check_range("rate", rate, 0.0, 1e6)
-    _check_range("t_end", t_end, 0.0, 1e7)
-    _check_range("sample_every", sample_every, 0.0, t_end)
-    if not (isinstance(n, int) and n >= 1):
-        raise ValueError(f"n = {n!r}: allowed integers >= 1")
-    if variant not in VARIANTS:
-        raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
-    R, species = inlet.size_mix(n, radii, fractions, seed)
-    try:
-        silo.check_geometry(width, height, angle, outlet, max_diameter=2 * max(radii))
-        silo.check_capacity(width, height - band_height, angle, outlet, R)
-    except silo.GeometryError as e:
-        raise ValueError(str(e)) from None
-    notes = []
-    pp, pw = laws if laws is not None else contact_laws(variant)
-    integrator, dt_used, rep = time_step(variant, dt, integrator, pp, pw, radii, thickness,
-                                         sample_every, notes)
-    a, b = silo.silo_walls(width, height, angle, outlet)
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    bins = silo.wall_bins(*wall_segments)  # (vertical, hopper, gate)
+    R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins = _silo_common(
+        angle, outlet, width, height, n, t_end, sample_every, variant, radii, fractions, seed,
+        band_height, laws, dt, integrator, thickness, wall_segments)
     bw = width if band_width is None else band_width
     _check_range("band_width", bw, 0.0, width)
     _check_range("band_height", band_height, 0.0, height)
@@ -324,29 +334,13 @@ def silo_discharge(
     cached under ``bed_cache`` (default ``results/beds``)."""
     from . import bed, discharge
 
-    _check_range("t_end", t_end, 0.0, 1e7)
-    _check_range("sample_every", sample_every, 0.0, t_end)
     _check_range("band", band, 0.0, height)
-    _check_range("reentry_height", reentry_height, 0.0, height)
     if mode not in discharge.MODES:
         raise ValueError(f"mode = {mode!r}: allowed {list(discharge.MODES)}")
-    if not (isinstance(n, int) and n >= 1):
-        raise ValueError(f"n = {n!r}: allowed integers >= 1")
-    if variant not in VARIANTS:
-        raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
-    R, species = inlet.size_mix(n, radii, fractions, seed)
-    try:
-        silo.check_geometry(width, height, angle, outlet, max_diameter=2 * max(radii))
-        silo.check_capacity(width, height - reentry_height, angle, outlet, R)
-    except silo.GeometryError as e:
-        raise ValueError(str(e)) from None
-    notes = []
-    pp, pw = laws if laws is not None else contact_laws(variant)
-    integrator, dt_used, rep = time_step(variant, dt, integrator, pp, pw, radii, thickness,
-                                         sample_every, notes)
-    a, b = silo.silo_walls(width, height, angle, outlet)
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    bins = silo.wall_bins(*wall_segments)
+    _check_range("reentry_height", reentry_height, 0.0, height)
+    R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins = _silo_common(
+        angle, outlet, width, height, n, t_end, sample_every, variant, radii, fractions, seed,
+        reentry_height, laws, dt, integrator, thickness, wall_segments)
     top = 1.5 * height
     pos = bed.lattice_in_silo(R, width, height, angle, outlet, a, b, top=top)
     y_cut = -4.0 * max(radii)
@@ -364,7 +358,9 @@ def silo_discharge(
     state = engine.init_state(scene, params, pos, radius=R, density=SOYBEAN_DENSITY, species=species,
                               park=park, inlet_seed=seed, neighbor_slots=10)
     h = 0.5 * (width - outlet) * math.tan(math.radians(angle))
-    bed_config = {"n": n, "seed": seed, "silo": [width, height, angle, outlet], "radii": list(radii),
+    # (numbers as floats: the hash of 30 and of 30.0 must be the same bed)
+    bed_config = {"n": n, "seed": seed, "silo": [float(v) for v in (width, height, angle, outlet)],
+                  "radii": list(radii),
                   "fractions": list(fractions), "thickness": thickness, "variant": variant,
                   "contact": _law_dict(pp), "wall_contact": _law_dict(pw), "dt": dt_used,
                   "integrator": integrator, "dtype": dtype, "band": band, "v_settle": bed.V_SETTLE,
