@@ -115,7 +115,7 @@ def write_markdown(path: Path, s: dict):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     C.add_options(ap, t_end=30.0)
-    ap.set_defaults(n=1500, tag=None)
+    ap.set_defaults(n=1500, tag=None, every=0.05)  # a fine grid for the steady-rate fit
     ap.add_argument("--angle", type=float, default=45.0)
     ap.add_argument("--outlets", type=float, nargs="+", default=[0.04, 0.05, 0.06, 0.08])
     ap.add_argument("--stop-at", type=float, default=0.65, help="end a run once this fraction has left")

@@ -225,12 +225,22 @@ def field_axes(axs, d, fields, zones, walls):
 
     from .flow import ZONES
 
+    from matplotlib.colors import LogNorm
+
     x, y, u, v = fields["x"], fields["y"], fields["u"], fields["v"]
     sp = np.hypot(u, v)
     ax = axs[0]
-    q = ax.quiver(x, y, u, v, sp, cmap="viridis", scale_units="xy", angles="xy",
-                  scale=np.nanmax(sp) / (0.9 * (x[0, 1] - x[0, 0])) if np.isfinite(sp).any() and np.nanmax(sp) > 0 else 1)
     plt, _, _ = _mpl()
+    # Speeds span three decades (outlet jet to plug to dead zone): arrows of one length
+    # show the direction, their colour (log scale) the speed.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        un, vn = u / sp, v / sp
+    h = 0.8 * (x[0, 1] - x[0, 0]) if x.shape[1] > 1 else 0.01
+    ok = np.isfinite(sp) & (sp > 0)
+    lo = max(np.nanpercentile(sp[ok], 2), 1e-6) if ok.any() else 1e-6
+    q = ax.quiver(x[ok], y[ok], un[ok] * h, vn[ok] * h, sp[ok], cmap="viridis", angles="xy",
+                  scale_units="xy", scale=1.0, norm=LogNorm(lo, max(np.nanmax(sp[ok]), 2 * lo)) if ok.any() else None,
+                  width=0.004)
     plt.colorbar(q, ax=ax, label="speed (m/s)", shrink=0.7)
     ax.set_title(f"mean velocity, {fields['t0']:.3g}–{fields['t1']:.3g} s", fontsize=9)
     ax = axs[1]
