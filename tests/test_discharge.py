@@ -148,3 +148,17 @@ def test_zone_rule_on_a_made_up_field():
     assert z["plug_speed"] == pytest.approx(0.01)
     assert z["zone"][0, 1] == flow.PIPE and z["zone"][1, 0] == flow.PIPE_FEED
     assert z["zone"][0, 0] == flow.STAGNANT and z["zone"][3, 2] == flow.PLUG
+
+
+def test_cli_knows_the_discharge_preset(capsys, tmp, monkeypatch):
+    from silojax import cli
+
+    monkeypatch.chdir(tmp)
+    rc = cli.main(["info", "thesis-discharge", "--angle", "30", "--mode", "constant", "--variant", "fast",
+                   "-n", "500"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "discharge: constant mass-flow through D = 0.06 m" in out
+    assert cli.main(["info", "thesis-discharge", "--rate", "32"]) == 2
+    assert "takes no --rate" in capsys.readouterr().err
+    assert cli.main(["info", "thesis-discharge", "--mode", "sideways", "-n", "500"]) == 2
+    assert "mode = 'sideways'" in capsys.readouterr().err
