@@ -17,7 +17,7 @@ from silojax import bed, flow, presets  # noqa: E402
 # A 0.1 m wide silo with 150 discs of the Table 4.1 mix: every quick case (any angle, outlet
 # or mode) is one compiled scene, since those are traced numbers.
 QUICK = dict(width=0.1, height=0.3, n=150, sample_every=0.02, settle_time=1.0, arch_window=0.2)
-QUICK_T_END = 0.3
+QUICK_T_END = 0.25
 
 
 def case_name(mode: str, angle: float, outlet: float) -> str:

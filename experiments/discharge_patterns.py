@@ -22,7 +22,7 @@ Then, over every results file in the folder:
 - ``summary.json`` / ``summary.md``: steady rate, how V-shaped the bands are (``v_depth``),
   zone fractions, arch report, run times; the thesis's findings checked against ours.
 
-``--quick`` runs a 0.1 m wide, 0.3 m high silo of 150 discs for 0.3 s at 30° and 60°
+``--quick`` runs a 0.1 m wide, 0.3 m high silo of 150 discs for 0.25 s at 30° and 60°
 (D = 0.03 m), its arch case at 15° with D = 0.01 m (under two diameters) and one constant
 mass-flow run; its numbers are not the thesis's.
 """
@@ -109,7 +109,7 @@ def findings(cases, varied) -> list:
     if len(dep) >= 2:
         v = [c["v_depth_m"] for c in dep]
         out.append({"finding": "steeper angle -> V-shaped interfaces", "angles": [c["angle"] for c in dep],
-                    "v_depth_m": v, "holds": bool(v[-1] > v[0] and v[-1] > 0)})
+                    "v_depth_m": v, "holds": bool(np.all(np.diff(v) > 0))})
     for c in cases:
         if c["mode"] == "varied" and c["angle"] == 15.0 and c not in varied:
             out.append({"finding": "stable arch at 15 deg, D = 0.04 m (thesis: flow stops at t = 19 s)",
@@ -143,7 +143,7 @@ def write_markdown(path: Path, s: dict):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     C.add_options(ap, t_end=100.0)
-    ap.add_argument("--angles", type=float, nargs="+", default=[15.0, 30.0, 45.0, 60.0], help="varied mass-flow")
+    ap.add_argument("--angles", type=float, nargs="*", default=[15.0, 30.0, 45.0, 60.0], help="varied mass-flow")
     ap.add_argument("--constant-angles", type=float, nargs="*", default=[30.0])
     ap.add_argument("--outlet", type=float, default=0.06)
     ap.add_argument("--arch-outlet", type=float, default=0.04)

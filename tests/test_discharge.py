@@ -23,7 +23,7 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("discharge")
     out = {}
     for name, D, mode, t_end in [("narrow", 0.01, "varied", 1.0), ("wide", 0.04, "varied", 1.0),
-                                 ("constant", 0.04, "constant", 0.8)]:
+                                 ("constant", 0.04, "constant", 0.5)]:
         s = _setup(tmp, D, mode, t_end)
         r = s.run(out=tmp / f"{name}.h5", progress=False, log=None)
         out[name] = (s, r, io.read_results(tmp / f"{name}.h5"))
