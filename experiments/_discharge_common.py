@@ -12,7 +12,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from silojax import bed, flow, presets  # noqa: E402
+from silojax import bed, presets  # noqa: E402
 
 # A 0.1 m wide silo with 150 discs of the Table 4.1 mix: every quick case (any angle, outlet
 # or mode) is one compiled scene, since those are traced numbers.
@@ -104,13 +104,6 @@ def hopper_pressure(d: dict, t1: float) -> float:
     hop = [i for i in idx if i not in gate]
     sel = (d["time"] > 0) & (d["time"] <= t1)
     return float(d["walls/pressure"][sel][:, hop].mean())
-
-
-def rate_or_none(d: dict):
-    try:
-        return flow.steady_rate(d)
-    except ValueError:
-        return None
 
 
 def v_depth(d: dict, fraction: float = 0.3, band: float = bed.BAND):

@@ -52,7 +52,7 @@ def analyse(outdir: Path, at: float) -> dict:
         d = read_results(f)
         data[f.stem] = d
         plot.plot_discharge(d, figs, f.stem)
-        sr = C.rate_or_none(d)
+        sr = flow.steady_rate_or_none(d)
         arch = flow.arch_report(d)
         depth, t_depth = C.v_depth(d, at)
         c = dict(key, file=f.name, t_end=float(d["time"][-1]), removed=int(d["outlet/removed"][-1]),
@@ -60,9 +60,9 @@ def analyse(outdir: Path, at: float) -> dict:
                  arched=arch["arched"], t_arch_s=arch["t_arch"], arch_discs=len(arch["chain"]) if arch["arched"] else 0,
                  run=C.run_info(f))
         if "particles/position" in d and len(d["time"]) > 2:
-            t1 = sr["window_s"][1] if (sr and key["mode"] == "varied") else float(d["time"][-1])
-            z = flow.classify_zones(flow.grid_fields(d, 0.0, t1, cell=plot._cell(d)))
-            c["zones"] = {"plug_speed_m_s": z["plug_speed"], "fractions": z["fractions"], "window_s": [0.0, t1]}
+            t0, t1 = flow.fields_window(d, sr)
+            z = flow.classify_zones(flow.grid_fields(d, t0, t1, cell=plot._cell(d)))
+            c["zones"] = {"plug_speed_m_s": z["plug_speed"], "fractions": z["fractions"], "window_s": [t0, t1]}
         cases.append(c)
     varied = sorted([c for c in cases if c["mode"] == "varied" and c["outlet"] == _main_outlet(cases)],
                     key=lambda c: c["angle"])

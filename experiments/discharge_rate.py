@@ -52,7 +52,7 @@ def analyse(outdir: Path, angle: float) -> dict:
     rows = []
     for f in sorted(outdir.glob(f"varied_a{angle:g}_D*.h5"), key=lambda p: C.parse_name(p.stem)["outlet"]):
         d = read_results(f)
-        sr = C.rate_or_none(d)
+        sr = flow.steady_rate_or_none(d)
         act = d["particles/active"][0]
         rows.append({"outlet": C.parse_name(f.stem)["outlet"], "file": f.name, "steady_rate": sr,
                      "bulk_density": flow.bulk_density(d),

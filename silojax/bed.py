@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import io
+from .flow import wall_distance
 
 LATTICE_GAP = 1.03  # lattice pitch / largest diameter
 BAND = 0.05  # m, height of one colour band (about 7 diameters)
@@ -39,13 +40,6 @@ V_SETTLE = 5e-3  # m/s, rms speed of a settled bed
 def hopper_floor(x, width, angle, outlet):
     """Height of the hopper wall under x (0 over the outlet), m."""
     return np.maximum(0.0, np.abs(np.asarray(x) - 0.5 * width) - 0.5 * outlet) * math.tan(math.radians(angle))
-
-
-def _segment_distance(p, a, b):
-    ab = b - a
-    s = np.clip(np.einsum("nwk,wk->nw", p[:, None, :] - a[None], ab) / np.sum(ab * ab, 1), 0.0, 1.0)
-    c = a[None] + s[..., None] * ab[None]
-    return np.linalg.norm(p[:, None, :] - c, axis=-1)
 
 
 def lattice_in_silo(radius, width, height, angle, outlet, wall_a, wall_b, top=None):
@@ -65,7 +59,7 @@ def lattice_in_silo(radius, width, height, angle, outlet, wall_a, wall_b, top=No
         pts.append(np.stack([xs, np.full_like(xs, y)], 1))
     p = np.concatenate(pts)
     ok = p[:, 1] > hopper_floor(p[:, 0], width, angle, outlet)
-    ok &= np.all(_segment_distance(p, np.asarray(wall_a), np.asarray(wall_b)) > rmax * LATTICE_GAP, 1)
+    ok &= np.all(wall_distance(p, wall_a, wall_b) > rmax * LATTICE_GAP, 1)
     ok &= (p[:, 0] > rmax) & (p[:, 0] < width - rmax)
     p = p[ok]
     if len(p) < n:

@@ -70,11 +70,38 @@ def steady_rate(d: dict, lo: float = 0.1, hi: float = 0.6) -> dict:
             "rms_residual_kg": float(np.sqrt(np.mean(resid**2))), "initial_mass_kg": m0}
 
 
+def steady_rate_or_none(d: dict, lo: float = 0.1, hi: float = 0.6):
+    """``steady_rate``, or None when the run never discharged lo..hi of its bed (an arch,
+    or a run too short)."""
+    try:
+        return steady_rate(d, lo, hi)
+    except ValueError:
+        return None
+
+
+def fields_window(d: dict, rate=None) -> tuple:
+    """(t0, t1) over which a discharge's fields are averaged: the whole run of a constant
+    mass-flow silo; a varied one up to the end of its steady window (before the bed's top
+    falls into the hopper), or the whole run when it has none."""
+    t_end = float(d["time"][-1])
+    if d["scene"].get("mode") == "constant":
+        return 0.0, t_end
+    rate = steady_rate_or_none(d) if rate is None else rate
+    return 0.0, float(rate["window_s"][1]) if rate else t_end
+
+
 # --------------------------------------------------------------------------- arch
-def _segment_distance(p, a, b):
-    ab = b - a
-    s = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
-    return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
+def wall_distance(p, a, b):
+    """Distance of points p [N, 2] from segments a→b ([W, 2] each, or one [2]): [N, W] or [N], m
+    (``contact.closest_point_xy``, the walls' own contact geometry)."""
+    from .contact import closest_point_xy
+
+    p, a, b = np.asarray(p, float), np.asarray(a, float), np.asarray(b, float)
+    one = a.ndim == 1
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    px, py, _ = closest_point_xy(p[:, 0:1], p[:, 1:2], a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
+    dist = np.hypot(p[:, 0:1] - np.asarray(px), p[:, 1:2] - np.asarray(py))
+    return dist[:, 0] if one else dist
 
 
 def find_arch(position, radius, active, wall_a, wall_b, *, left: int = 1, right: int = 3,
@@ -107,8 +134,8 @@ def find_arch(position, radius, active, wall_a, wall_b, *, left: int = 1, right:
     dist = np.linalg.norm(p[i] - p[j], axis=1)
     touch = dist < r[i] + r[j] + tol
     i, j, dist = i[touch], j[touch], dist[touch]
-    wl = np.flatnonzero(_segment_distance(p, a[left], b[left]) < r + tol)
-    wr = np.flatnonzero(_segment_distance(p, a[right], b[right]) < r + tol)
+    wl = np.flatnonzero(wall_distance(p, a[left], b[left]) < r + tol)
+    wr = np.flatnonzero(wall_distance(p, a[right], b[right]) < r + tol)
     if not len(wl) or not len(wr):
         return None
     L, Rn = m, m + 1

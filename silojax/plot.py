@@ -221,11 +221,9 @@ def discharge_pattern(ax_row, d, times, walls):
 
 def field_axes(axs, d, fields, zones, walls):
     """Velocity quiver (Fig 4.24), angular velocity (4.25) and flow zones (4.18)."""
-    from matplotlib.colors import ListedColormap
+    from matplotlib.colors import ListedColormap, LogNorm
 
     from .flow import ZONES
-
-    from matplotlib.colors import LogNorm
 
     x, y, u, v = fields["x"], fields["y"], fields["u"], fields["v"]
     sp = np.hypot(u, v)
@@ -288,13 +286,11 @@ def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
     ax.plot(t, s["removed_mass"], "k-", label="discharged mass (kg)")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("discharged mass (kg)")
-    try:
-        sr = flow.steady_rate(d)
+    sr = flow.steady_rate_or_none(d)
+    if sr:
         t0, t1 = sr["window_s"]
         ax.plot([t0, t1], np.interp([t0, t1], t, s["removed_mass"]), "r--", lw=2,
                 label=f"steady {sr['rate_kg_s']:.3g} kg/s ({sr['rate_particles_s']:.0f} /s)")
-    except ValueError:
-        pass
     ax2 = ax.twinx()
     ax2.plot(t, s["in_silo"], "C1-", label="particles in the silo")
     ax2.set_ylabel("particles in the silo", color="C1")
@@ -308,9 +304,7 @@ def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
     axs[2].set_title("average along C→D (Figs 4.20, 4.27)")
     written.append(_save(fig, outdir / f"{stem}_pressure.png"))
     if "particles/position" in d and len(t) > 2:
-        moving = float(t[-1]) if mode == "constant" else float(flow.steady_rate(d)["window_s"][1]) \
-            if _has_steady(d) else float(t[-1])
-        f = flow.grid_fields(d, 0.0, moving, cell=_cell(d))
+        f = flow.grid_fields(d, *flow.fields_window(d, sr), cell=_cell(d))
         z = flow.classify_zones(f)
         span = np.ptp(np.concatenate(walls), axis=0)
         fig, axs = plt.subplots(1, 3, figsize=(15, 2.6 * span[1] / span[0] + 1.0))
@@ -333,16 +327,6 @@ def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
                          fontsize=9)
             written.append(_save(fig, outdir / f"{stem}_arch.png"))
     return written
-
-
-def _has_steady(d) -> bool:
-    from .flow import steady_rate
-
-    try:
-        steady_rate(d)
-        return True
-    except ValueError:
-        return False
 
 
 def _cell(d) -> float:

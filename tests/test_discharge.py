@@ -91,8 +91,8 @@ def test_arch_over_a_narrow_outlet(runs):
     a, b = d["walls/a"], d["walls/b"]
     R = 0.003
     # the chain's ends touch the two hopper walls and it spans the outlet
-    assert flow._segment_distance(c[:1], a[1], b[1])[0] < 1.05 * R
-    assert flow._segment_distance(c[-1:], a[3], b[3])[0] < 1.05 * R
+    assert flow.wall_distance(c[:1], a[1], b[1])[0] < 1.05 * R
+    assert flow.wall_distance(c[-1:], a[3], b[3])[0] < 1.05 * R
     assert c[0, 0] < b[1][0] and c[-1, 0] > a[3][0]
     assert np.all(np.linalg.norm(np.diff(c, axis=0), axis=1) < 2 * R * 1.05)
 
