@@ -16,6 +16,7 @@ the steps of each sample interval.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -26,6 +27,19 @@ from . import contact, discharge, inlet, integrate, neighbors
 from .model import Params, Scene, State, layout, real_dtype
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
+# Largest initial overlap δ/min(R_i, R_j) (pairs) or δ/R_i (walls) ``init_state`` accepts.
+# An overlap present at t = 0 is a compressed spring: ½ k_n δ² is released within half a
+# contact period and throws the two bodies apart at up to v = δ √(k_n/m_eff). For two 3 mm
+# soybeans that is 24 m/s at half a radius (Table 4.1's k_n; 7.6 m/s with the "fast" k_n/10)
+# and 2.4 m/s (0.76 m/s) at 5 %. The limit sits just above what a settled bed holds, so a
+# restart from one passes: the weight of a 1 m column of discs, 150 deep, on one contact is
+# 150 m g/k_n ≈ 0.4 % of R (4 % with k_n/10). The presets' lattices start with gaps.
+MAX_INITIAL_OVERLAP = 0.05
+
+
+class InitialOverlapError(ValueError):
+    """Particles (or a particle and a wall) overlap at t = 0 by more than
+    ``MAX_INITIAL_OVERLAP`` of the smaller radius."""
 
 
 # --------------------------------------------------------------------------- forces
@@ -357,6 +371,79 @@ def make_step(scene: Scene) -> StepFunctions:
 
 
 # --------------------------------------------------------------------------- set-up
+def initial_overlaps(params: Params, position, radius, mass, active) -> dict:
+    """The largest overlaps among active particles at t = 0 (NumPy, before any step).
+
+    Pairs come from a k-d tree over the active centres (``scipy.spatial.cKDTree``, pairs
+    closer than 2 R_max): memory grows with the number of close pairs, not N², so a
+    10,000-disc bed costs milliseconds. Walls are segments with rounded ends, as in the
+    step (``contact.closest_point_xy``), only those switched on (``params.wall_on``).
+
+    Returns ``ratio`` (largest δ/min(R_i, R_j) or δ/R_i), ``kind`` ("pair" / "wall" / None),
+    ``i``, ``j`` (particle, partner particle or wall), ``delta`` (m), ``k_n`` (N/m),
+    ``m_eff`` (kg), ``launch_speed`` δ √(k_n/m_eff) (m/s), ``n_beyond`` (contacts over
+    ``MAX_INITIAL_OVERLAP``) and ``elastic`` = Σ ½ k_n δ² over all overlaps (J).
+    """
+    from scipy.spatial import cKDTree
+
+    act = np.flatnonzero(np.asarray(active, bool))
+    out = dict(ratio=0.0, kind=None, i=-1, j=-1, delta=0.0, k_n=0.0, m_eff=0.0, launch_speed=0.0,
+               n_beyond=0, elastic=0.0)
+    if act.size == 0:
+        return out
+    x = np.asarray(position, np.float64)[act]
+    R = np.asarray(radius, np.float64)[act]
+    m = np.asarray(mass, np.float64)[act]
+    cands = []  # (ratio, delta, i, j, kind, k, m_eff) arrays per kind
+    if act.size > 1:
+        pairs = cKDTree(x).query_pairs(2.0 * float(R.max()), output_type="ndarray")
+        if len(pairs):
+            a, b = pairs[:, 0], pairs[:, 1]
+            d = R[a] + R[b] - np.linalg.norm(x[a] - x[b], axis=1)
+            k = float(params.pp.kn)
+            sel = d > 0
+            a, b, d = a[sel], b[sel], d[sel]
+            cands.append((d / np.minimum(R[a], R[b]), d, act[a], act[b], "pair", k, m[a] * m[b] / (m[a] + m[b])))
+    wa, wb = np.asarray(params.wall_a, np.float64), np.asarray(params.wall_b, np.float64)
+    if len(wa):
+        px, py, _ = contact.closest_point_xy(x[:, 0:1], x[:, 1:2], wa[None, :, 0], wa[None, :, 1],
+                                             wb[None, :, 0], wb[None, :, 1])
+        d = R[:, None] - np.hypot(x[:, 0:1] - np.asarray(px), x[:, 1:2] - np.asarray(py))
+        if params.wall_on is not None:
+            d = np.where(np.asarray(params.wall_on, bool)[None, :], d, 0.0)
+        p, w = np.nonzero(d > 0)
+        k = float(params.pw.kn)
+        cands.append((d[p, w] / R[p], d[p, w], act[p], w, "wall", k, m[p]))
+    for ratio, d, i, j, kind, k, m_eff in cands:
+        out["elastic"] += float(np.sum(0.5 * k * d**2))
+        out["n_beyond"] += int(np.sum(ratio > MAX_INITIAL_OVERLAP))
+        if ratio.size and ratio.max() > out["ratio"]:
+            t = int(np.argmax(ratio))
+            out.update(ratio=float(ratio[t]), kind=kind, i=int(i[t]), j=int(j[t]), delta=float(d[t]),
+                       k_n=k, m_eff=float(m_eff[t]), launch_speed=float(d[t] * math.sqrt(k / m_eff[t])))
+    return out
+
+
+def check_initial_overlaps(rep: dict, limit: float = MAX_INITIAL_OVERLAP) -> None:
+    """``InitialOverlapError`` naming the worst contact of ``initial_overlaps`` when its
+    δ/R exceeds ``limit``."""
+    if rep["ratio"] <= limit:
+        return
+    who = (f"particles {rep['i']} and {rep['j']} overlap" if rep["kind"] == "pair"
+           else f"particle {rep['i']} overlaps wall {rep['j']}")
+    radius = "the smaller radius" if rep["kind"] == "pair" else "its radius"
+    more = rep["n_beyond"] - 1
+    raise InitialOverlapError(
+        f"initial overlap: {who} by {rep['delta']:.4g} m = {rep['ratio']:.3g} of {radius}; allowed "
+        f"at most {limit:g} of it (engine.MAX_INITIAL_OVERLAP)"
+        + (f"; {more} more contact{'s' if more > 1 else ''} beyond the limit" if more > 0 else "")
+        + f". Released at the first step, the spring energy ½ k_n δ² throws them apart at up to "
+        f"v = δ √(k_n/m_eff) = {rep['launch_speed']:.3g} m/s (k_n = {rep['k_n']:.4g} N/m, "
+        f"m_eff = {rep['m_eff']:.4g} kg). Fix: move them apart (start from a lattice with a gap), "
+        "let them settle first with softer contacts, or, if the overlap is meant, pass "
+        "allow_overlap=True to engine.init_state (scene files: [scene] allow_overlap = true)")
+
+
 def init_state(
     scene: Scene,
     params: Params,
@@ -373,6 +460,7 @@ def init_state(
     ke_limit=None,
     inlet_seed: int = 0,
     neighbor_slots: int = 0,
+    allow_overlap: bool = False,
 ) -> State:
     """Initial state for ``scene``: masses from ρ π r² t, first force, neighbour table.
 
@@ -382,6 +470,9 @@ def init_state(
     ``neighbor_slots``: neighbour slots to allocate beyond what the initial positions need,
     with a cell capacity for a dense bed (a silo filled from empty starts with no contacts,
     and would otherwise grow by overflow).
+    Active particles may not start overlapping each other or a wall by more than
+    ``MAX_INITIAL_OVERLAP`` of the smaller radius (``InitialOverlapError``) unless
+    ``allow_overlap``; parked (inactive) particles are ignored.
     """
     dt_ = real_dtype(scene)
     n = scene.n
@@ -399,6 +490,9 @@ def init_state(
     park = jnp.asarray(park, dt_)
     pos = jnp.where(act[:, None], pos, park)
     vel = jnp.where(act[:, None], vel, 0.0)
+    overlaps = initial_overlaps(params, pos, R, mass, act)
+    if not allow_overlap:
+        check_initial_overlaps(overlaps)
     sp = jnp.zeros((n,), jnp.int32) if species is None else jnp.asarray(species, jnp.int32)
     ly = jnp.zeros((n,), jnp.int32) if layer is None else jnp.asarray(layer, jnp.int32)
     if scene.neighbor == "cell-list":
@@ -412,11 +506,13 @@ def init_state(
     q = jnp.concatenate([pos, ang[:, None]], 1)
     u = jnp.concatenate([vel, om[:, None]], 1)
     if ke_limit is None:
-        # Far more than gravity can ever supply across the domain: blow-up, not physics.
+        # Far more than gravity (and the springs of any allowed initial overlap) can ever
+        # supply across the domain: blow-up, not physics. Without the elastic term a scene
+        # at rest in zero gravity, started overlapping, would read as a blow-up.
         g = float(np.linalg.norm(np.asarray(params.gravity)))
         span = float(np.linalg.norm(np.asarray(scene.box)))
         ke0 = float(jnp.sum(0.5 * mass * jnp.sum(vel**2, -1) + 0.5 * inertia * om**2))
-        ke_limit = 10.0 * (ke0 + float(jnp.sum(mass)) * g * span) + 1e-12
+        ke_limit = 10.0 * (ke0 + overlaps["elastic"] + float(jnp.sum(mass)) * g * span) + 1e-12
     zero = jnp.zeros((), dt_)
     step0 = jnp.zeros((), jnp.int64 if dt_ == jnp.float64 else jnp.int32)
     st = State(

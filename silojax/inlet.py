@@ -204,7 +204,8 @@ def check_band(rate_ml_s: float, lower, upper, velocity, gravity, radii, thickne
     """Before a run: can the band take Q without overlaps? Returns the estimate; raises
     ``InletError`` (mode "stop") or warns (mode "throttle") when it cannot.
 
-    Estimate: discs fall freely through the band (height h) from the inlet velocity, so at
+    Estimate: discs fall freely through the band (height h) from the inlet velocity under
+    the downward component of gravity (an error when both are zero: nothing leaves), so at
     steady state the band holds Q/t × t_fall of disc area over its w × h: the fill fraction
     φ = Q t_fall / (t w h). Random insertion stalls well before RSA jamming (0.547).
     """
@@ -216,8 +217,15 @@ def check_band(rate_ml_s: float, lower, upper, velocity, gravity, radii, thickne
     if w < 2 * rmax or h < 2 * rmax:
         raise InletError(f"inlet band {w:.4g} m × {h:.4g} m is smaller than the largest particle "
                          f"(diameter {2 * rmax:.4g} m); allowed: width and height ≥ {2 * rmax:.4g} m")
-    g = float(np.linalg.norm(gravity))
+    # what carries a disc down out of the band: gravity's downward component, or its speed
+    g = max(0.0, -float(np.asarray(gravity, float)[1]))
     v_down = max(0.0, -float(np.asarray(velocity, float)[1]))
+    if g == 0.0 and v_down == 0.0:
+        raise InletError(
+            f"inlet: gravity = {np.asarray(gravity, float).tolist()} m/s² does not pull down and inlet.velocity = "
+            f"{np.asarray(velocity, float).tolist()} m/s does not point down, so inserted particles never "
+            f"leave the band ({w:.4g} m × {h:.4g} m): it takes one band-full and refuses the rest; "
+            "give inlet.velocity a downward component (e.g. [0, -0.5]) or gravity = [0, -9.81]")
     tf = fall_time(h, v_down, g)
     phi = rate_ml_s * 1e-6 * tf / (thickness * w * h)
     per_particle = float(np.mean(np.pi * np.asarray(radii) ** 2 * thickness))

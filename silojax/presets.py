@@ -338,6 +338,11 @@ def silo_discharge(
     if mode not in discharge.MODES:
         raise ValueError(f"mode = {mode!r}: allowed {list(discharge.MODES)}")
     _check_range("reentry_height", reentry_height, 0.0, height)
+    if 0.0 < outlet < width:  # (outside that, check_geometry names the range)
+        try:
+            silo.check_discharge_outlet(width, outlet, 2 * max(radii))
+        except silo.GeometryError as e:
+            raise ValueError(str(e)) from None
     R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins = _silo_common(
         angle, outlet, width, height, n, t_end, sample_every, variant, radii, fractions, seed,
         reentry_height, laws, dt, integrator, thickness, wall_segments)

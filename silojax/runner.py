@@ -63,6 +63,22 @@ def guard_report(scene: Scene, params: Params, state: State) -> dict:
                                       has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
 
 
+def precision_inputs(scene: Scene, params: Params, state: State) -> tuple[float, float]:
+    """(largest |coordinate| of the active particles, walls and bands, m; typical contact
+    overlap, m) for ``stability.precision_report``: rounding grows with |x|, so the extent is
+    measured from the origin of the coordinates, not the size of the domain."""
+    act = np.asarray(state.active)
+    pts = [np.asarray(state.position)[act], np.asarray(params.wall_a), np.asarray(params.wall_b)]
+    for band in (params.inlet if scene.has_inlet else None, params.outlet if scene.has_outlet else None):
+        if band is not None:
+            pts += [np.asarray(band.lower)[None], np.asarray(band.upper)[None]]
+    pts = np.concatenate([p.reshape(-1, 2) for p in pts], 0)
+    extent = float(np.max(np.abs(pts))) if pts.size else 0.0
+    kn = ([float(params.pp.kn)] if scene.n > 1 else []) + ([float(params.pw.kn)] if scene.n_walls else [])
+    speed = float(np.max(np.linalg.norm(np.asarray(state.velocity)[act], axis=1), initial=0.0))
+    return extent, stability.typical_overlap(np.asarray(state.mass), np.asarray(params.gravity), kn, speed)
+
+
 # --------------------------------------------------------------------------- samples
 def wall_static(scene: Scene, params: Params) -> dict:
     """Wall end points and the geometry of every sensor bin (for the results file)."""
@@ -270,6 +286,9 @@ def run(
     rep = guard_report(scene, params, state)
     if guard:
         stability.check(rep)
+    # every run starts here: say when the dtype cannot resolve the contacts (float32)
+    rep["precision"] = stability.warn_if_imprecise(scene.dtype, *precision_inputs(scene, params, state),
+                                                   stacklevel=3)
     dt = scene.dt
     samples_done = None
     if resume:

@@ -31,6 +31,7 @@ _SCENE = {
     "integrator": ("str", integrate.INTEGRATORS, None, "velocity-verlet"),
     "dtype": ("str", ("float64", "float32"), None, "float64"),
     "max_overlap": ("num", 0.0, 1.0, 0.5),
+    "allow_overlap": ("bool", None, None, False),  # start with overlaps > engine.MAX_INITIAL_OVERLAP
     "limit_damping": ("bool", None, None, False),
     "cg_iterations": ("int", 1, 200, 12),
     "name": ("any", None, None, "scene"),
@@ -399,11 +400,15 @@ def setup(cfg: dict) -> SceneSetup:
                                ic["t_stop"], dtype=real_dtype(scene))
     params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip)
     active = np.arange(n) < n_active
-    state = engine.init_state(
-        scene, params, pos, np.array([p["velocity"] for p in P]),
-        np.array([p["angular_velocity"] for p in P]), R, rho, active=active,
-        species=np.array([p["species"] for p in P]), layer=np.array([p["layer"] for p in P]),
-        park=park, inlet_seed=ic["seed"] if ic else 0, neighbor_slots=10 if ic else 0)
+    try:
+        state = engine.init_state(
+            scene, params, pos, np.array([p["velocity"] for p in P]),
+            np.array([p["angular_velocity"] for p in P]), R, rho, active=active,
+            species=np.array([p["species"] for p in P]), layer=np.array([p["layer"] for p in P]),
+            park=park, inlet_seed=ic["seed"] if ic else 0, neighbor_slots=10 if ic else 0,
+            allow_overlap=sc["allow_overlap"])
+    except engine.InitialOverlapError as e:
+        raise SceneError(str(e)) from None
     cfg = json.loads(json.dumps(cfg))
     cfg["scene"]["dt_used"] = dt
     return SceneSetup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg["output"],

@@ -96,3 +96,16 @@ def check_geometry(width: float, height: float, alpha_deg: float, outlet: float,
     if max_diameter is not None and outlet < max_diameter:
         warnings.warn(f"silo.outlet = {outlet} m is narrower than the largest particle "
                       f"({max_diameter} m): nothing will flow out", stacklevel=2)
+
+
+def check_discharge_outlet(width: float, outlet: float, max_diameter: float) -> None:
+    """A discharge needs an outlet the particles fit through: D in (d_max, W), m.
+
+    ``check_geometry`` only warns about D < d_max, since a fill (gate closed) may have any
+    outlet; a discharge through one is a run that cannot discharge, so here it is an error.
+    """
+    if not max_diameter < outlet < width:
+        raise GeometryError(
+            f"silo.outlet = {outlet!r} m: a discharge needs an outlet wider than the largest particle "
+            f"(diameter {max_diameter:g} m); allowed ({max_diameter:g}, width = {width:g}) — through a "
+            "narrower one nothing can flow out (a fill, gate closed, may have one)")

@@ -19,6 +19,7 @@ Modes considered, for every pair of particle species present and for each specie
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -217,3 +218,75 @@ def stability_report_hint(rep: dict) -> str:
 def check(rep: dict) -> None:
     if not rep["stable"]:
         raise UnstableSetup(refuse_message(rep))
+
+
+# --------------------------------------------------------------------------- precision
+class PrecisionWarning(UserWarning):
+    """The position dtype cannot resolve the contacts' overlaps (float32 far from the origin)."""
+
+
+PRECISION_LIMIT = 0.01  # relative contact-force error from position rounding that is called unsafe
+
+
+def position_ulp(dtype, extent: float) -> float:
+    """Spacing of ``dtype`` numbers at |x| = ``extent`` (m): a stored coordinate is within
+    half of it. float32 at 1 m: 1.19e-7 m; at 0.1 m: 7.45e-9 m; float64 at 1 m: 2.2e-16 m."""
+    return float(np.spacing(np.asarray(abs(float(extent)), dtype=np.dtype(dtype))))
+
+
+def typical_overlap(masses, gravity, kn, speed: float = 0.0) -> float:
+    """The smallest overlap a run must resolve, m.
+
+    Under gravity: the static overlap of the lightest disc resting on the stiffest contact
+    (on another disc or a wall), δ = m_min |g| / k_n,max — the lightest-loaded contact of a
+    bed; deeper contacts carry more and overlap more. Without gravity nothing rests, and
+    the overlap is that of a collision at ``speed`` (m/s): δ_max = v √(m_eff/k_n) with
+    m_eff = m_min/2. 0 when neither (nothing touches).
+    """
+    if not len(kn):
+        return 0.0
+    m = float(np.min(masses))
+    k = float(np.max(kn))
+    g = float(np.linalg.norm(np.asarray(gravity, float)))
+    if g > 0:
+        return m * g / k
+    return float(speed) * math.sqrt(0.5 * m / k)
+
+
+def precision_report(dtype, positions_extent: float, typical_overlap: float,
+                     limit: float = PRECISION_LIMIT) -> dict:
+    """Contact-force error from rounding positions to ``dtype``.
+
+    Each coordinate near |x| = ``positions_extent`` is stored to within ½ ulp(|x|), so the
+    overlap δ = R_i + R_j − |x_i − x_j| of two discs there is off by up to one ulp, and the
+    normal force k_n δ by the relative error
+
+        ε_F ≈ ulp(|x|) / δ        (``force_error``; 1 = 100 %).
+
+    ``safe`` is ε_F ≤ ``limit`` (1 %); with no overlap to resolve (δ = 0) it is safe.
+    """
+    ulp = position_ulp(dtype, positions_extent)
+    d = float(typical_overlap)
+    err = ulp / d if d > 0 else 0.0
+    return {"dtype": str(np.dtype(dtype)), "extent_m": float(positions_extent), "ulp_m": ulp,
+            "typical_overlap_m": d, "force_error": err, "limit": limit, "safe": err <= limit}
+
+
+def warn_if_imprecise(dtype, positions_extent: float, typical_overlap: float,
+                      limit: float = PRECISION_LIMIT, stacklevel: int = 2) -> dict:
+    """``precision_report``, with a ``PrecisionWarning`` when it is not safe.
+
+    Rule: warn when the expected relative error of the lightest-loaded contact force,
+    ulp(|x|_max)/δ_typical, exceeds ``limit`` = 1 %. In float32 that happens in a 1 m silo
+    for any contact stiffer than about m g / (100 ulp) (soybeans: k_n > 180 N/m); float64
+    never gets near it (ulp(1 m) = 2.2e-16 m).
+    """
+    rep = precision_report(dtype, positions_extent, typical_overlap, limit)
+    if not rep["safe"]:
+        warnings.warn(
+            f"dtype {rep['dtype']}: positions near |x| = {rep['extent_m']:.3g} m are rounded to "
+            f"{rep['ulp_m']:.3g} m (1 ulp), against a typical contact overlap of "
+            f"{rep['typical_overlap_m']:.3g} m, so contact forces are off by about "
+            f"{100 * rep['force_error']:.3g} % (limit {100 * limit:g} %). Use dtype = \"float64\", "
+            "softer contacts, or coordinates closer to the origin", PrecisionWarning, stacklevel=stacklevel)
+    return rep

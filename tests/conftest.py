@@ -8,7 +8,7 @@ from silojax import engine, materials
 
 def build(positions, radius, *, density=1000.0, velocity=None, omega=None, pp=None, pw=None,
           walls=(), bins=None, gravity=(0.0, 0.0), dt=1e-6, integrator="velocity-verlet",
-          neighbor="auto", skin=1e-3, **kw):
+          neighbor="auto", skin=1e-3, allow_overlap=False, **kw):
     pos = np.asarray(positions, float).reshape(-1, 2)
     n = len(pos)
     wa = np.array([w[0] for w in walls], float).reshape(-1, 2)
@@ -19,7 +19,8 @@ def build(positions, radius, *, density=1000.0, velocity=None, omega=None, pp=No
     pp = pp or materials.make_law(1e4, model="frictionless")
     pw = pw or pp
     params = engine.make_params(scene, pp, pw, gravity, wa, wb)
-    st = engine.init_state(scene, params, pos, velocity, omega, radius, density, park=park)
+    st = engine.init_state(scene, params, pos, velocity, omega, radius, density, park=park,
+                           allow_overlap=allow_overlap)
     return scene, params, st
 
 

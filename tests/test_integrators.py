@@ -70,7 +70,8 @@ def test_momentum_conserved_isolated_cluster():
     om = rng.normal(0, 5, 25)
     law = materials.make_law(KN, 0.8 * KN, 0.4, restitution=0.5, damping_t=0.05)
     radius = rng.uniform(0.004, 0.006, 25)
-    scene, params, st = build(pos, radius, velocity=vel, omega=om, pp=law, dt=1e-6, max_overlap=1.0)
+    scene, params, st = build(pos, radius, velocity=vel, omega=om, pp=law, dt=1e-6, max_overlap=1.0,
+                              allow_overlap=True)
     p0 = np.sum(np.asarray(st.mass)[:, None] * np.asarray(st.velocity), 0)
     end = runner.rollout(scene, params, st, 3000)
     p1 = np.sum(np.asarray(end.mass)[:, None] * np.asarray(end.velocity), 0)
