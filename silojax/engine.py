@@ -48,14 +48,17 @@ def _apply_law(scene: Scene, law, delta, vn, vt, eta, hist, touch, nx, ny, R, im
 
     Returns the force [N, 2] and torque [N] on each particle, the per-contact normal and
     tangential forces and springs (zero where not touching) and the largest δ/R per particle.
-    With an implicit dashpot the normal force here is the spring alone, and so is the
-    force the Coulomb cap uses.
+    With an implicit dashpot the normal force here is the spring alone (the dashpot comes
+    from the implicit solve), but the Coulomb cap uses spring plus dashpot, −η v_n taken
+    with the velocity the last solve returned, i.e. the dashpot force the last step
+    applied: the same model as the explicit schemes, reached as Δt → 0.
     """
     if implicit:
-        # The dashpot comes later, from the implicit solve; the Coulomb cap uses the spring
-        # force (an explicit dashpot estimate with ζ ≈ 40 would be meaningless).
+        # (A spring-only cap, used before issue 5, is a different friction law: the error
+        # study found a Δt-independent 6 % in the wall pressure of a discharge against
+        # velocity Verlet.)
         fn = law.kn * delta
-        fn_cap = fn
+        fn_cap = contact.normal_force(delta, vn, law.kn, eta, False)
     else:
         fn = fn_cap = contact.normal_force(delta, vn, law.kn, eta, scene.limit_damping)
     ft, xi = contact.tangential_force(law.model, hist, vt, fn_cap, law.kt, law.damping_t,

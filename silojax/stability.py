@@ -12,9 +12,18 @@ Modes considered, for every pair of particle species present and for each specie
 - tangential: K = 3 k_t/m_eff, C = 3 η_t/m_eff (a disc's rotation, I = m r²/2, makes the
   tangential effective mass m_eff/3); the ``thesis`` law is a pure viscous force k_t Δt v_t,
   i.e. K = 0, C = 3 k_t Δt/m_eff.
-- In a packed bed a disc has several contacts: the highest normal mode of a triangular
-  packing has ω² = 4.5 k/m = 2.25 k/m_eff, so the guard multiplies K and C by
-  ``BED_FACTOR`` = 2.25 for its "bed" bound, which is the one it enforces.
+- In a packed bed a disc has several contacts, and the bed's highest mode is above a single
+  contact's. For a triangular packing (coordination z = 6, the densest in 2D) the highest
+  eigenvalue of M⁻¹K, with normal springs k, tangential springs k_t and rotation, is
+  max(3 k, 12 k_t)/m_eff: 3 = z/2 for the normal springs (the zone-boundary mode) and
+  12 k_t/m_eff = 2z k_t/m_eff for the tangential ones (every disc spinning the same way, each
+  contact sheared by 2 r θ), i.e. 4 times the single contact's 3 k_t/m_eff. (Computed from the
+  dynamical matrix of a periodic 12 × 12 lattice; ``tests/test_integrators.py`` repeats it.)
+  The dashpots have the same pattern, so the guard multiplies K and C of normal modes by
+  ``BED_FACTOR_NORMAL`` = 3 and of tangential modes by ``BED_FACTOR_TANGENTIAL`` = 4 for its
+  "bed" bound, which is the one it enforces. (Until issue 5 a single factor of 2.25 was used;
+  the stability map, ``experiments/stability.py``, found a 60-disc undamped bed unstable
+  below that bound.)
 """
 from __future__ import annotations
 
@@ -27,7 +36,8 @@ import numpy as np
 from . import integrate
 from .materials import describe
 
-BED_FACTOR = 2.25
+BED_FACTOR_NORMAL = 3.0
+BED_FACTOR_TANGENTIAL = 4.0
 AUTO_SAFETY = 0.5          # dt = "auto" takes this fraction of the stable bound ...
 AUTO_STEPS_PER_CONTACT = 50  # ... and at most t_c / 50, to resolve each collision.
 
@@ -146,8 +156,9 @@ def stability_report(integrator: str, dt, pp, pw, masses, has_walls=True, has_pa
     rows = []
     for mode in contact_modes(pp, pw, list(masses), has_walls, has_pairs):
         out = {}
-        for label, lam in (("pair", 1.0), ("bed", BED_FACTOR)):
-            normal = "normal" in mode.name
+        normal = "normal" in mode.name
+        bed = BED_FACTOR_NORMAL if normal else BED_FACTOR_TANGENTIAL
+        for label, lam in (("pair", 1.0), ("bed", bed)):
             if mode.viscous_dt:
                 v = mode.viscous_dt * lam
                 out[label] = stable_dt(integrator, 0.0, 0.0, c_of_dt=lambda h, v=v: v * h, normal=False)

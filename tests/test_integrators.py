@@ -108,8 +108,35 @@ def test_bed_bound_within_factor_two_of_pair_bound():
     masses = [1033 * math.pi * r**2 * 7.5e-3 for r in (0.003, 0.00375)]
     rep = stability.stability_report("velocity-verlet", 1e-7, pp, pw, masses)
     for m in rep["modes"]:
-        # ω and the damping rate both scale by √2.25 and 2.25: never more than 2.25× stricter
-        assert m["dt_pair"] / 2.25 * (1 - 1e-6) <= m["dt_bed"] <= m["dt_pair"]
+        # ω and the damping rate scale by √λ and λ: never more than λ× stricter
+        lam = stability.BED_FACTOR_NORMAL if "normal" in m["mode"] else stability.BED_FACTOR_TANGENTIAL
+        assert m["dt_pair"] / lam * (1 - 1e-6) <= m["dt_bed"] <= m["dt_pair"]
+
+
+@pytest.mark.parametrize("kt_ratio", [0.0, 2.0 / 7.0, 0.9])
+def test_bed_factors_are_the_triangular_lattice_highest_mode(kt_ratio):
+    """Highest eigenvalue of M⁻¹K of a periodic triangular lattice of discs (x, y, θ each;
+    normal springs k, tangential springs k_t acting on the contact-point slip
+    (u_i − u_j)·t − r(θ_i + θ_j)) is max(3 k, 12 k_t)/m_eff: the guard's bed factors."""
+    L, r, m, k = 8, 1.0, 1.0, 1.0
+    kt = kt_ratio * k
+    n_dof = 3 * L * L
+    K = np.zeros((n_dof, n_dof))
+    idx = lambda i, j: (i % L) * L + (j % L)  # noqa: E731
+    for i in range(L):
+        for j in range(L):
+            for di, dj, n in ((1, 0, (1.0, 0.0)), (0, 1, (0.5, math.sqrt(3) / 2)), (-1, 1, (-0.5, math.sqrt(3) / 2))):
+                a, b = idx(i, j), idx(i + di, j + dj)
+                an, at = np.zeros(n_dof), np.zeros(n_dof)
+                an[3 * a:3 * a + 2], an[3 * b:3 * b + 2] = n, (-n[0], -n[1])
+                at[3 * a:3 * a + 2], at[3 * b:3 * b + 2] = (-n[1], n[0]), (n[1], -n[0])
+                at[3 * a + 2] = at[3 * b + 2] = -r
+                K += k * np.outer(an, an) + kt * np.outer(at, at)
+    s = np.sqrt(np.tile([1 / m, 1 / m, 2 / (m * r * r)], L * L))
+    lam = np.linalg.eigvalsh(s[:, None] * K * s[None, :]).max()
+    m_eff = m / 2
+    expected = max(stability.BED_FACTOR_NORMAL * k, stability.BED_FACTOR_TANGENTIAL * 3 * kt) / m_eff
+    assert lam == pytest.approx(expected, rel=1e-9)
 
 
 def test_thesis_table_refused_with_velocity_verlet():
