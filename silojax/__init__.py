@@ -18,7 +18,7 @@ _LAZY = {
     "Params": "silojax.model",
     "State": "silojax.model",
     "ContactLaw": "silojax.materials",
-    "init_state": "silojax.model",
+    "init_state": "silojax.engine",
     "make_step": "silojax.engine",
     "run": "silojax.runner",
     "RunResult": "silojax.runner",
