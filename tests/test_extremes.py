@@ -410,3 +410,11 @@ def test_precision_warning_rule():
     assert stability.typical_overlap([M], (0.0, 0.0), [1e5], speed=0.2) == pytest.approx(
         0.2 * math.sqrt(M / 2 / 1e5))
     assert stability.typical_overlap([M], (0.0, 0.0), [1e5]) == 0.0
+
+
+def test_public_names_resolve():
+    """Every lazily exported name of the package exists (silojax.init_state once did not)."""
+    import silojax
+
+    for name in silojax._LAZY:
+        assert getattr(silojax, name) is not None, name

@@ -83,14 +83,14 @@ t_end = 0.45
 dt = "auto"
 
 [contact]
-kn = 2.8322e4
-kt = 2.5740e4
+kn = 2.8322e3
+kt = 2.5740e3
 friction = 0.33
 restitution = 0.3
 
 [wall_contact]
-kn = 5.6645e4
-kt = 4.5314e4
+kn = 5.6645e3
+kt = 4.5314e3
 friction = 0.35
 restitution = 0.3
 
