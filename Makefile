@@ -20,7 +20,7 @@ demo: $(STAMP)
 	$(VENV)/bin/silojax plot results/demo/demo.h5 -o results/demo
 
 test: $(STAMP)
-	$(PY) -m pytest -q --durations=12 tests
+	$(PY) -m pytest -q -n 2 --dist loadscope --durations=12 tests
 
 bench: $(STAMP)
 	$(PY) experiments/bench_step.py

@@ -17,9 +17,9 @@ Each case is one run of the ``thesis-fill`` preset written to
   force balance (vertical wall forces against the weight), run times, and the thesis's
   findings checked against ours.
 
-``--quick`` uses a 0.1 m wide, 0.15 m high silo (outlet 0.02 m) with 40 particles at 20
-and 60 ml/s for 0.8 s, the fast variant for the sweep and one verbatim case beside it: it
-exercises everything in about a minute and a half; its numbers are not the thesis's.
+``--quick`` uses a 0.1 m wide, 0.15 m high silo (outlet 0.02 m) with 40 particles at 15°
+and 45°, 20 and 60 ml/s for 0.8 s, the fast variant for the sweep and one verbatim case beside it: it
+exercises everything in about a minute; its numbers are not the thesis's.
 """
 from __future__ import annotations
 
@@ -256,6 +256,7 @@ def main(argv=None):
         geometry = QUICK
         args.n, args.t_end, args.every = 40, 0.8, 0.02
         args.rates = [20.0, 60.0]
+        args.angles = [15.0, 45.0]  # two angles suffice to check the trend (the suite's time)
         args.variants = ["verbatim", "fast"]
         args.force = True
     outdir = Path(args.results) / (args.tag or ("quick" if args.quick else "full"))

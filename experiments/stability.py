@@ -99,10 +99,10 @@ def base_setup(integrator, dt=DT_REF, seed=0, cols=6, rows=3):
     return scene, params, st, kick_v, kick_w
 
 
-def physical_state(scene, params, st, kick_v, kick_w, kn, zeta, dt, g=G):
+def physical_state(scene, params, st, kick_v, kick_w, kn, zeta, dt, g=G, mu=0.3):
     """(params, state) that run (k_n, ζ, Δt, g) exactly at ``scene.dt`` (time scaling s = Δt/Δt_ref)."""
     s = dt / scene.dt
-    pp, pw = laws(kn * s * s, zeta)
+    pp, pw = laws(kn * s * s, zeta, mu)
     params = params.replace(pp=pp, pw=pw, gravity=jnp.asarray([0.0, -g * s * s]))
     w0 = math.sqrt(kn / (MASS / 2))
     v = KICK * g / w0 * s
@@ -141,7 +141,7 @@ def classify(scene, params_b, st0_b, end_b, escale):
     return unstable, np.where(finite, growth, np.inf), fail
 
 
-def run_map(integrators, kns, zetas, fs, steps, cols=6, bed_rows=3, log=print):
+def run_map(integrators, kns, zetas, fs, steps, cols=6, bed_rows=3, mu=0.3, log=print):
     rows = []
     for integ in integrators:
         t0 = time.perf_counter()
@@ -154,7 +154,7 @@ def run_map(integrators, kns, zetas, fs, steps, cols=6, bed_rows=3, log=print):
                 unit = guard_bound(ref_integ, kn, z) if integ == "centred" else bound
                 for f in (F_CENTRED if integ == "centred" and len(fs) > len(F_CENTRED) else fs):
                     dt = f * unit
-                    p, s = physical_state(scene, params, st, kv, kw, kn, z, dt)
+                    p, s = physical_state(scene, params, st, kv, kw, kn, z, dt, mu=mu)
                     plist.append(p)
                     slist.append(s)
                     escales.append(energy_scale(st, kn, z, dt, kv, kw))
@@ -261,14 +261,16 @@ def plot(rows, lims, out, zetas_shown=(0.0, 1.0, 10.0, 40.0)):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 stiffnesses × 3 damping ratios, short runs")
-    ap.add_argument("--steps", type=int, default=None, help="steps per run (default 2000; quick 1500)")
+    ap.add_argument("--steps", type=int, default=None, help="steps per run (default 2000; quick 1000)")
     ap.add_argument("--cols", type=int, default=None, help="discs per lattice row (default 10; quick 6)")
     ap.add_argument("--rows", type=int, default=None, help="lattice rows (default 6; quick 3)")
+    ap.add_argument("--mu", type=float, default=0.3, help="friction coefficient (particles and walls)")
     ap.add_argument("--integrators", nargs="*", default=list(integrate.INTEGRATORS))
     ap.add_argument("--results", default="results/stability")
+    ap.add_argument("--tag", default=None, help="results sub-folder (default: quick | full)")
     ap.add_argument("--plot-only", action="store_true", help="redraw the figures from stability.json")
     args = ap.parse_args(argv)
-    out = Path(args.results) / ("quick" if args.quick else "full")
+    out = Path(args.results) / (args.tag or ("quick" if args.quick else "full"))
     out.mkdir(parents=True, exist_ok=True)
     if args.plot_only:
         d = json.loads((out / "stability.json").read_text())
@@ -277,8 +279,10 @@ def main(argv=None):
     kns, zetas, fs = (KN_QUICK, ZETA_QUICK, F_QUICK) if args.quick else (KN_FULL, ZETA_FULL, F_FULL)
     args.cols = args.cols or (6 if args.quick else 10)
     args.rows = args.rows or (3 if args.quick else 6)
-    steps = args.steps or (1500 if args.quick else 2000)
-    rows = run_map(args.integrators, kns, zetas, fs, steps, args.cols, args.rows)
+    steps = args.steps or (1000 if args.quick else 2000)
+    if args.quick and args.integrators == list(integrate.INTEGRATORS):
+        args.integrators = ["velocity-verlet", "centred", "implicit-dashpot"]  # leapfrog: as Verlet
+    rows = run_map(args.integrators, kns, zetas, fs, steps, args.cols, args.rows, args.mu)
     lims = limits(rows)
     p1, p2 = plot(rows, lims, out)
     summary = {}
@@ -288,7 +292,7 @@ def main(argv=None):
         summary[integ] = dict(violations=int(sum(r["violations"] for r in sel)),
                               f_stable_min=min(fin), f_stable_max=max(fin),
                               points=sum(r["integrator"] == integ for r in rows))
-    meta = dict(steps=steps, cols=args.cols, rows=args.rows, dt_ref=DT_REF, kick=KICK, growth=GROWTH, mass=MASS, radius=R,
+    meta = dict(steps=steps, cols=args.cols, rows=args.rows, mu=args.mu, dt_ref=DT_REF, kick=KICK, growth=GROWTH, mass=MASS, radius=R,
                 bed_factor=[stability.BED_FACTOR_NORMAL, stability.BED_FACTOR_TANGENTIAL], ladder=fs)
     (out / "stability.json").write_text(json.dumps(dict(meta=meta, summary=summary, limits=lims,
                                                         points=rows), indent=1))

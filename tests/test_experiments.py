@@ -1,10 +1,11 @@
-"""The quick experiments run end to end and write their figures and numbers."""
+"""The filling experiment's quick mode runs end to end and writes its figures and numbers
+(the discharge experiments are in test_experiments_discharge.py, so that parallel workers
+take one file each)."""
 import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,10 +24,10 @@ def test_fill_angle_rate_quick(tmp_path):
     for f in ("fig4_9_fast.png", "fig4_9_verbatim.png", "variants_a45_q60.png", "summary.md", "summary.json"):
         assert (out / f).stat().st_size > 0, f
     figs = {p.name for p in (out / "figures").glob("*.png")}
-    for v, a, q in [("fast", 15, 20), ("fast", 60, 60), ("verbatim", 45, 60)]:
+    for v, a, q in [("fast", 15, 20), ("fast", 45, 60), ("verbatim", 45, 60)]:
         assert f"{v}_a{a}_q{q}_fill_pattern.png" in figs and f"{v}_a{a}_q{q}_fill_pressure.png" in figs
     s = json.loads((out / "summary.json").read_text())
-    assert len(s["cases"]) == 7 and s["variant_effect"]
+    assert len(s["cases"]) == 5 and s["variant_effect"]
     for c in s["cases"]:
         assert c["inserted"] == 40 and c["refused_ml"] == 0
         assert c["mean_hopper_pressure_Pa"] > 0 and c["mean_gate_pressure_Pa"] > 0
@@ -35,38 +36,3 @@ def test_fill_angle_rate_quick(tmp_path):
     assert {f["finding"] for f in s["findings"]} >= {"higher Q -> higher base pressure",
                                                       "larger angle -> higher base pressure"}
     assert np.isfinite(summary["variant_effect"][0]["relative_difference_of_means"])
-
-
-def test_discharge_experiments_quick(tmp_path):
-    """The three discharge experiments in one results folder: the pressure study reuses the
-    pattern study's runs and the rate study its cached bed."""
-    args = ["--quick", "--results", str(tmp_path), "--no-progress"]
-    s = _load("discharge_patterns").main(args)
-    out = tmp_path / "quick"
-    for f in ("fig4_15.png", "summary.md", "summary.json"):
-        assert (out / f).stat().st_size > 0, f
-    figs = {p.name for p in (out / "figures").glob("*.png")}
-    for case in ("varied_a30_D0.03", "varied_a60_D0.03", "constant_a30_D0.03"):
-        for kind in ("pattern", "pressure", "fields"):
-            assert f"{case}_{kind}.png" in figs, (case, kind)
-    assert "varied_a15_D0.01_arch.png" in figs  # the outlet under two diameters arches
-    by = {(c["mode"], c["angle"]): c for c in s["cases"]}
-    assert by[("varied", 15.0)]["arched"] and not by[("varied", 30.0)]["arched"]
-    for k in (("varied", 30.0), ("varied", 60.0)):
-        c = by[k]
-        assert c["removed"] + c["in_silo"] == 150 and c["steady_rate"]["rate_kg_s"] > 0
-        assert sum(c["zones"]["fractions"].values()) == pytest.approx(1.0)
-    assert by[("constant", 30.0)]["in_silo"] == 150
-    assert {f["finding"] for f in s["findings"]} >= {"steeper angle -> faster discharge"}
-
-    p = _load("discharge_pressure").main(args)
-    for f in ("fig4_20.png", "fig4_27.png", "fig4_19_26.png", "pressure_summary.md"):
-        assert (out / f).stat().st_size > 0, f
-    assert len(p["cases"]) == 4 and all(c["mean_hopper_pressure_Pa"] > 0 for c in p["cases"])
-
-    r = _load("discharge_rate").main(args)
-    assert (tmp_path / "quick_rate" / "beverloo.png").stat().st_size > 0
-    fit = r["fit"]
-    assert fit is not None and np.isfinite(fit["C"]) and fit["C"] > 0 and 0 < fit["r2_linearised"] <= 1
-    rates = [c["steady_rate"]["rate_kg_s"] for c in r["cases"]]
-    assert np.all(np.diff(rates) > 0)  # a wider outlet discharges faster
