@@ -213,7 +213,7 @@ class Discharge:
         self.n_samples = 10 if not quick else 2
         self.sample = horizon / self.n_samples
         self.T = horizon
-        ks = [20, 40, 80, 160, 320, 640, 1280] if not quick else [50, 200]
+        ks = [20, 40, 80, 160, 320, 640, 1280] if not quick else [200]
         ks = [int(round(k * self.sample / 0.002)) for k in ks]  # Δt from 1e-4 s down
         self.ladder = [self.sample / k for k in ks]
         self.ref_dt = self.sample / (ks[-1] * 4)

@@ -281,7 +281,8 @@ def main(argv=None):
     args.rows = args.rows or (3 if args.quick else 6)
     steps = args.steps or (1000 if args.quick else 2000)
     if args.quick and args.integrators == list(integrate.INTEGRATORS):
-        args.integrators = ["velocity-verlet", "centred", "implicit-dashpot"]  # leapfrog: as Verlet
+        # leapfrog's stability is Verlet's; the centred scheme's is tested in test_integrators
+        args.integrators = ["velocity-verlet", "implicit-dashpot"]
     rows = run_map(args.integrators, kns, zetas, fs, steps, args.cols, args.rows, args.mu)
     lims = limits(rows)
     p1, p2 = plot(rows, lims, out)

@@ -1,8 +1,18 @@
 """Shared helpers: small scenes built directly from arrays."""
-import numpy as np
-import pytest
+import os
+from pathlib import Path
 
-import silojax  # noqa: F401  (enables float64)
+# One persistent XLA compilation cache for the whole run: the pytest-xdist workers and the
+# notebook kernels (which inherit this environment) compile many of the same scenes, and
+# each would otherwise compile them again. Set before jax is imported.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import silojax  # noqa: E402,F401  (enables float64)
 from silojax import engine, materials
 
 

@@ -44,7 +44,7 @@ def test_time_scaling_identity(integrator="velocity-verlet"):
 
 
 def test_stability_map_quick(tmp_path):
-    """The guard never accepts an unstable point; the centred scheme is unstable everywhere."""
+    """The guard never accepts an unstable point, and its bound is within ~2× of the real limit."""
     m = _load("stability")
     summary = m.main(["--quick", "--results", str(tmp_path)])
     out = tmp_path / "quick"
@@ -53,8 +53,7 @@ def test_stability_map_quick(tmp_path):
     for integ, s in summary.items():
         assert s["violations"] == 0, integ
     d = json.loads((out / "stability.json").read_text())
-    centred = [p for p in d["points"] if p["integrator"] == "centred"]
-    assert centred and all(p["unstable"] and not p["accepted"] for p in centred)
+    assert {p["integrator"] for p in d["points"]} == {"velocity-verlet", "implicit-dashpot"}
     for lim in d["limits"]:
         if lim["integrator"] != "centred":
             # stable at the bound, and the bound within a factor of ~2 of the real limit
