@@ -1,0 +1,171 @@
+"""Taylor–Hood P2–P1 finite elements for incompressible flow (SPEC §6; issue 6, first part).
+
+Why Taylor–Hood: quadratic velocity with linear pressure is inf-sup stable without any
+stabilisation term (so no tuning parameter enters the gradients), and it reproduces
+quadratic velocity / linear pressure fields exactly — plane Poiseuille flow is in its space.
+
+Steady Stokes in Ω (velocity v in m/s, pressure p in Pa, viscosity μ in Pa·s):
+    −μ Δv + ∇p = f,   div v = 0,
+weak form (gradient form of the viscous term): find (v, p) with
+    μ ∫ ∇v : ∇w − ∫ p div w = ∫ f · w,    ∫ q div v = 0     for all (w, q),
+v given on the Dirichlet boundary, and on the rest μ ∂v/∂n − p n = 0 (natural).
+With velocity given everywhere, p is fixed at one node (it is defined up to a constant).
+
+Meshes are arrays: ``nodes`` [M, 2] (m) holding the vertices first and then the edge
+midpoints, ``tri`` [T, 6] node indices (three vertices counter-clockwise, then the midpoints
+of edges 0–1, 1–2, 2–0), ``n_vertices`` (the pressure nodes are nodes[:n_vertices]).
+Everything is jnp, so the solution is differentiable in μ, f and the boundary values.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+# Strang–Fix / Dunavant 6-point rule, exact for degree 4 on the reference triangle (area ½)
+_QA, _QB = 0.445948490915965, 0.091576213509771
+QUAD_POINTS = np.array([[_QA, _QA], [1 - 2 * _QA, _QA], [_QA, 1 - 2 * _QA],
+                        [_QB, _QB], [1 - 2 * _QB, _QB], [_QB, 1 - 2 * _QB]])
+QUAD_WEIGHTS = 0.5 * np.array([0.223381589678011] * 3 + [0.109951743655322] * 3)
+
+
+def p2_basis(xi, eta):
+    """P2 shape functions [6] and their reference gradients [6, 2] at (ξ, η)."""
+    l1, l2, l3 = 1.0 - xi - eta, xi, eta
+    phi = np.array([l1 * (2 * l1 - 1), l2 * (2 * l2 - 1), l3 * (2 * l3 - 1),
+                    4 * l1 * l2, 4 * l2 * l3, 4 * l3 * l1])
+    dl = np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]])  # ∇λ_i in (ξ, η)
+    g = np.array([(4 * l1 - 1) * dl[0], (4 * l2 - 1) * dl[1], (4 * l3 - 1) * dl[2],
+                  4 * (l1 * dl[1] + l2 * dl[0]), 4 * (l2 * dl[2] + l3 * dl[1]),
+                  4 * (l3 * dl[0] + l1 * dl[2])])
+    return phi, g
+
+
+def p1_basis(xi, eta):
+    return np.array([1.0 - xi - eta, xi, eta])
+
+
+_P2 = [p2_basis(*q) for q in QUAD_POINTS]
+PHI2 = np.array([b[0] for b in _P2])      # [Q, 6]
+DPHI2 = np.array([b[1] for b in _P2])     # [Q, 6, 2]
+PHI1 = np.array([p1_basis(*q) for q in QUAD_POINTS])  # [Q, 3]
+
+
+@dataclass(frozen=True)
+class Mesh:
+    nodes: np.ndarray   # [M, 2] m: vertices, then edge midpoints
+    tri: np.ndarray     # [T, 6]
+    n_vertices: int
+
+
+def rectangle(length: float, height: float, nx: int, ny: int) -> Mesh:
+    """Structured P2 mesh of [0, L] × [0, H]: nx × ny squares, two triangles each."""
+    if nx < 1 or ny < 1 or not (length > 0 and height > 0):
+        raise ValueError(f"rectangle: length = {length}, height = {height} (> 0), nx = {nx}, ny = {ny} (>= 1)")
+    fx, fy = 2 * nx + 1, 2 * ny + 1  # the fine grid holds vertices and midpoints
+
+    def fine(i, j):
+        return j * fx + i
+
+    verts = [fine(2 * i, 2 * j) for j in range(ny + 1) for i in range(nx + 1)]
+    order = {f: k for k, f in enumerate(verts)}
+    for f in range(fx * fy):
+        if f not in order:
+            order[f] = len(order)
+    tri = []
+    for j in range(ny):
+        for i in range(nx):
+            a, b, c, d = (2 * i, 2 * j), (2 * i + 2, 2 * j), (2 * i + 2, 2 * j + 2), (2 * i, 2 * j + 2)
+            for v0, v1, v2 in ((a, b, c), (a, c, d)):
+                mids = [((p[0] + q[0]) // 2, (p[1] + q[1]) // 2) for p, q in ((v0, v1), (v1, v2), (v2, v0))]
+                tri.append([order[fine(*v)] for v in (v0, v1, v2, *mids)])
+    xy = np.zeros((fx * fy, 2))
+    for f, k in order.items():
+        i, j = f % fx, f // fx
+        xy[k] = (length * i / (fx - 1), height * j / (fy - 1))
+    return Mesh(xy, np.array(tri, dtype=np.int32), len(verts))
+
+
+def _geometry(nodes, tri):
+    """Jacobians: inverse transposes [T, 2, 2] and |det J| [T] of the affine element maps."""
+    x = nodes[tri[:, :3]]                      # [T, 3, 2]
+    J = jnp.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]], axis=2)  # columns ∂x/∂ξ, ∂x/∂η
+    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+    inv = jnp.stack([jnp.stack([J[:, 1, 1], -J[:, 0, 1]], 1),
+                     jnp.stack([-J[:, 1, 0], J[:, 0, 0]], 1)], 1) / det[:, None, None]
+    return inv, jnp.abs(det)
+
+
+def stokes_matrices(mesh: Mesh, mu):
+    """Global viscous matrix A [2M, 2M] (component-blocked: u_x dofs then u_y) and
+    divergence matrix B [n_vertices, 2M], B_qj = −∫ q div φ_j."""
+    nodes = jnp.asarray(mesh.nodes)
+    tri = np.asarray(mesh.tri)
+    M, T = len(mesh.nodes), len(tri)
+    inv, det = _geometry(nodes, tri)
+    # physical gradients at quadrature points: [T, Q, 6, 2]
+    grad = jnp.einsum("qnk,tkd->tqnd", DPHI2, inv)
+    w = det[:, None] * QUAD_WEIGHTS[None, :]                    # [T, Q]
+    K = mu * jnp.einsum("tq,tqnd,tqmd->tnm", w, grad, grad)     # [T, 6, 6]
+    D = -jnp.einsum("tq,qa,tqnd->tadn", w, PHI1, grad)          # [T, 3, 2, 6]
+    rows, cols = tri[:, :, None], tri[:, None, :]
+    A1 = jnp.zeros((M, M)).at[rows, cols].add(K)
+    A = jnp.zeros((2 * M, 2 * M)).at[:M, :M].set(A1).at[M:, M:].set(A1)
+    B = jnp.zeros((mesh.n_vertices, 2 * M))
+    pv = tri[:, :3]
+    for d in range(2):
+        B = B.at[pv[:, :, None], tri[:, None, :] + d * M].add(D[:, :, d, :])
+    return A, B
+
+
+def solve_stokes(mesh: Mesh, mu, dirichlet_nodes, dirichlet_values, body_force=None, p_fix_node=None):
+    """Steady Stokes: velocity [M, 2] (m/s) and vertex pressure [n_vertices] (Pa).
+
+    ``dirichlet_nodes`` [K] with ``dirichlet_values`` [K, 2]; the other boundary nodes are
+    traction-free (μ ∂v/∂n − p n = 0). ``p_fix_node``: a vertex where p = 0, needed when the
+    velocity is given on the whole boundary. ``body_force`` [M, 2] N/m³ at the nodes
+    (interpolated in P2)."""
+    M, P = len(mesh.nodes), mesh.n_vertices
+    A, B = stokes_matrices(mesh, mu)
+    f = jnp.zeros(2 * M)
+    if body_force is not None:
+        Mass = _p2_mass(mesh)
+        bf = jnp.asarray(body_force)
+        f = jnp.concatenate([Mass @ bf[:, 0], Mass @ bf[:, 1]])
+    S = jnp.block([[A, B.T], [B, jnp.zeros((P, P))]])
+    rhs = jnp.concatenate([f, jnp.zeros(P)])
+    dn = np.asarray(dirichlet_nodes)
+    dofs = np.concatenate([dn, dn + M])
+    vals = jnp.concatenate([jnp.asarray(dirichlet_values)[:, 0], jnp.asarray(dirichlet_values)[:, 1]])
+    # eliminate the known dofs symmetrically: move their columns to the right-hand side
+    rhs = rhs - S[:, dofs] @ vals
+    S = S.at[dofs, :].set(0.0).at[:, dofs].set(0.0).at[dofs, dofs].set(1.0)
+    rhs = rhs.at[dofs].set(vals)
+    if p_fix_node is not None:
+        k = 2 * M + int(p_fix_node)
+        S = S.at[k, :].set(0.0).at[:, k].set(0.0).at[k, k].set(1.0)
+        rhs = rhs.at[k].set(0.0)
+    sol = jnp.linalg.solve(S, rhs)
+    v = jnp.stack([sol[:M], sol[M:2 * M]], 1)
+    return v, sol[2 * M:]
+
+
+def _p2_mass(mesh: Mesh):
+    nodes = jnp.asarray(mesh.nodes)
+    tri = np.asarray(mesh.tri)
+    _, det = _geometry(nodes, tri)
+    w = det[:, None] * QUAD_WEIGHTS[None, :]
+    Me = jnp.einsum("tq,qn,qm->tnm", w, PHI2, PHI2)
+    M = len(mesh.nodes)
+    return jnp.zeros((M, M)).at[tri[:, :, None], tri[:, None, :]].add(Me)
+
+
+def divergence_l2(mesh: Mesh, v):
+    """‖div v‖ in L² over the mesh (1/s · m), from the P2 field v [M, 2]."""
+    nodes = jnp.asarray(mesh.nodes)
+    tri = np.asarray(mesh.tri)
+    inv, det = _geometry(nodes, tri)
+    grad = jnp.einsum("qnk,tkd->tqnd", DPHI2, inv)
+    div = jnp.einsum("tqnd,tnd->tq", grad, v[tri])
+    return jnp.sqrt(jnp.sum(det[:, None] * QUAD_WEIGHTS[None, :] * div**2))
