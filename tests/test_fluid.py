@@ -70,3 +70,44 @@ def test_manufactured_solution_converges_at_third_order():
     rate = math.log2(e1 / e2)
     assert rate > 2.5, (e1, e2, rate)
     assert d2 < d1
+
+
+def _kovasznay(n, Re=40.0):
+    """Kovasznay's exact steady Navier–Stokes flow (1948) on [−0.5, 1] × [−0.5, 1.5], ρ = 1,
+    μ = 1/Re: u = 1 − e^{λx} cos 2πy, v = λ/(2π) e^{λx} sin 2πy, λ = Re/2 − √(Re²/4 + 4π²)."""
+    lam = Re / 2 - math.sqrt(Re**2 / 4 + 4 * math.pi**2)
+    mesh = th.rectangle(1.5, 2.0, n, n)
+    X, Y = mesh.nodes[:, 0], mesh.nodes[:, 1]
+    x, y = X - 0.5, Y - 0.5
+    u = 1 - np.exp(lam * x) * np.cos(2 * math.pi * y)
+    v = lam / (2 * math.pi) * np.exp(lam * x) * np.sin(2 * math.pi * y)
+    bd = np.flatnonzero(np.isclose(X, 0) | np.isclose(X, 1.5) | np.isclose(Y, 0) | np.isclose(Y, 2.0))
+    vel, _, it, change = th.steady_navier_stokes(mesh, 1.0 / Re, 1.0, bd, np.stack([u[bd], v[bd]], 1), p_fix_node=0)
+    assert change < 1e-10, (it, change)
+    return np.max(np.hypot(np.asarray(vel[:, 0]) - u, np.asarray(vel[:, 1]) - v))
+
+
+def test_kovasznay_flow_converges():
+    """Steady Navier–Stokes (Picard) at Re = 40 against Kovasznay's solution: the nodal error
+    falls at about third order (measured 0.166, 0.022, 0.0019 at 4, 8, 16 cells a side)."""
+    e4, e8 = _kovasznay(4), _kovasznay(8)
+    assert math.log2(e4 / e8) > 2.5 and e8 < 0.03, (e4, e8)
+
+
+def test_channel_start_up_reaches_poiseuille():
+    """Backward-Euler Oseen steps from rest with a parabolic inflow and a traction-free outlet:
+    the flow settles on Poiseuille's profile and pressure gradient (convection vanishes there)."""
+    rho = 1.184
+    mesh = th.rectangle(L, H, 6, 3)
+    x, y = mesh.nodes[:, 0], mesh.nodes[:, 1]
+    bd = np.flatnonzero(np.isclose(x, 0) | np.isclose(y, 0) | np.isclose(y, H))
+    u_ex = 6 * U * y * (H - y) / H**2
+    vals = np.stack([u_ex[bd], 0 * bd], 1)
+    v = np.zeros((len(x), 2))
+    t_visc = rho * H**2 / MU  # viscous time of the channel, ≈ 150 s
+    dt = t_visc / 20
+    for _ in range(120):
+        v, p = th.solve_oseen(mesh, MU, rho, v, bd, vals, dt=dt, v_old=v)
+    assert np.max(np.abs(np.asarray(v[:, 0]) - u_ex)) < 1e-6 * U
+    G = 12 * MU * U / H**2
+    np.testing.assert_allclose(np.asarray(p), G * (L - x[:mesh.n_vertices]), atol=1e-5 * G * L)

@@ -1,5 +1,8 @@
 """Taylor–Hood P2–P1 finite elements for incompressible flow (SPEC §6; issue 6, first part).
 
+Steady Stokes, Oseen (backward-Euler) steps and steady Navier–Stokes by Picard iterations;
+see ``solve_oseen``.
+
 Why Taylor–Hood: quadratic velocity with linear pressure is inf-sup stable without any
 stabilisation term (so no tuning parameter enters the gradients), and it reproduces
 quadratic velocity / linear pressure fields exactly — plane Poiseuille flow is in its space.
@@ -126,19 +129,53 @@ def solve_stokes(mesh: Mesh, mu, dirichlet_nodes, dirichlet_values, body_force=N
     traction-free (μ ∂v/∂n − p n = 0). ``p_fix_node``: a vertex where p = 0, needed when the
     velocity is given on the whole boundary. ``body_force`` [M, 2] N/m³ at the nodes
     (interpolated in P2)."""
+    return solve_oseen(mesh, mu, 0.0, None, dirichlet_nodes, dirichlet_values, body_force=body_force,
+                       p_fix_node=p_fix_node)
+
+
+def convection_matrix(mesh: Mesh, rho, w):
+    """C_ij = ∫ ρ (w·∇φ_j) φ_i for a P2 advecting field w [M, 2] (kg/(m³·s)·m²)."""
+    nodes = jnp.asarray(mesh.nodes)
+    tri = np.asarray(mesh.tri)
+    inv, det = _geometry(nodes, tri)
+    grad = jnp.einsum("qnk,tkd->tqnd", DPHI2, inv)
+    wq = jnp.einsum("qn,tnd->tqd", PHI2, jnp.asarray(w)[tri])       # w at the quadrature points
+    wt = det[:, None] * QUAD_WEIGHTS[None, :]
+    Ce = rho * jnp.einsum("tq,qi,tqd,tqjd->tij", wt, PHI2, wq, grad)
+    M = len(mesh.nodes)
+    return jnp.zeros((M, M)).at[tri[:, :, None], tri[:, None, :]].add(Ce)
+
+
+def solve_oseen(mesh: Mesh, mu, rho, w, dirichlet_nodes, dirichlet_values, *, dt=None, v_old=None,
+                body_force=None, p_fix_node=None):
+    """One linear solve of
+        ρ (v − v_old)/Δt + ρ (w·∇) v − μ Δv + ∇p = f,  div v = 0
+    (the Δt term only when ``dt`` is given; the convection only when ``w`` is given): a
+    backward-Euler step with the convecting velocity w taken from the last step (Oseen), or
+    one Picard iteration of steady Navier–Stokes. Returns (v [M, 2], p [n_vertices])."""
     M, P = len(mesh.nodes), mesh.n_vertices
-    A, B = stokes_matrices(mesh, mu)
-    f = jnp.zeros(2 * M)
-    if body_force is not None:
+    A1, B = stokes_matrices(mesh, mu)
+    A1 = A1[:M, :M]
+    f = jnp.zeros((M, 2))
+    Mass = None
+    if body_force is not None or dt is not None:
         Mass = _p2_mass(mesh)
-        bf = jnp.asarray(body_force)
-        f = jnp.concatenate([Mass @ bf[:, 0], Mass @ bf[:, 1]])
+    if body_force is not None:
+        f = f + Mass @ jnp.asarray(body_force)
+    if w is not None:
+        A1 = A1 + convection_matrix(mesh, rho, w)
+    if dt is not None:
+        A1 = A1 + (rho / dt) * Mass
+        f = f + (rho / dt) * (Mass @ jnp.asarray(v_old))
+    Z = jnp.zeros((M, M))
+    A = jnp.block([[A1, Z], [Z, A1]])
     S = jnp.block([[A, B.T], [B, jnp.zeros((P, P))]])
-    rhs = jnp.concatenate([f, jnp.zeros(P)])
+    rhs = jnp.concatenate([f[:, 0], f[:, 1], jnp.zeros(P)])
     dn = np.asarray(dirichlet_nodes)
     dofs = np.concatenate([dn, dn + M])
-    vals = jnp.concatenate([jnp.asarray(dirichlet_values)[:, 0], jnp.asarray(dirichlet_values)[:, 1]])
-    # eliminate the known dofs symmetrically: move their columns to the right-hand side
+    dv = jnp.asarray(dirichlet_values)
+    vals = jnp.concatenate([dv[:, 0], dv[:, 1]])
+    # eliminate the known dofs: their columns go to the right-hand side, their rows become identity
     rhs = rhs - S[:, dofs] @ vals
     S = S.at[dofs, :].set(0.0).at[:, dofs].set(0.0).at[dofs, dofs].set(1.0)
     rhs = rhs.at[dofs].set(vals)
@@ -147,8 +184,23 @@ def solve_stokes(mesh: Mesh, mu, dirichlet_nodes, dirichlet_values, body_force=N
         S = S.at[k, :].set(0.0).at[:, k].set(0.0).at[k, k].set(1.0)
         rhs = rhs.at[k].set(0.0)
     sol = jnp.linalg.solve(S, rhs)
-    v = jnp.stack([sol[:M], sol[M:2 * M]], 1)
-    return v, sol[2 * M:]
+    return jnp.stack([sol[:M], sol[M:2 * M]], 1), sol[2 * M:]
+
+
+def steady_navier_stokes(mesh: Mesh, mu, rho, dirichlet_nodes, dirichlet_values, *, iterations=30,
+                         tol=1e-10, p_fix_node=None, body_force=None):
+    """Steady Navier–Stokes by Picard (Oseen) iterations from the Stokes solution; returns
+    (v, p, iterations used, last relative change)."""
+    v, p = solve_stokes(mesh, mu, dirichlet_nodes, dirichlet_values, body_force, p_fix_node)
+    change = np.inf
+    for k in range(1, iterations + 1):
+        v_new, p = solve_oseen(mesh, mu, rho, v, dirichlet_nodes, dirichlet_values,
+                               body_force=body_force, p_fix_node=p_fix_node)
+        change = float(jnp.max(jnp.abs(v_new - v)) / jnp.maximum(jnp.max(jnp.abs(v_new)), 1e-300))
+        v = v_new
+        if change < tol:
+            return v, p, k, change
+    return v, p, iterations, change
 
 
 def _p2_mass(mesh: Mesh):
