@@ -111,3 +111,36 @@ def test_channel_start_up_reaches_poiseuille():
     assert np.max(np.abs(np.asarray(v[:, 0]) - u_ex)) < 1e-6 * U
     G = 12 * MU * U / H**2
     np.testing.assert_allclose(np.asarray(p), G * (L - x[:mesh.n_vertices]), atol=1e-5 * G * L)
+
+
+def test_mesh_velocity_extends_rigid_and_linear_motion_exactly():
+    """ALE mesh velocity (Laplace, P2): a translation of the whole boundary moves every node
+    alike, and a linear boundary field (a stretch) is reproduced inside."""
+    from silojax.fluid import ale
+
+    mesh = th.rectangle(L, H, 6, 3)
+    x, y = mesh.nodes[:, 0], mesh.nodes[:, 1]
+    bd = np.flatnonzero(np.isclose(x, 0) | np.isclose(x, L) | np.isclose(y, 0) | np.isclose(y, H))
+    psi = np.asarray(ale.mesh_velocity(mesh, bd, np.tile([0.3, -0.1], (len(bd), 1))))
+    np.testing.assert_allclose(psi, np.tile([0.3, -0.1], (len(x), 1)), atol=1e-13)
+    stretch = np.stack([0.2 * x, -0.5 * y], 1)
+    psi = np.asarray(ale.mesh_velocity(mesh, bd, stretch[bd]))
+    np.testing.assert_allclose(psi, stretch, atol=1e-13)
+
+
+def test_moving_a_wall_keeps_elements_valid():
+    """Push the middle of the top wall down by a third of the channel: the harmonic mesh
+    velocity keeps every element positive, and element_quality shows the distortion."""
+    from silojax.fluid import ale
+
+    mesh = th.rectangle(L, H, 8, 4)
+    x, y = mesh.nodes[:, 0], mesh.nodes[:, 1]
+    bd = np.flatnonzero(np.isclose(x, 0) | np.isclose(x, L) | np.isclose(y, 0) | np.isclose(y, H))
+    v_b = np.zeros((len(bd), 2))
+    top = np.isclose(y[bd], H)
+    v_b[top, 1] = -(H / 3) * np.sin(np.pi * x[bd][top] / L)  # over one second
+    q0 = ale.element_quality(mesh)
+    moved = ale.move(mesh, ale.mesh_velocity(mesh, bd, v_b), 1.0)
+    q1 = ale.element_quality(moved)
+    assert np.all(q1 > 0) and q1.min() < q0.min()
+    assert np.isclose(moved.nodes[np.argmin(np.abs(x - L / 2) + np.abs(y - H)), 1], 2 * H / 3)
