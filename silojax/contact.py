@@ -15,6 +15,7 @@ A wall is the body j with R_j = 0, v_j = 0, ω_j = 0.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 _TINY = 1e-30
 
@@ -89,3 +90,14 @@ def closest_point_xy(x, y, ax, ay, bx, by):
     L2 = ex * ex + ey * ey
     s = jnp.clip(((x - ax) * ex + (y - ay) * ey) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
     return ax + s * ex, ay + s * ey, s
+
+
+def wall_distance(p, a, b):
+    """Distance of points p [N, 2] from segments a→b ([W, 2] each, or one [2]): [N, W] or [N], m
+    (``closest_point_xy``, the walls' own contact geometry), in NumPy."""
+    p, a, b = np.asarray(p, float), np.asarray(a, float), np.asarray(b, float)
+    one = a.ndim == 1
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    px, py, _ = closest_point_xy(p[:, 0:1], p[:, 1:2], a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
+    dist = np.hypot(p[:, 0:1] - np.asarray(px), p[:, 1:2] - np.asarray(py))
+    return dist[:, 0] if one else dist

@@ -380,7 +380,7 @@ def initial_overlaps(params: Params, position, radius, mass, active) -> dict:
     Pairs come from a k-d tree over the active centres (``scipy.spatial.cKDTree``, pairs
     closer than 2 R_max): memory grows with the number of close pairs, not N², so a
     10,000-disc bed costs milliseconds. Walls are segments with rounded ends, as in the
-    step (``contact.closest_point_xy``), only those switched on (``params.wall_on``).
+    step (``contact.wall_distance``), only those switched on (``params.wall_on``).
 
     Returns ``ratio`` (largest δ/min(R_i, R_j) or δ/R_i), ``kind`` ("pair" / "wall" / None),
     ``i``, ``j`` (particle, partner particle or wall), ``delta`` (m), ``k_n`` (N/m),
@@ -409,9 +409,7 @@ def initial_overlaps(params: Params, position, radius, mass, active) -> dict:
             cands.append((d / np.minimum(R[a], R[b]), d, act[a], act[b], "pair", k, m[a] * m[b] / (m[a] + m[b])))
     wa, wb = np.asarray(params.wall_a, np.float64), np.asarray(params.wall_b, np.float64)
     if len(wa):
-        px, py, _ = contact.closest_point_xy(x[:, 0:1], x[:, 1:2], wa[None, :, 0], wa[None, :, 1],
-                                             wb[None, :, 0], wb[None, :, 1])
-        d = R[:, None] - np.hypot(x[:, 0:1] - np.asarray(px), x[:, 1:2] - np.asarray(py))
+        d = R[:, None] - contact.wall_distance(x, wa, wb)
         if params.wall_on is not None:
             d = np.where(np.asarray(params.wall_on, bool)[None, :], d, 0.0)
         p, w = np.nonzero(d > 0)

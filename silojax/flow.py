@@ -38,6 +38,8 @@ import math
 
 import numpy as np
 
+from .contact import wall_distance
+
 ZONES = ("stagnant", "plug", "pipe-feed", "pipe")
 STAGNANT, PLUG, PIPE_FEED, PIPE = range(4)
 G = 9.81
@@ -91,19 +93,6 @@ def fields_window(d: dict, rate=None) -> tuple:
 
 
 # --------------------------------------------------------------------------- arch
-def wall_distance(p, a, b):
-    """Distance of points p [N, 2] from segments a→b ([W, 2] each, or one [2]): [N, W] or [N], m
-    (``contact.closest_point_xy``, the walls' own contact geometry)."""
-    from .contact import closest_point_xy
-
-    p, a, b = np.asarray(p, float), np.asarray(a, float), np.asarray(b, float)
-    one = a.ndim == 1
-    a, b = np.atleast_2d(a), np.atleast_2d(b)
-    px, py, _ = closest_point_xy(p[:, 0:1], p[:, 1:2], a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
-    dist = np.hypot(p[:, 0:1] - np.asarray(px), p[:, 1:2] - np.asarray(py))
-    return dist[:, 0] if one else dist
-
-
 def find_arch(position, radius, active, wall_a, wall_b, *, left: int = 1, right: int = 3,
               reach: float | None = None, tol: float | None = None):
     """The arch over the outlet: indices of the discs of the shortest contact chain from
