@@ -1,24 +1,15 @@
 """The filling experiment's quick mode runs end to end and writes its figures and numbers
 (the discharge experiments are in test_experiments_discharge.py, so that parallel workers
 take one file each)."""
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from conftest import load_experiment
 
 
 def test_fill_angle_rate_quick(tmp_path):
-    mod = _load("fill_angle_rate")
+    mod = load_experiment("fill_angle_rate")
     summary = mod.main(["--quick", "--results", str(tmp_path), "--no-progress"])
     out = tmp_path / "quick"
     for f in ("fig4_9_fast.png", "fig4_9_verbatim.png", "variants_a45_q60.png", "summary.md", "summary.json"):

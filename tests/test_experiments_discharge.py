@@ -1,26 +1,16 @@
 """The three discharge experiments' quick modes run end to end and write their figures and
 numbers."""
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from conftest import load_experiment
 
 
 def test_discharge_experiments_quick(tmp_path):
     """The three discharge experiments in one results folder: the pressure study reuses the
     pattern study's runs and the rate study its cached bed."""
     args = ["--quick", "--results", str(tmp_path), "--no-progress"]
-    s = _load("discharge_patterns").main(args)
+    s = load_experiment("discharge_patterns").main(args)
     out = tmp_path / "quick"
     for f in ("fig4_15.png", "summary.md", "summary.json"):
         assert (out / f).stat().st_size > 0, f
@@ -38,12 +28,12 @@ def test_discharge_experiments_quick(tmp_path):
     assert by[("constant", 30.0)]["in_silo"] == 150
     assert {f["finding"] for f in s["findings"]} >= {"steeper angle -> faster discharge"}
 
-    p = _load("discharge_pressure").main(args)
+    p = load_experiment("discharge_pressure").main(args)
     for f in ("fig4_20.png", "fig4_27.png", "fig4_19_26.png", "pressure_summary.md"):
         assert (out / f).stat().st_size > 0, f
     assert len(p["cases"]) == 4 and all(c["mean_hopper_pressure_Pa"] > 0 for c in p["cases"])
 
-    r = _load("discharge_rate").main(args)
+    r = load_experiment("discharge_rate").main(args)
     assert (tmp_path / "quick_rate" / "beverloo.png").stat().st_size > 0
     fit = r["fit"]
     assert fit is not None and np.isfinite(fit["C"]) and fit["C"] > 0 and 0 < fit["r2_linearised"] <= 1

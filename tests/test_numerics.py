@@ -1,31 +1,18 @@
 """The numerical studies of issue 5 (experiments/stability.py, experiments/error_vs_runtime.py):
 the identity the stability map rests on, and their quick runs end to end."""
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
-import pytest
 
 from silojax import runner
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from conftest import load_experiment
 
 
 def test_time_scaling_identity(integrator="velocity-verlet"):
     """(k, η, g, v₀) at Δt and (k s², η s, g s², v₀ s) at Δt/s are the same discrete map:
     the stability map runs every Δt at one compiled Δt_ref on this identity."""
-    m = _load("stability")
+    m = load_experiment("stability")
     kn, zeta, dt = 1e5, 0.5, 3.7e-5  # s = 3.7
     ends = []
     for scene_dt in (dt, m.DT_REF):
@@ -45,7 +32,7 @@ def test_time_scaling_identity(integrator="velocity-verlet"):
 
 def test_stability_map_quick(tmp_path):
     """The guard never accepts an unstable point, and its bound is within ~2× of the real limit."""
-    m = _load("stability")
+    m = load_experiment("stability")
     summary = m.main(["--quick", "--results", str(tmp_path)])
     out = tmp_path / "quick"
     for f in ("stability.json", "stability_map.png", "stability_ratio.png"):
@@ -61,7 +48,7 @@ def test_stability_map_quick(tmp_path):
 
 
 def test_error_vs_runtime_quick(tmp_path):
-    m = _load("error_vs_runtime")
+    m = load_experiment("error_vs_runtime")
     rows, refs = m.main(["--quick", "--results", str(tmp_path)])
     out = tmp_path / "quick"
     for f in ("error_vs_runtime.json", "error_vs_runtime.md", "error_vs_runtime.png"):
