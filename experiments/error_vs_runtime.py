@@ -54,7 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from silojax import engine, integrate, materials, presets, runner, scenes, stability  # noqa: E402
+from silojax import engine, materials, presets, runner, scenes, stability  # noqa: E402
 
 INTEGRATORS = ("velocity-verlet", "leapfrog", "centred", "implicit-dashpot")
 DTYPES = ("float64", "float32")
@@ -72,12 +72,6 @@ def _guard(integ, dt, pp, pw, masses, has_pairs=True, has_walls=True):
     if not rep["stable"]:
         raise Refused(f"guard bound {rep['dt_stable']:.3g} s")
     return rep
-
-
-def _cast(tree, dtype):
-    dt_ = jnp.dtype(dtype)
-    return jax.tree.map(lambda a: a.astype(dt_) if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating)
-                        else a, tree)
 
 
 # --------------------------------------------------------------------------- scene (a)

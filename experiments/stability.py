@@ -99,13 +99,17 @@ def base_setup(integrator, dt=DT_REF, seed=0, cols=6, rows=3):
     return scene, params, st, kick_v, kick_w
 
 
+def kick_speed(kn, g=G):
+    """The kick's velocity scale KICK · g/ω₀ (m/s), ω₀ = √(k_n/m_eff) of two discs."""
+    return KICK * g / math.sqrt(kn / (MASS / 2))
+
+
 def physical_state(scene, params, st, kick_v, kick_w, kn, zeta, dt, g=G, mu=0.3):
     """(params, state) that run (k_n, ζ, Δt, g) exactly at ``scene.dt`` (time scaling s = Δt/Δt_ref)."""
     s = dt / scene.dt
     pp, pw = laws(kn * s * s, zeta, mu)
     params = params.replace(pp=pp, pw=pw, gravity=jnp.asarray([0.0, -g * s * s]))
-    w0 = math.sqrt(kn / (MASS / 2))
-    v = KICK * g / w0 * s
+    v = kick_speed(kn, g) * s
     vel = jnp.asarray(kick_v) * v
     om = jnp.asarray(kick_w) * v
     u = st.integ.u.at[:, 0:2].set(vel).at[:, 2].set(om)
@@ -119,11 +123,9 @@ def physical_state(scene, params, st, kick_v, kick_w, kn, zeta, dt, g=G, mu=0.3)
     return params, st.replace(integ=integ)
 
 
-def energy_scale(st, kn, zeta, dt, kick_v, kick_w, g=G):
-    """E_s in the scaled units of the run (s² times the physical one)."""
-    s = dt / DT_REF
-    w0 = math.sqrt(kn / (MASS / 2))
-    v = KICK * g / w0
+def energy_scale(st, kn, s, kick_v, kick_w, g=G):
+    """E_s in the scaled units of a run with time scaling ``s`` (s² times the physical one)."""
+    v = kick_speed(kn, g)
     m = np.asarray(st.mass)
     I = np.asarray(st.inertia)
     ke = 0.5 * np.sum(m * np.sum((kick_v * v) ** 2, 1) + I * (kick_w * v) ** 2)
@@ -157,7 +159,7 @@ def run_map(integrators, kns, zetas, fs, steps, cols=6, bed_rows=3, mu=0.3, log=
                     p, s = physical_state(scene, params, st, kv, kw, kn, z, dt, mu=mu)
                     plist.append(p)
                     slist.append(s)
-                    escales.append(energy_scale(st, kn, z, dt, kv, kw))
+                    escales.append(energy_scale(st, kn, dt / scene.dt, kv, kw))
                     pts.append(dict(integrator=integ, kn=kn, zeta=z, f=f, dt=dt, dt_guard=bound,
                                     accepted=bool(dt <= bound)))
         pb, sb = runner.stack(plist), runner.stack(slist)
