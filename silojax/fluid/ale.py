@@ -17,14 +17,8 @@ from . import taylor_hood as th
 def mesh_velocity(mesh: th.Mesh, boundary_nodes, boundary_velocity):
     """Ψ [M, 2] (m/s): the harmonic extension of ``boundary_velocity`` [K, 2] given at
     ``boundary_nodes`` [K]."""
-    M = len(mesh.nodes)
-    A, _ = th.stokes_matrices(mesh, 1.0)
-    K = A[:M, :M]
-    bn = np.asarray(boundary_nodes)
-    bv = jnp.asarray(boundary_velocity)
-    rhs = -K[:, bn] @ bv
-    K = K.at[bn, :].set(0.0).at[:, bn].set(0.0).at[bn, bn].set(1.0)
-    rhs = rhs.at[bn].set(bv)
+    K, rhs = th.eliminate(th.viscous_matrix(mesh, 1.0), jnp.zeros((len(mesh.nodes), 2)),
+                          np.asarray(boundary_nodes), jnp.asarray(boundary_velocity))
     return jnp.linalg.solve(K, rhs)
 
 

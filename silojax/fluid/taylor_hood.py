@@ -100,26 +100,83 @@ def _geometry(nodes, tri):
     return inv, jnp.abs(det)
 
 
-def stokes_matrices(mesh: Mesh, mu):
-    """Global viscous matrix A [2M, 2M] (component-blocked: u_x dofs then u_y) and
-    divergence matrix B [n_vertices, 2M], B_qj = −∫ q div φ_j."""
-    nodes = jnp.asarray(mesh.nodes)
+def _quadrature(mesh: Mesh):
+    """Physical P2 gradients at the quadrature points [T, Q, 6, 2] and the quadrature
+    weights times |det J| [T, Q] (m²)."""
+    inv, det = _geometry(jnp.asarray(mesh.nodes), np.asarray(mesh.tri))
+    return jnp.einsum("qnk,tkd->tqnd", DPHI2, inv), det[:, None] * QUAD_WEIGHTS[None, :]
+
+
+def _assemble(mesh: Mesh, Ke):
+    """Global [M, M] matrix from element matrices Ke [T, 6, 6] over the P2 nodes."""
     tri = np.asarray(mesh.tri)
-    M, T = len(mesh.nodes), len(tri)
-    inv, det = _geometry(nodes, tri)
-    # physical gradients at quadrature points: [T, Q, 6, 2]
-    grad = jnp.einsum("qnk,tkd->tqnd", DPHI2, inv)
-    w = det[:, None] * QUAD_WEIGHTS[None, :]                    # [T, Q]
-    K = mu * jnp.einsum("tq,tqnd,tqmd->tnm", w, grad, grad)     # [T, 6, 6]
+    M = len(mesh.nodes)
+    return jnp.zeros((M, M)).at[tri[:, :, None], tri[:, None, :]].add(Ke)
+
+
+def viscous_matrix(mesh: Mesh, mu):
+    """K_ij = μ ∫ ∇φ_i · ∇φ_j [M, M], for one velocity component (N·s/m)."""
+    grad, w = _quadrature(mesh)
+    return _assemble(mesh, mu * jnp.einsum("tq,tqnd,tqmd->tnm", w, grad, grad))
+
+
+def divergence_matrix(mesh: Mesh):
+    """B_qj = −∫ q div φ_j [n_vertices, 2M] (u_x dofs, then u_y) (m)."""
+    grad, w = _quadrature(mesh)
+    tri = np.asarray(mesh.tri)
+    M = len(mesh.nodes)
     D = -jnp.einsum("tq,qa,tqnd->tadn", w, PHI1, grad)          # [T, 3, 2, 6]
-    rows, cols = tri[:, :, None], tri[:, None, :]
-    A1 = jnp.zeros((M, M)).at[rows, cols].add(K)
-    A = jnp.zeros((2 * M, 2 * M)).at[:M, :M].set(A1).at[M:, M:].set(A1)
     B = jnp.zeros((mesh.n_vertices, 2 * M))
-    pv = tri[:, :3]
     for d in range(2):
-        B = B.at[pv[:, :, None], tri[:, None, :] + d * M].add(D[:, :, d, :])
-    return A, B
+        B = B.at[tri[:, :3, None], tri[:, None, :] + d * M].add(D[:, :, d, :])
+    return B
+
+
+def mass_matrix(mesh: Mesh):
+    """M_ij = ∫ φ_i φ_j [M, M] (m²)."""
+    _, w = _quadrature(mesh)
+    return _assemble(mesh, jnp.einsum("tq,qn,qm->tnm", w, PHI2, PHI2))
+
+
+def convection_matrix(mesh: Mesh, rho, w):
+    """C_ij = ∫ ρ (w·∇φ_j) φ_i for a P2 advecting field w [M, 2] (kg/s)."""
+    grad, wt = _quadrature(mesh)
+    wq = jnp.einsum("qn,tnd->tqd", PHI2, jnp.asarray(w)[np.asarray(mesh.tri)])  # w at the quadrature points
+    return _assemble(mesh, rho * jnp.einsum("tq,qi,tqd,tqjd->tij", wt, PHI2, wq, grad))
+
+
+def eliminate(S, rhs, dofs, values):
+    """Impose u[dofs] = values on S u = rhs, keeping S symmetric where it was: the known
+    columns move to the right-hand side, their rows and columns become the identity."""
+    rhs = rhs - S[:, dofs] @ values
+    S = S.at[dofs, :].set(0.0).at[:, dofs].set(0.0).at[dofs, dofs].set(1.0)
+    return S, rhs.at[dofs].set(values)
+
+
+def _static_matrices(mesh: Mesh, mu):
+    """What no velocity changes: (viscous K, divergence B, mass)."""
+    return viscous_matrix(mesh, mu), divergence_matrix(mesh), mass_matrix(mesh)
+
+
+def _solve(mesh: Mesh, static, rho, w, dirichlet_nodes, dirichlet_values, dt, v_old, body_force, p_fix_node):
+    M, P = len(mesh.nodes), mesh.n_vertices
+    K, B, Mass = static
+    f = jnp.zeros((M, 2)) if body_force is None else Mass @ jnp.asarray(body_force)
+    if w is not None:
+        K = K + convection_matrix(mesh, rho, w)
+    if dt is not None:
+        K = K + (rho / dt) * Mass
+        f = f + (rho / dt) * (Mass @ jnp.asarray(v_old))
+    Z = jnp.zeros((M, M))
+    S = jnp.block([[K, Z, B[:, :M].T], [Z, K, B[:, M:].T], [B, jnp.zeros((P, P))]])
+    rhs = jnp.concatenate([f[:, 0], f[:, 1], jnp.zeros(P)])
+    dn = np.asarray(dirichlet_nodes)
+    dv = jnp.asarray(dirichlet_values)
+    S, rhs = eliminate(S, rhs, np.concatenate([dn, dn + M]), jnp.concatenate([dv[:, 0], dv[:, 1]]))
+    if p_fix_node is not None:
+        S, rhs = eliminate(S, rhs, np.array([2 * M + int(p_fix_node)]), jnp.zeros(1))
+    sol = jnp.linalg.solve(S, rhs)
+    return jnp.stack([sol[:M], sol[M:2 * M]], 1), sol[2 * M:]
 
 
 def solve_stokes(mesh: Mesh, mu, dirichlet_nodes, dirichlet_values, body_force=None, p_fix_node=None):
@@ -129,21 +186,8 @@ def solve_stokes(mesh: Mesh, mu, dirichlet_nodes, dirichlet_values, body_force=N
     traction-free (μ ∂v/∂n − p n = 0). ``p_fix_node``: a vertex where p = 0, needed when the
     velocity is given on the whole boundary. ``body_force`` [M, 2] N/m³ at the nodes
     (interpolated in P2)."""
-    return solve_oseen(mesh, mu, 0.0, None, dirichlet_nodes, dirichlet_values, body_force=body_force,
-                       p_fix_node=p_fix_node)
-
-
-def convection_matrix(mesh: Mesh, rho, w):
-    """C_ij = ∫ ρ (w·∇φ_j) φ_i for a P2 advecting field w [M, 2] (kg/(m³·s)·m²)."""
-    nodes = jnp.asarray(mesh.nodes)
-    tri = np.asarray(mesh.tri)
-    inv, det = _geometry(nodes, tri)
-    grad = jnp.einsum("qnk,tkd->tqnd", DPHI2, inv)
-    wq = jnp.einsum("qn,tnd->tqd", PHI2, jnp.asarray(w)[tri])       # w at the quadrature points
-    wt = det[:, None] * QUAD_WEIGHTS[None, :]
-    Ce = rho * jnp.einsum("tq,qi,tqd,tqjd->tij", wt, PHI2, wq, grad)
-    M = len(mesh.nodes)
-    return jnp.zeros((M, M)).at[tri[:, :, None], tri[:, None, :]].add(Ce)
+    return _solve(mesh, _static_matrices(mesh, mu), 0.0, None, dirichlet_nodes, dirichlet_values,
+                  None, None, body_force, p_fix_node)
 
 
 def solve_oseen(mesh: Mesh, mu, rho, w, dirichlet_nodes, dirichlet_values, *, dt=None, v_old=None,
@@ -153,49 +197,20 @@ def solve_oseen(mesh: Mesh, mu, rho, w, dirichlet_nodes, dirichlet_values, *, dt
     (the Δt term only when ``dt`` is given; the convection only when ``w`` is given): a
     backward-Euler step with the convecting velocity w taken from the last step (Oseen), or
     one Picard iteration of steady Navier–Stokes. Returns (v [M, 2], p [n_vertices])."""
-    M, P = len(mesh.nodes), mesh.n_vertices
-    A1, B = stokes_matrices(mesh, mu)
-    A1 = A1[:M, :M]
-    f = jnp.zeros((M, 2))
-    Mass = None
-    if body_force is not None or dt is not None:
-        Mass = _p2_mass(mesh)
-    if body_force is not None:
-        f = f + Mass @ jnp.asarray(body_force)
-    if w is not None:
-        A1 = A1 + convection_matrix(mesh, rho, w)
-    if dt is not None:
-        A1 = A1 + (rho / dt) * Mass
-        f = f + (rho / dt) * (Mass @ jnp.asarray(v_old))
-    Z = jnp.zeros((M, M))
-    A = jnp.block([[A1, Z], [Z, A1]])
-    S = jnp.block([[A, B.T], [B, jnp.zeros((P, P))]])
-    rhs = jnp.concatenate([f[:, 0], f[:, 1], jnp.zeros(P)])
-    dn = np.asarray(dirichlet_nodes)
-    dofs = np.concatenate([dn, dn + M])
-    dv = jnp.asarray(dirichlet_values)
-    vals = jnp.concatenate([dv[:, 0], dv[:, 1]])
-    # eliminate the known dofs: their columns go to the right-hand side, their rows become identity
-    rhs = rhs - S[:, dofs] @ vals
-    S = S.at[dofs, :].set(0.0).at[:, dofs].set(0.0).at[dofs, dofs].set(1.0)
-    rhs = rhs.at[dofs].set(vals)
-    if p_fix_node is not None:
-        k = 2 * M + int(p_fix_node)
-        S = S.at[k, :].set(0.0).at[:, k].set(0.0).at[k, k].set(1.0)
-        rhs = rhs.at[k].set(0.0)
-    sol = jnp.linalg.solve(S, rhs)
-    return jnp.stack([sol[:M], sol[M:2 * M]], 1), sol[2 * M:]
+    return _solve(mesh, _static_matrices(mesh, mu), rho, w, dirichlet_nodes, dirichlet_values,
+                  dt, v_old, body_force, p_fix_node)
 
 
 def steady_navier_stokes(mesh: Mesh, mu, rho, dirichlet_nodes, dirichlet_values, *, iterations=30,
                          tol=1e-10, p_fix_node=None, body_force=None):
     """Steady Navier–Stokes by Picard (Oseen) iterations from the Stokes solution; returns
-    (v, p, iterations used, last relative change)."""
-    v, p = solve_stokes(mesh, mu, dirichlet_nodes, dirichlet_values, body_force, p_fix_node)
+    (v, p, iterations used, last relative change). Only the convection is re-assembled."""
+    static = _static_matrices(mesh, mu)
+    bc = (dirichlet_nodes, dirichlet_values)
+    v, p = _solve(mesh, static, rho, None, *bc, None, None, body_force, p_fix_node)
     change = np.inf
     for k in range(1, iterations + 1):
-        v_new, p = solve_oseen(mesh, mu, rho, v, dirichlet_nodes, dirichlet_values,
-                               body_force=body_force, p_fix_node=p_fix_node)
+        v_new, p = _solve(mesh, static, rho, v, *bc, None, None, body_force, p_fix_node)
         change = float(jnp.max(jnp.abs(v_new - v)) / jnp.maximum(jnp.max(jnp.abs(v_new)), 1e-300))
         v = v_new
         if change < tol:
@@ -203,21 +218,8 @@ def steady_navier_stokes(mesh: Mesh, mu, rho, dirichlet_nodes, dirichlet_values,
     return v, p, iterations, change
 
 
-def _p2_mass(mesh: Mesh):
-    nodes = jnp.asarray(mesh.nodes)
-    tri = np.asarray(mesh.tri)
-    _, det = _geometry(nodes, tri)
-    w = det[:, None] * QUAD_WEIGHTS[None, :]
-    Me = jnp.einsum("tq,qn,qm->tnm", w, PHI2, PHI2)
-    M = len(mesh.nodes)
-    return jnp.zeros((M, M)).at[tri[:, :, None], tri[:, None, :]].add(Me)
-
-
 def divergence_l2(mesh: Mesh, v):
     """‖div v‖ in L² over the mesh (1/s · m), from the P2 field v [M, 2]."""
-    nodes = jnp.asarray(mesh.nodes)
-    tri = np.asarray(mesh.tri)
-    inv, det = _geometry(nodes, tri)
-    grad = jnp.einsum("qnk,tkd->tqnd", DPHI2, inv)
-    div = jnp.einsum("tqnd,tnd->tq", grad, v[tri])
-    return jnp.sqrt(jnp.sum(det[:, None] * QUAD_WEIGHTS[None, :] * div**2))
+    grad, w = _quadrature(mesh)
+    div = jnp.einsum("tqnd,tnd->tq", grad, v[np.asarray(mesh.tri)])
+    return jnp.sqrt(jnp.sum(w * div**2))
