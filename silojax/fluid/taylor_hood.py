@@ -17,14 +17,19 @@ With velocity given everywhere, p is fixed at one node (it is defined up to a co
 Meshes are arrays: ``nodes`` [M, 2] (m) holding the vertices first and then the edge
 midpoints, ``tri`` [T, 6] node indices (three vertices counter-clockwise, then the midpoints
 of edges 0–1, 1–2, 2–0), ``n_vertices`` (the pressure nodes are nodes[:n_vertices]).
-Everything is jnp, so the solution is differentiable in μ, f and the boundary values.
+Everything is jnp on a fixed sparsity pattern (``sparse``), so the solution is
+differentiable in μ, ρ, f, the boundary values and the node positions, and the solves are
+sparse LU (SuperLU), fine for the ~10⁴–10⁵ unknowns of a silo mesh.
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import jax.numpy as jnp
 import numpy as np
+
+from . import sparse
 
 # Strang–Fix / Dunavant 6-point rule, exact for degree 4 on the reference triangle (area ½)
 _QA, _QB = 0.445948490915965, 0.091576213509771
@@ -55,7 +60,7 @@ DPHI2 = np.array([b[1] for b in _P2])     # [Q, 6, 2]
 PHI1 = np.array([p1_basis(*q) for q in QUAD_POINTS])  # [Q, 3]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Mesh:
     nodes: np.ndarray   # [M, 2] m: vertices, then edge midpoints
     tri: np.ndarray     # [T, 6]
@@ -107,76 +112,159 @@ def _quadrature(mesh: Mesh):
     return jnp.einsum("qnk,tkd->tqnd", DPHI2, inv), det[:, None] * QUAD_WEIGHTS[None, :]
 
 
-def _assemble(mesh: Mesh, Ke):
-    """Global [M, M] matrix from element matrices Ke [T, 6, 6] over the P2 nodes."""
-    tri = np.asarray(mesh.tri)
-    M = len(mesh.nodes)
-    return jnp.zeros((M, M)).at[tri[:, :, None], tri[:, None, :]].add(Ke)
+def quadrature(nodes, tri):
+    """Physical P2 gradients at the quadrature points [T, Q, 6, 2] and the quadrature
+    weights times |det J| [T, Q] (m²), for node positions ``nodes`` (may be traced)."""
+    inv, det = _geometry(jnp.asarray(nodes), np.asarray(tri))
+    return jnp.einsum("qnk,tkd->tqnd", DPHI2, inv), det[:, None] * QUAD_WEIGHTS[None, :]
 
 
-def viscous_matrix(mesh: Mesh, mu):
-    """K_ij = μ ∫ ∇φ_i · ∇φ_j [M, M], for one velocity component (N·s/m)."""
-    grad, w = _quadrature(mesh)
-    return _assemble(mesh, mu * jnp.einsum("tq,tqnd,tqmd->tnm", w, grad, grad))
+def element_mass(w):
+    """∫ φ_i φ_j per element [T, 6, 6] (m²)."""
+    return jnp.einsum("tq,qn,qm->tnm", w, PHI2, PHI2)
 
 
-def divergence_matrix(mesh: Mesh):
-    """B_qj = −∫ q div φ_j [n_vertices, 2M] (u_x dofs, then u_y) (m)."""
-    grad, w = _quadrature(mesh)
-    tri = np.asarray(mesh.tri)
-    M = len(mesh.nodes)
-    D = -jnp.einsum("tq,qa,tqnd->tadn", w, PHI1, grad)          # [T, 3, 2, 6]
-    B = jnp.zeros((mesh.n_vertices, 2 * M))
-    for d in range(2):
-        B = B.at[tri[:, :3, None], tri[:, None, :] + d * M].add(D[:, :, d, :])
-    return B
+def element_stiffness(grad, w):
+    """∫ ∇φ_i · ∇φ_j per element [T, 6, 6] (dimensionless)."""
+    return jnp.einsum("tq,tqnd,tqmd->tnm", w, grad, grad)
 
 
-def mass_matrix(mesh: Mesh):
-    """M_ij = ∫ φ_i φ_j [M, M] (m²)."""
-    _, w = _quadrature(mesh)
-    return _assemble(mesh, jnp.einsum("tq,qn,qm->tnm", w, PHI2, PHI2))
+def element_convection(grad, w, tri, a, temam=None):
+    """∫ (a·∇φ_j) φ_i per element [T, 6, 6] (m²/s) for a P2 advecting field a [M, 2], plus
+    ½ ∫ (div t) φ_i φ_j for ``temam`` = t (Temam's term, which makes the discrete convection
+    skew and so energy-stable; it vanishes with div t = 0, so it is consistent only for a
+    divergence-free t — the fluid velocity, not the ALE velocity v − Ψ)."""
+    aq = jnp.einsum("qn,tnd->tqd", PHI2, jnp.asarray(a)[tri])
+    C = jnp.einsum("tq,qi,tqd,tqjd->tij", w, PHI2, aq, grad)
+    if temam is not None:
+        div = jnp.einsum("tqnd,tnd->tq", grad, jnp.asarray(temam)[tri])
+        C = C + 0.5 * jnp.einsum("tq,tq,qi,qj->tij", w, div, PHI2, PHI2)
+    return C
 
 
-def convection_matrix(mesh: Mesh, rho, w):
-    """C_ij = ∫ ρ (w·∇φ_j) φ_i for a P2 advecting field w [M, 2] (kg/s)."""
-    grad, wt = _quadrature(mesh)
-    wq = jnp.einsum("qn,tnd->tqd", PHI2, jnp.asarray(w)[np.asarray(mesh.tri)])  # w at the quadrature points
-    return _assemble(mesh, rho * jnp.einsum("tq,qi,tqd,tqjd->tij", wt, PHI2, wq, grad))
+def element_divergence(grad, w):
+    """−∫ ψ_a ∂φ_n/∂x_d per element [T, 3, 2, 6] (m), ψ the P1 pressure functions."""
+    return -jnp.einsum("tq,qa,tqnd->tadn", w, PHI1, grad)
 
 
-def eliminate(S, rhs, dofs, values):
-    """Impose u[dofs] = values on S u = rhs, keeping S symmetric where it was: the known
-    columns move to the right-hand side, their rows and columns become the identity."""
-    rhs = rhs - S[:, dofs] @ values
-    S = S.at[dofs, :].set(0.0).at[:, dofs].set(0.0).at[dofs, dofs].set(1.0)
-    return S, rhs.at[dofs].set(values)
+def scatter_nodes(tri, n, values):
+    """Sum element vectors [T, 6, ...] into nodes [n, ...]."""
+    return jnp.zeros((n,) + values.shape[2:], values.dtype).at[np.asarray(tri)].add(values)
 
 
-def _static_matrices(mesh: Mesh, mu):
-    """What no velocity changes: (viscous K, divergence B, mass)."""
-    return viscous_matrix(mesh, mu), divergence_matrix(mesh), mass_matrix(mesh)
+def _key(mesh: Mesh) -> bytes:
+    h = hashlib.blake2b(np.ascontiguousarray(mesh.tri).tobytes(), digest_size=16)
+    h.update(np.int64([len(mesh.nodes), mesh.n_vertices]).tobytes())
+    return h.digest()
 
 
-def _solve(mesh: Mesh, static, rho, w, dirichlet_nodes, dirichlet_values, dt, v_old, body_force, p_fix_node):
+@dataclass(frozen=True, eq=False)
+class System:
+    """The sparsity of the Taylor–Hood saddle-point system of one mesh topology.
+
+    Unknowns in order: u_x [M], u_y [M], p [P] (n = 2M + P). ``k_slots`` [2, T·36] place
+    one element matrix [T, 6, 6] in the u_x and u_y blocks, ``b_slots``/``bt_slots``
+    [2, T·18] place the divergence [T, 3, 6] of component d below and its transpose beside."""
+    pattern: sparse.Pattern
+    k_slots: np.ndarray
+    b_slots: np.ndarray
+    bt_slots: np.ndarray
+    M: int
+    P: int
+
+
+_SYSTEMS: dict = {}
+
+
+def system(mesh: Mesh) -> System:
+    key = _key(mesh)
+    if key in _SYSTEMS:
+        return _SYSTEMS[key]
+    tri = np.asarray(mesh.tri, np.int64)
     M, P = len(mesh.nodes), mesh.n_vertices
-    K, B, Mass = static
-    f = jnp.zeros((M, 2)) if body_force is None else Mass @ jnp.asarray(body_force)
-    if w is not None:
-        K = K + convection_matrix(mesh, rho, w)
-    if dt is not None:
-        K = K + (rho / dt) * Mass
-        f = f + (rho / dt) * (Mass @ jnp.asarray(v_old))
-    Z = jnp.zeros((M, M))
-    S = jnp.block([[K, Z, B[:, :M].T], [Z, K, B[:, M:].T], [B, jnp.zeros((P, P))]])
-    rhs = jnp.concatenate([f[:, 0], f[:, 1], jnp.zeros(P)])
-    dn = np.asarray(dirichlet_nodes)
-    dv = jnp.asarray(dirichlet_values)
-    S, rhs = eliminate(S, rhs, np.concatenate([dn, dn + M]), jnp.concatenate([dv[:, 0], dv[:, 1]]))
+    kr = [np.broadcast_to(tri[:, :, None] + d * M, (len(tri), 6, 6)) for d in range(2)]
+    kc = [np.broadcast_to(tri[:, None, :] + d * M, (len(tri), 6, 6)) for d in range(2)]
+    br = [np.broadcast_to(2 * M + tri[:, :3, None], (len(tri), 3, 6)) for _ in range(2)]
+    bc = [np.broadcast_to(tri[:, None, :] + d * M, (len(tri), 3, 6)) for d in range(2)]
+    rows = np.concatenate([a.ravel() for a in kr + br + bc])
+    cols = np.concatenate([a.ravel() for a in kc + bc + br])
+    pat = sparse.Pattern.from_coo(rows, cols, 2 * M + P)
+    s = System(pat,
+               np.stack([pat.slots(kr[d], kc[d]) for d in range(2)]),
+               np.stack([pat.slots(br[d], bc[d]) for d in range(2)]),
+               np.stack([pat.slots(bc[d], br[d]) for d in range(2)]), M, P)
+    if len(_SYSTEMS) > 32:
+        _SYSTEMS.clear()
+    _SYSTEMS[key] = s
+    return s
+
+
+def system_data(sysm: System, Ke, De):
+    """Matrix values [nnz] from the momentum element matrix Ke [T, 6, 6] (the same for both
+    components) and the divergence De [T, 3, 2, 6]."""
+    parts = [(sysm.k_slots[d], Ke) for d in range(2)]
+    parts += [(sysm.b_slots[d], De[:, :, d, :]) for d in range(2)]
+    parts += [(sysm.bt_slots[d], De[:, :, d, :]) for d in range(2)]
+    slots = np.concatenate([s for s, _ in parts])
+    return sparse.gather(sysm.pattern, slots, jnp.concatenate([jnp.ravel(v) for _, v in parts]))
+
+
+def fixed_dofs(mesh: Mesh, dirichlet_nodes, p_fix_node=None) -> np.ndarray:
+    """[2M + P] bool: the velocity components at ``dirichlet_nodes`` and the pinned pressure."""
+    M, P = len(mesh.nodes), mesh.n_vertices
+    fixed = np.zeros(2 * M + P, bool)
+    dn = np.asarray(dirichlet_nodes, np.int64)
+    fixed[dn] = fixed[dn + M] = True
     if p_fix_node is not None:
-        S, rhs = eliminate(S, rhs, np.array([2 * M + int(p_fix_node)]), jnp.zeros(1))
-    sol = jnp.linalg.solve(S, rhs)
-    return jnp.stack([sol[:M], sol[M:2 * M]], 1), sol[2 * M:]
+        fixed[2 * M + int(p_fix_node)] = True
+    return fixed
+
+
+def solve_momentum(mesh: Mesh, nodes, *, mu, rho=0.0, w=None, temam=None, dt=None, v_old=None,
+                   body_force=None, dirichlet_nodes, dirichlet_values, p_fix_node=None):
+    """One linear solve of
+        ρ (v − v_old)/Δt + ρ (w·∇) v [+ ½ρ (div temam) v] − μ Δv + ∇p = f,   div v = 0
+    on the mesh with node positions ``nodes`` [M, 2] (traced, so the mesh may move):
+    the Δt term only with ``dt``, the convection only with ``w``.
+
+    Returns (v [M, 2] m/s, p [P] Pa, R [M, 2] N/m): R is the momentum residual of the
+    unconstrained system at the solution, zero at free nodes; at a Dirichlet node it is the
+    discrete boundary traction, ∫ φ_i (μ ∂v/∂n − p n) ds (per unit depth), which is what
+    ``boundary_force`` sums into the force on a wall or body (the reaction-force method,
+    consistent with the discrete equations and more accurate than differentiating v)."""
+    sysm = system(mesh)
+    tri = np.asarray(mesh.tri)
+    M, P = sysm.M, sysm.P
+    grad, wq = quadrature(nodes, tri)
+    Ke = mu * element_stiffness(grad, wq)
+    Me = element_mass(wq)
+    f = jnp.zeros((M, 2))
+    if body_force is not None:
+        f = f + scatter_nodes(tri, M, jnp.einsum("tnm,tmd->tnd", Me, jnp.asarray(body_force)[tri]))
+    if w is not None:
+        Ke = Ke + rho * element_convection(grad, wq, tri, w, temam)
+    if dt is not None:
+        Ke = Ke + (rho / dt) * Me
+        f = f + (rho / dt) * scatter_nodes(tri, M, jnp.einsum("tnm,tmd->tnd", Me, jnp.asarray(v_old)[tri]))
+    data = system_data(sysm, Ke, element_divergence(grad, wq))
+    rhs = jnp.concatenate([f[:, 0], f[:, 1], jnp.zeros(P)])
+    fixed = fixed_dofs(mesh, dirichlet_nodes, p_fix_node)
+    dn = np.asarray(dirichlet_nodes, np.int64)
+    dv = jnp.asarray(dirichlet_values)
+    values = jnp.zeros(2 * M + P).at[dn].set(dv[:, 0]).at[dn + M].set(dv[:, 1])
+    data_c, rhs_c = sparse.dirichlet(sysm.pattern, data, rhs, fixed, values)
+    sol = sparse.solve(sysm.pattern, data_c, rhs_c)
+    R = sparse.matvec(sysm.pattern, data, sol) - rhs
+    v = jnp.stack([sol[:M], sol[M:2 * M]], 1)
+    return v, sol[2 * M:], jnp.stack([R[:M], R[M:2 * M]], 1)
+
+
+def boundary_force(residual, nodes_on_body):
+    """Force (N/m, per unit depth) of the fluid on a body whose boundary holds the Dirichlet
+    nodes ``nodes_on_body``: F = ∮ σ·n_body ds = −Σ R_i (thesis 5.11). With no-slip and a
+    rigidly moving boundary, the gradient form's traction μ ∂v/∂n − p n equals the
+    symmetric-stress traction σ·n, because (∇v)ᵀ n = n div v = 0 there."""
+    return -jnp.sum(residual[np.asarray(nodes_on_body)], axis=0)
 
 
 def solve_stokes(mesh: Mesh, mu, dirichlet_nodes, dirichlet_values, body_force=None, p_fix_node=None):
@@ -186,8 +274,9 @@ def solve_stokes(mesh: Mesh, mu, dirichlet_nodes, dirichlet_values, body_force=N
     traction-free (μ ∂v/∂n − p n = 0). ``p_fix_node``: a vertex where p = 0, needed when the
     velocity is given on the whole boundary. ``body_force`` [M, 2] N/m³ at the nodes
     (interpolated in P2)."""
-    return _solve(mesh, _static_matrices(mesh, mu), 0.0, None, dirichlet_nodes, dirichlet_values,
-                  None, None, body_force, p_fix_node)
+    v, p, _ = solve_momentum(mesh, mesh.nodes, mu=mu, body_force=body_force, dirichlet_nodes=dirichlet_nodes,
+                             dirichlet_values=dirichlet_values, p_fix_node=p_fix_node)
+    return v, p
 
 
 def solve_oseen(mesh: Mesh, mu, rho, w, dirichlet_nodes, dirichlet_values, *, dt=None, v_old=None,
@@ -197,29 +286,32 @@ def solve_oseen(mesh: Mesh, mu, rho, w, dirichlet_nodes, dirichlet_values, *, dt
     (the Δt term only when ``dt`` is given; the convection only when ``w`` is given): a
     backward-Euler step with the convecting velocity w taken from the last step (Oseen), or
     one Picard iteration of steady Navier–Stokes. Returns (v [M, 2], p [n_vertices])."""
-    return _solve(mesh, _static_matrices(mesh, mu), rho, w, dirichlet_nodes, dirichlet_values,
-                  dt, v_old, body_force, p_fix_node)
+    v, p, _ = solve_momentum(mesh, mesh.nodes, mu=mu, rho=rho, w=w, dt=dt, v_old=v_old, body_force=body_force,
+                             dirichlet_nodes=dirichlet_nodes, dirichlet_values=dirichlet_values,
+                             p_fix_node=p_fix_node)
+    return v, p
 
 
 def steady_navier_stokes(mesh: Mesh, mu, rho, dirichlet_nodes, dirichlet_values, *, iterations=30,
-                         tol=1e-10, p_fix_node=None, body_force=None):
+                         tol=1e-10, p_fix_node=None, body_force=None, return_residual=False):
     """Steady Navier–Stokes by Picard (Oseen) iterations from the Stokes solution; returns
-    (v, p, iterations used, last relative change). Only the convection is re-assembled."""
-    static = _static_matrices(mesh, mu)
-    bc = (dirichlet_nodes, dirichlet_values)
-    v, p = _solve(mesh, static, rho, None, *bc, None, None, body_force, p_fix_node)
-    change = np.inf
+    (v, p, iterations used, last relative change) [and the residual R of ``solve_momentum``
+    with ``return_residual``]."""
+    kw = dict(mu=mu, rho=rho, body_force=body_force, dirichlet_nodes=dirichlet_nodes,
+              dirichlet_values=dirichlet_values, p_fix_node=p_fix_node)
+    v, p, R = solve_momentum(mesh, mesh.nodes, **kw)
+    change, k = np.inf, 0
     for k in range(1, iterations + 1):
-        v_new, p = _solve(mesh, static, rho, v, *bc, None, None, body_force, p_fix_node)
+        v_new, p, R = solve_momentum(mesh, mesh.nodes, w=v, **kw)
         change = float(jnp.max(jnp.abs(v_new - v)) / jnp.maximum(jnp.max(jnp.abs(v_new)), 1e-300))
         v = v_new
         if change < tol:
-            return v, p, k, change
-    return v, p, iterations, change
+            break
+    return (v, p, k, change, R) if return_residual else (v, p, k, change)
 
 
-def divergence_l2(mesh: Mesh, v):
+def divergence_l2(mesh: Mesh, v, nodes=None):
     """‖div v‖ in L² over the mesh (1/s · m), from the P2 field v [M, 2]."""
-    grad, w = _quadrature(mesh)
-    div = jnp.einsum("tqnd,tnd->tq", grad, v[np.asarray(mesh.tri)])
+    grad, w = quadrature(mesh.nodes if nodes is None else nodes, mesh.tri)
+    div = jnp.einsum("tqnd,tnd->tq", grad, jnp.asarray(v)[np.asarray(mesh.tri)])
     return jnp.sqrt(jnp.sum(w * div**2))
