@@ -82,7 +82,7 @@ def dirichlet(pattern: Pattern, data, rhs, fixed: np.ndarray, values):
 
 
 _LU_CACHE: "OrderedDict[bytes, object]" = OrderedDict()
-_LU_CACHE_SIZE = 8
+_LU_CACHE_SIZE = 4
 
 
 def _factor(pattern: Pattern, data: np.ndarray):
@@ -108,13 +108,29 @@ def _factor(pattern: Pattern, data: np.ndarray):
     return lu
 
 
+_WORKER = None
+
+
+def _worker():
+    """One long-lived Python thread for every SuperLU call. Called straight from XLA's
+    callback threads, scipy's SuperLU wrapper leaks its factor memory (≈ 50 MB a solve on a
+    silo mesh: the OOM killer stopped a 600-step run at 23 GB); from a thread of our own it
+    does not."""
+    global _WORKER
+    if _WORKER is None:
+        from concurrent.futures import ThreadPoolExecutor
+        _WORKER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="silojax-superlu")
+    return _WORKER
+
+
 def _host_solve(pattern: Pattern, trans: bool):
-    def f(data, b):
+    def work(data, b):
         data = np.asarray(data, np.float64)
-        b = np.asarray(b)
         lu = _factor(pattern, data)
-        x = lu.solve(np.asarray(b, np.float64), trans="T" if trans else "N")
-        return x.astype(b.dtype)
+        return lu.solve(np.asarray(b, np.float64), trans="T" if trans else "N").astype(b.dtype)
+
+    def f(data, b):
+        return _worker().submit(work, np.array(data), np.array(b)).result()
     return f
 
 

@@ -315,3 +315,18 @@ def divergence_l2(mesh: Mesh, v, nodes=None):
     grad, w = quadrature(mesh.nodes if nodes is None else nodes, mesh.tri)
     div = jnp.einsum("tqnd,tnd->tq", grad, jnp.asarray(v)[np.asarray(mesh.tri)])
     return jnp.sqrt(jnp.sum(w * div**2))
+
+
+def divergence_integral(mesh: Mesh, v, nodes=None):
+    """∫ div v dΩ (m²/s): the net outflow, zero to round-off for a discrete solution (the
+    constant is in the P1 pressure space, so the discrete continuity equation holds for it)."""
+    grad, w = quadrature(mesh.nodes if nodes is None else nodes, mesh.tri)
+    return jnp.sum(w * jnp.einsum("tqnd,tnd->tq", grad, jnp.asarray(v)[np.asarray(mesh.tri)]))
+
+
+def gradient_l2(mesh: Mesh, v, nodes=None):
+    """‖∇v‖ in L² (1/s · m): the scale ‖div v‖ is measured against (Taylor–Hood's div v is
+    only orthogonal to the pressures, so ‖div v‖/‖∇v‖ is a discretisation error)."""
+    grad, w = quadrature(mesh.nodes if nodes is None else nodes, mesh.tri)
+    g = jnp.einsum("tqnd,tne->tqde", grad, jnp.asarray(v)[np.asarray(mesh.tri)])
+    return jnp.sqrt(jnp.sum(w * jnp.sum(g**2, (-1, -2))))
