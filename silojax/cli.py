@@ -1,4 +1,4 @@
-"""Command line: ``silojax run | info | plot | presets`` (no module imports this one).
+"""Command line: ``silojax run | air | info | plot | presets`` (no module imports this one).
 
 ``silojax run`` takes a TOML scene file or a preset name (``silojax presets`` lists them),
 e.g. ``silojax run thesis-fill --angle 45 --rate 32 -o fill.h5``.
@@ -130,6 +130,35 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_air(args) -> int:
+    """The air–particle ALE model (thesis chapter V) on an air scene file."""
+    import json
+
+    from .fluid import scene as fscene
+
+    path = args.scene
+    if not Path(path).exists():
+        pkg = Path(__file__).parent / "scenes" / (path if path.endswith(".toml") else path + ".toml")
+        if not pkg.exists():
+            print(f"error: air scene '{path}' not found (bundled: air-silo, air-quick)", file=sys.stderr)
+            return 2
+        path = pkg
+    try:
+        sc = fscene.load(path)
+    except ValueError as e:  # the scene's own checks name the field, value and range
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.t_end is not None:
+        sc.t_end = args.t_end
+    for k, v in sc.reynolds().items():
+        print(f"{k}: {v:.4g}")
+    summary, _ = fscene.run_scene(sc, args.output, progress=not args.no_progress, quiet=args.no_progress)
+    print(json.dumps({k: summary[k] for k in ("triangles at t = 0", "steps", "remeshes", "particles left",
+                                              "min element quality", "wall time s")}, default=float))
+    print(f"wrote {args.output}")
+    return 0
+
+
 def _preset_args(p):
     g = p.add_argument_group("preset options (see `silojax presets`)")
     g.add_argument("--angle", type=float, help="bottom angle from the horizontal, degrees")
@@ -155,6 +184,12 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_run)
+    p = sub.add_parser("air", help="air–particle flow on a moving mesh (thesis ch. V) from an air scene")
+    p.add_argument("scene", help="air scene TOML, or a bundled one: air-silo, air-quick")
+    p.add_argument("-o", "--output", required=True, help="results file (.h5)")
+    p.add_argument("--t-end", dest="t_end", type=float, help="end time, s (overrides the scene)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(fn=cmd_air)
     p = sub.add_parser("info", help="masses, collision time, damping and stable dt of a scene")
     p.add_argument("scene", help="scene TOML file or preset name")
     _preset_args(p)

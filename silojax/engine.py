@@ -170,6 +170,9 @@ class DEMDynamics:
             F, tau, ratio = F + Fw, tau + tw, jnp.maximum(ratio, rw)
             aux["wall"] = wall
         F = F + st.mass[:, None] * params.gravity[None, :]
+        if scene.air:
+            from .fluid import background
+            F = F + background.drag(params.air, q[:, :2], u[:, :2], st.radius, scene.thickness)
         f = jnp.concatenate([F, tau[:, None]], axis=1) * st.active[:, None]
         aux["overlap_ratio"] = ratio
         return f, (hist_pp, hist_pw), aux
@@ -513,7 +516,10 @@ def init_state(
         g = float(np.linalg.norm(np.asarray(params.gravity)))
         span = float(np.linalg.norm(np.asarray(scene.box)))
         ke0 = float(jnp.sum(0.5 * mass * jnp.sum(vel**2, -1) + 0.5 * inertia * om**2))
-        ke_limit = 10.0 * (ke0 + overlaps["elastic"] + float(jnp.sum(mass)) * g * span) + 1e-12
+        # air drag can bring a particle up to the air's fastest speed
+        u_air = float(jnp.max(jnp.abs(params.air.u)) * jnp.abs(params.air.scale)) if scene.air else 0.0
+        ke_air = float(jnp.sum(mass)) * 2.0 * u_air**2
+        ke_limit = 10.0 * (ke0 + overlaps["elastic"] + float(jnp.sum(mass)) * g * span + ke_air) + 1e-12
     zero = jnp.zeros((), dt_)
     step0 = jnp.zeros((), jnp.int64 if dt_ == jnp.float64 else jnp.int32)
     st = State(
@@ -566,10 +572,11 @@ def make_scene(
 
 
 def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=None,
-                inlet_params=None, outlet_params=None, wall_on=None) -> Params:
+                inlet_params=None, outlet_params=None, wall_on=None, air_field=None) -> Params:
     """Traced parameters; ``inlet_params`` (``silojax.inlet.make_params``) when the scene
     has an inlet, ``outlet_params`` (``silojax.discharge.make_params``) when it has an open
-    outlet; ``wall_on`` [W] bool marks the walls that take part (default all)."""
+    outlet; ``wall_on`` [W] bool marks the walls that take part (default all);
+    ``air_field`` (``silojax.fluid.background.AirField``) when the scene has air drag."""
     dt_ = real_dtype(scene)
     if scene.has_inlet != (inlet_params is not None):
         raise ValueError("inlet parameters are needed exactly when the scene has an inlet "
@@ -589,7 +596,10 @@ def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=
         on = jnp.asarray(wall_on, bool).reshape(-1)
         if on.shape[0] != wa.shape[0]:
             raise ValueError(f"wall_on has {on.shape[0]} entries for {wa.shape[0]} walls")
-    return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb, ip, op, on)
+    if scene.air != (air_field is not None):
+        raise ValueError(f"an air field is needed exactly when the scene has air drag (scene.air = {scene.air})")
+    air = None if air_field is None else jax.tree.map(lambda a: jnp.asarray(a, dt_), air_field)
+    return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb, ip, op, on, air)
 
 
 # --------------------------------------------------------------------------- energies

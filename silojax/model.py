@@ -64,6 +64,8 @@ class Scene:
     # steps (0: no outlet), at most ``outlet_tries`` re-entries per block
     outlet_every: int = 0
     outlet_tries: int = 4
+    # drag from a fixed air field (silojax.fluid.background, ``[air]``): False compiles none
+    air: bool = False
 
     @property
     def n_walls(self) -> int:
@@ -108,6 +110,7 @@ class Params:
     inlet: object = None  # silojax.inlet.InletParams when the scene has an inlet
     outlet: object = None  # silojax.discharge.OutletParams when the scene has an open outlet
     wall_on: object = None  # [W] bool: walls that take part (an open gate is off); None: all
+    air: object = None  # silojax.fluid.background.AirField when the scene has air drag
 
 
 @pytree_dataclass

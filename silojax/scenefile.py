@@ -72,8 +72,11 @@ _INLET = {"rate": ("num0", 0.0, INF, None), "lower": ("vec2", -INF, INF, None),
           "fraction": ("any", None, None, None), "density": ("num", 0.0, INF, None),
           "seed": ("int", 0, 2**31, 0), "blocked": ("str", ("throttle", "stop"), None, "throttle"),
           "interval": ("num", 0.0, INF, 1e-4), "tries": ("int", 1, 1000, 8)}
+_AIR = {"inflow": ("num0", 0.0, INF, 0.1092), "density": ("num", 0.0, INF, 1.184),
+        "viscosity": ("num", 0.0, INF, 1.965e-5), "field": ("str", ("stokes", "navier-stokes"), None, "stokes"),
+        "h": ("num", 0.0, INF, 0.02), "grid": ("num", 0.0, INF, 0.005)}
 _TOP = {"scene", "contact", "wall_contact", "walls", "silo", "particles", "particles_file", "particle_blocks",
-        "neighbors", "output", "inlet"}
+        "neighbors", "output", "inlet", "air"}
 
 
 def size_mix_config(key: str, c: dict):
@@ -293,6 +296,10 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
     if "silo" in raw:
         cfg["silo"] = silo_walls_config(_check("silo", raw["silo"], _SILO))
         cfg["walls"] += cfg["silo"]["walls"]
+    if "air" in raw:
+        if "silo" not in raw:
+            raise SceneError("[air] needs a [silo]: the air field is computed in the silo's geometry")
+        cfg["air"] = _check("air", raw["air"], _AIR)
     parts = raw.get("particles", [])
     if "particles_file" in raw:
         if not isinstance(raw["particles_file"], str):
@@ -391,14 +398,25 @@ def setup(cfg: dict) -> SceneSetup:
         wall_bins=tuple(w["segments"] for w in walls), neighbor=nb["strategy"], skin=nb["skin"],
         capacity_multiplier=nb["capacity_multiplier"], integrator=sc["integrator"],
         limit_damping=sc["limit_damping"], cg_iterations=sc["cg_iterations"],
-        max_overlap=sc["max_overlap"], thickness=sc["thickness"], dtype=sc["dtype"], **inlet_kw)
+        max_overlap=sc["max_overlap"], thickness=sc["thickness"], dtype=sc["dtype"], air="air" in cfg,
+        **inlet_kw)
     ip = None
     if ic is not None:
         from .model import real_dtype
 
         ip = inlet.make_params(ic["rate"], ic["lower"], ic["upper"], ic["velocity"], ic["t_start"],
                                ic["t_stop"], dtype=real_dtype(scene))
-    params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip)
+    air_field = None
+    if "air" in cfg:
+        from .fluid import background
+
+        a, g = cfg["air"], cfg["silo"]
+        air_field, info = background.silo_field(g["width"], g["height"], g["angle"], g["outlet"],
+                                                inflow=a["inflow"], density=a["density"],
+                                                viscosity=a["viscosity"], kind=a["field"], h=a["h"],
+                                                grid=a["grid"])
+        cfg["air"]["computed"] = info
+    params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip, air_field=air_field)
     active = np.arange(n) < n_active
     try:
         state = engine.init_state(

@@ -221,3 +221,100 @@ def test_gradients_through_a_step_and_a_rollout_match_central_differences(near_w
             err = np.abs(np.asarray(J[:, i]) - np.asarray(fd)) / np.maximum(np.abs(np.asarray(fd)), 1e-300)
             assert np.all(err < 1e-4), (n, i, np.asarray(J[:, i]), np.asarray(fd))
             assert np.all(np.asarray(fd) != 0.0)
+
+
+def test_air_drag_law_and_its_inflow_derivative():
+    """The background drag is ½ ρ C_D (2 r t) |w| w with White's C_D = 1 + 10 Re^(−2/3); a
+    Stokes field is linear in the inflow, so d(drag)/d(inflow) is exact through ``scale``."""
+    from silojax.fluid import background as bg
+
+    u = jnp.broadcast_to(jnp.array([0.0, -1.0]), (3, 3, 2))
+    f = bg.AirField(jnp.zeros(2), jnp.ones(2), u, jnp.asarray(0.2), jnp.asarray(1.2), jnp.asarray(1.8e-5))
+    x, v, r, t = jnp.array([[0.5, 0.5]]), jnp.zeros((1, 2)), jnp.array([0.003]), 0.0075
+    F = bg.drag(f, x, v, r, t)
+    w = 0.2
+    re = 1.2 * w * 0.006 / 1.8e-5
+    expect = 0.5 * 1.2 * (1 + 10 * re ** (-2 / 3)) * 0.006 * t * w * w
+    assert np.allclose(F, [[0.0, -expect]], rtol=1e-9)
+    g = jax.grad(lambda s: bg.drag(f.replace(scale=s), x, v, r, t)[0, 1])(0.2)
+    h = 1e-6
+    fd = (bg.drag(f.replace(scale=0.2 + h), x, v, r, t)[0, 1] - bg.drag(f.replace(scale=0.2 - h), x, v, r, t)[0, 1]) / (2 * h)
+    assert abs(g / fd - 1) < 1e-6
+    assert np.all(np.isfinite(jax.grad(lambda s: bg.drag(f.replace(scale=s), x, v, r, t)[0, 1])(0.0)))
+
+
+AIR_DEM = """
+[scene]
+t_end = {t_end}
+dt = 1e-4
+gravity = [0.0, 0.0]
+[contact]
+kn = 1.0
+restitution = 0.5
+[silo]
+width = 0.4
+height = 1.2
+angle = 45.0
+outlet = 0.06
+[[particles]]
+position = [0.2, 0.8]
+radius = 0.003
+density = 2.0
+[output]
+every = 0.05
+{air}
+"""
+
+
+def test_dem_scene_with_air_drags_particles_along_and_without_it_compiles_none(tmp_path):
+    """``[air]`` in a DEM scene: a light disc (2 kg/m³) in zero gravity is carried down by the
+    silo's Stokes air field; its path matches an RK4 solution of m dv/dt = F_drag(x, v),
+    dx/dt = v on the same field. The same scene without ``[air]`` has no air field, and its
+    disc stays at rest."""
+    from silojax.fluid import background as bg
+    from silojax.scenefile import SceneError, load_scene
+
+    p = tmp_path / "air.toml"
+    p.write_text(AIR_DEM.format(t_end=0.3, air='[air]\ninflow = 0.1092\nh = 0.04\ngrid = 0.01'))
+    s = load_scene(p)
+    assert s.scene.air and s.params.air is not None
+    res = s.run(progress=False)
+    x = np.asarray(res.state.integ.q[:, :2])
+    v = np.asarray(res.state.integ.u[:, :2])
+    assert v[0, 1] < -0.1                                    # carried down with the air
+    m = 2.0 * math.pi * 0.003**2 * s.scene.thickness
+
+    def rhs(y):
+        F = bg.drag(s.params.air, y[None, :2], y[None, 2:], jnp.array([0.003]), s.scene.thickness)[0]
+        return jnp.concatenate([y[2:], F / m])
+
+    def rk4(y, _):
+        h = 1e-4
+        k1 = rhs(y); k2 = rhs(y + h / 2 * k1); k3 = rhs(y + h / 2 * k2); k4 = rhs(y + h * k3)  # noqa: E702
+        return y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), None
+
+    ref, _ = jax.lax.scan(rk4, jnp.array([0.2, 0.8, 0.0, 0.0]), None, length=3000)
+    assert np.linalg.norm(x[0] - ref[:2]) < 1e-3 * 0.03      # it moved ≈ 3 cm
+    assert np.linalg.norm(v[0] - ref[2:]) < 1e-3 * np.linalg.norm(ref[2:])
+    p.write_text(AIR_DEM.format(t_end=0.05, air=""))
+    s0 = load_scene(p)
+    assert not s0.scene.air and s0.params.air is None
+    assert float(np.abs(np.asarray(s0.run(progress=False).state.integ.u)).max()) == 0.0
+    p.write_text(AIR_DEM.format(t_end=0.05, air='[air]\nfield = "potential"'))
+    with pytest.raises(SceneError, match="air.field"):
+        load_scene(p)
+
+
+def test_cli_air_runs_a_scene_and_refuses_a_bad_one(tmp_path):
+    """``silojax air SCENE -o OUT.h5`` writes snapshots, the trace and the log."""
+    import h5py
+
+    from silojax import cli
+
+    out = tmp_path / "air.h5"
+    assert cli.main(["air", "air-quick", "-o", str(out), "--t-end", "0.004", "--no-progress"]) == 0
+    with h5py.File(out) as f:
+        assert f.attrs["complete"] and len(f["snapshots"]) >= 1 and f["trace/X"].shape[1:] == (3, 2)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[run]\ndt = -1\n")
+    assert cli.main(["air", str(bad), "-o", str(tmp_path / "x.h5")]) == 2
