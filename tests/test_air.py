@@ -318,3 +318,25 @@ def test_cli_air_runs_a_scene_and_refuses_a_bad_one(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[run]\ndt = -1\n")
     assert cli.main(["air", str(bad), "-o", str(tmp_path / "x.h5")]) == 2
+
+
+def test_air_particle_experiment_quick(tmp_path):
+    """``experiments/air_particle.py --quick``: the chapter V figures and numbers are written;
+    mass is conserved (∫div v = 0), no element went below the remesh limit, and the particles
+    fall with gravity (the air's drag is small: they stay within 1 % of free fall)."""
+    import json
+
+    from conftest import load_experiment
+
+    out = load_experiment("air_particle").main(["--quick", "--out", str(tmp_path), "--no-progress"])
+    for f in ("air.h5", "fig5_1_mesh.png", "fig5_2_velocity.png", "fig5_3_hopper_pressure.png",
+              "fig5_4_flow_path.png", "particles.png", "summary.json"):
+        assert (out / f).stat().st_size > 0, f
+    s = json.loads((out / "summary.json").read_text())
+    assert s["max |int div v| m^2/s"] < 1e-12
+    assert s["min element quality"] > 0
+    assert 2000 < s["Reynolds"]["silo Re = U W / nu"] < 3000
+    import h5py
+    with h5py.File(out / "air.h5") as f:
+        t, V = f["trace/t"][()], f["trace/V"][()]
+    assert np.allclose(-V[-1, :, 1], 9.81 * t[-1], rtol=1e-2)
