@@ -247,7 +247,13 @@ def main(argv=None):
         print(f"air–particle run: {path.name} → {h5}")
         for k, v in scene.reynolds().items():
             print(f"  {k}: {v:.4g}")
-        summary, _ = fscene.run_scene(scene, h5, progress=not args.no_progress)
+        try:
+            summary, _ = fscene.run_scene(scene, h5, progress=not args.no_progress)
+        except (RuntimeError, FloatingPointError) as e:  # figures from what was written
+            print(f"run stopped: {e}")
+            import h5py
+            with h5py.File(h5, "r") as f:
+                summary = json.loads(f.attrs["summary"])
         if args.grad if args.grad is not None else not args.quick:
             print("gradient check …", flush=True)
             summary["gradient check"] = gradient_check(scene)

@@ -335,7 +335,8 @@ def run(prob: Problem, params: AirParams, s: AirState, t_end: float, mesher: Cal
       leaves the domain: it is removed at a remesh.
     - ``on_save(prob, state)`` runs at t = 0 and every ``save_every`` seconds.
 
-    Returns (problem, state, RunLog)."""
+    Returns (problem, state, RunLog). A run that cannot go on raises with ``.log``,
+    ``.problem`` and ``.state`` attached (the last good state and what was done)."""
     log = RunLog()
     t0 = time.perf_counter()
     exit_gap = float(params.force_range) if exit_gap is None else exit_gap
@@ -358,13 +359,28 @@ def run(prob: Problem, params: AirParams, s: AirState, t_end: float, mesher: Cal
                 next_save += save_every
 
     maybe_save(prob, s)
+    try:
+        prob, s = _advance(prob, params, s, t_end, mesher, chunk, save_every, exit_gap, outlet_tag, log, bar,
+                           dt0, min_dt_fraction, maybe_save, lambda: next_save)
+    except (RuntimeError, FloatingPointError) as e:
+        e.log, e.problem, e.state = log, prob, s   # what was done, for the caller to keep
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        log.wall_s = time.perf_counter() - t0
+    return prob, s, log
+
+
+def _advance(prob, params, s, t_end, mesher, chunk, save_every, exit_gap, outlet_tag, log, bar, dt0,
+             min_dt_fraction, maybe_save, next_save_of):
     fresh, clean = False, 0
     while float(s.t) < t_end - 0.5 * prob.dt:
         prob, s, removed = _remove_exited(prob, s, mesher, exit_gap, outlet_tag, log)
         fresh = fresh or removed
         n = max(1, min(chunk, int(round((t_end - float(s.t)) / prob.dt))))
         if save_every is not None:
-            n = max(1, min(n, int(round((next_save - float(s.t)) / prob.dt))))
+            n = max(1, min(n, int(round((next_save_of() - float(s.t)) / prob.dt))))
         t_before = float(s.t)
         s, rec = _compiled_rollout(prob, n)(params, s)
         ok = np.asarray(rec["ok"])
@@ -395,10 +411,7 @@ def run(prob: Problem, params: AirParams, s: AirState, t_end: float, mesher: Cal
             fresh, clean = True, 0
             log.remeshes.append((float(s.t), "quality", prob.domain.n_triangles))
         maybe_save(prob, s)
-    if bar is not None:
-        bar.close()
-    log.wall_s = time.perf_counter() - t0
-    return prob, s, log
+    return prob, s
 
 
 def _remove_exited(prob, s, mesher, exit_gap, outlet_tag, log):

@@ -53,7 +53,7 @@ class AirScene:
     grading: float = 6.0
     q_remesh: float = 0.25
     dt: float = 5e-4
-    t_end: float = 0.6
+    t_end: float = 0.5
     save_every: float = 0.05
     chunk: int = 20
     substeps: int = 50
@@ -194,8 +194,14 @@ def run_scene(scene: AirScene, out, *, progress: bool = False, quiet: bool = Fal
                   f"{len(prob.radius)} particles, max |v| = {float(jnp.max(jnp.linalg.norm(s.v, axis=1))):.3f} m/s",
                   flush=True)
 
-    prob, s, log = coupled.run(prob, params, s, scene.t_end, scene.mesher(), chunk=scene.chunk,
-                               save_every=scene.save_every, on_save=on_save, progress=progress)
+    stopped = None
+    try:
+        prob, s, log = coupled.run(prob, params, s, scene.t_end, scene.mesher(), chunk=scene.chunk,
+                                   save_every=scene.save_every, on_save=on_save, progress=progress)
+    except (RuntimeError, FloatingPointError) as e:
+        if not hasattr(e, "log"):
+            raise
+        stopped, log, s = e, e.log, e.state
     t, X, V, F = coupled.particle_trace(log, len(scene.centres))
     vmax = np.nanmax(np.linalg.norm(V, axis=2)) if len(t) else 0.0
     nu = float(params.viscosity) / float(params.density)
@@ -211,6 +217,7 @@ def run_scene(scene: AirScene, out, *, progress: bool = False, quiet: bool = Fal
         "max particle speed m/s": float(vmax),
         "max particle Re": float(vmax * scene.diameter / nu),
         "Reynolds": scene.reynolds(),
+        "t reached s": float(s.t), "stopped": None if stopped is None else str(stopped),
     }
     with h5py.File(out, "a") as f:
         tr = f.create_group("trace")
@@ -219,5 +226,7 @@ def run_scene(scene: AirScene, out, *, progress: bool = False, quiet: bool = Fal
         f.attrs["removed"] = json.dumps(log.removed)
         f.attrs["divergence"] = json.dumps(log.divergence)
         f.attrs["summary"] = json.dumps(summary, default=float)
-        f.attrs["complete"] = True
+        f.attrs["complete"] = stopped is None
+    if stopped is not None:
+        raise stopped
     return summary, log
