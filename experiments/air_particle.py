@@ -46,6 +46,12 @@ def load_snapshots(path):
     return snaps, trace, summary, sc
 
 
+def before_exits(snaps):
+    """The snapshots before the first particle left (a removal is an impulsive change of the
+    domain, whose pressure pulse would swamp the curves; those instants are in the HDF5)."""
+    return [s for s in snaps if len(s["X"]) == len(snaps[0]["X"])] or snaps[:1]
+
+
 def pick(snaps, n):
     idx = np.unique(np.linspace(0, len(snaps) - 1, min(n, len(snaps))).round().astype(int))
     return [snaps[i] for i in idx]
@@ -86,7 +92,8 @@ def plot_velocity(snaps, sc, out, n=6):
     import matplotlib.pyplot as plt
     import matplotlib.tri as mtri
     chosen = pick(snaps, n)
-    vmax = max(np.linalg.norm(s["v"], axis=1).max() for s in chosen[1:] or chosen)
+    # colour scale: the 99.5th percentile (a few nodes at the particles overshoot, see README)
+    vmax = max(np.percentile(np.linalg.norm(s["v"], axis=1), 99.5) for s in chosen)
     fig, axes = plt.subplots(1, len(chosen), figsize=(2.3 * len(chosen) + 1, 6.4), sharey=True)
     axes = np.atleast_1d(axes)
     for ax, s in zip(axes, chosen):
@@ -115,14 +122,14 @@ def plot_hopper(snaps, out, n=6):
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.5, 4))
     cmap = plt.get_cmap("viridis")
-    chosen = pick(snaps, n)
+    chosen = pick(before_exits(snaps), n)
     for i, s in enumerate(chosen):
         ax.plot(s["hopper_s"], s["hopper_p"], color=cmap(i / max(len(chosen) - 1, 1)), label=f"t = {s['t']:.2f} s")
     ax.set_xlabel("normalised distance along the hopper wall C → D (left wall, outlet, right wall)")
     ax.set_ylabel("air pressure p (Pa, 0 = outlet's do-nothing level)")
     ax.axhline(0, color="0.7", lw=0.5)
     ax.legend(fontsize=8)
-    ax.set_title("Air pressure along the hopper wall (cf. thesis Fig. 5.3)")
+    ax.set_title("Air pressure along the hopper wall (cf. thesis Fig. 5.3)\nbefore the first particle leaves", fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=130)
     plt.close(fig)
@@ -132,7 +139,7 @@ def plot_flow_path(snaps, out, n=6):
     import matplotlib.pyplot as plt
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     cmap = plt.get_cmap("viridis")
-    chosen = pick(snaps, n)
+    chosen = pick(before_exits(snaps), n)
     for i, s in enumerate(chosen):
         c = cmap(i / max(len(chosen) - 1, 1))
         a1.plot(s["centreline_distance"], s["centreline_p"], color=c, label=f"t = {s['t']:.2f} s")
