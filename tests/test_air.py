@@ -340,3 +340,20 @@ def test_air_particle_experiment_quick(tmp_path):
     with h5py.File(out / "air.h5") as f:
         t, V = f["trace/t"][()], f["trace/V"][()]
     assert np.allclose(-V[-1, :, 1], 9.81 * t[-1], rtol=1e-2)
+
+
+def test_vmap_over_inflow_speeds_equals_single_runs(near_wall):
+    """A batch of ALE rollouts over three inflow speeds (jax.vmap through the sparse solves)
+    gives what three single runs give."""
+    prob, prm0, s0 = near_wall
+
+    def final(u):
+        prm = prm0.replace(inflow=u)
+        s, rec = coupled.rollout(prob, prm, s0.replace(v=s0.v * u / prm0.inflow), 2)
+        return jnp.concatenate([s.X[0], s.F[0], s.p[:5]])
+
+    us = jnp.array([0.05, 0.1092, 0.2])
+    batched = jax.jit(jax.vmap(final))(us)
+    single = jnp.stack([jax.jit(final)(u) for u in us])
+    assert np.allclose(batched, single, rtol=1e-10, atol=1e-14)
+    assert not np.allclose(batched[0], batched[2])
