@@ -157,6 +157,13 @@ def test_bad_input_is_refused_with_the_field_named():
         coupled.Problem(dom, np.zeros(0), dt=-1e-3, walls=fm.WALLS)
     with pytest.raises(ValueError, match="air.profile"):
         coupled.Problem(dom, np.zeros(0), dt=1e-3, walls=fm.WALLS, profile="jet")
+    from silojax.fluid import scene as fscene
+    with pytest.raises(ValueError, match=r"particles.centres .*outside the domain"):
+        fscene.AirScene(centres=[[0.2, 1.3]])
+    with pytest.raises(ValueError, match=r"dt = 0: allowed \(0, inf\)"):
+        fscene.AirScene(dt=0)
+    with pytest.raises(ValueError, match=r"unknown key \[run\] steps"):
+        fscene.from_dict({"run": {"steps": 3}})
 
 
 @pytest.fixture(scope="module")

@@ -71,7 +71,10 @@ def drag(field: AirField, x, v, radius, thickness):
 def silo_field(width=0.4, height=1.2, angle=45.0, outlet=0.06, *, inflow=0.1092, density=1.184,
                viscosity=1.965e-5, kind="stokes", h=0.02, grid=0.005, steps=40, dt=0.05,
                tol=1e-6) -> tuple[AirField, dict]:
-    """The air field of an empty silo on a grid of spacing ``grid``; returns (field, info)."""
+    """The air field of an empty silo on a grid of spacing ``grid``; returns (field, info).
+    ``kind="navier-stokes"`` marches backward Euler (Δt = ``dt``) from the Stokes flow for
+    up to ``steps`` steps, until the relative change per step is below ``tol``, and warns
+    if it does not settle (at the thesis's Re ≈ 2,600 the outlet jet need not be steady)."""
     from . import coupled
     from . import mesh as fmesh
     from . import taylor_hood as th
@@ -97,6 +100,12 @@ def silo_field(width=0.4, height=1.2, angle=45.0, outlet=0.06, *, inflow=0.1092,
             info.update(steps=k + 1, change=change)
             if change < tol:
                 break
+        else:
+            import warnings
+            re = density * inflow * width / viscosity
+            warnings.warn(f"air field: Navier–Stokes did not settle in {steps} steps of {dt} s (last relative "
+                          f"change {info['change']:.2g}; silo Re = {re:.0f} may be unsteady): the field is the "
+                          f"flow at t = {steps * dt:g} s", stacklevel=2)
     nx = int(math.ceil(width / grid)) + 1
     ny = int(math.ceil(height / grid)) + 1
     gx, gy = np.meshgrid(np.linspace(0, width, nx), np.linspace(0, height, ny))

@@ -69,6 +69,14 @@ class AirScene:
             v = float(getattr(self.params, name))
             if not v > 0:
                 raise ValueError(f"air scene: {name} = {v!r}: allowed (0, inf)")
+        if not 0.0 < self.q_remesh < 1.0:
+            raise ValueError(f"air scene: mesh.q_remesh = {self.q_remesh!r}: allowed (0, 1)")
+        outline, _ = fmesh.silo_outline(self.width, self.height, self.angle, self.outlet)
+        try:
+            fmesh._check_holes(outline, self.holes())
+        except ValueError as e:
+            raise ValueError(f"air scene: particles.centres (diameter {self.diameter} m): {e}; "
+                             "allowed: inside the silo, clear of the walls and of each other") from None
 
     # --- what the run is made of ---------------------------------------------------------
     def holes(self, centres=None):
