@@ -16,8 +16,10 @@ import jax as _jax  # noqa: E402
 # silojax.fluid's sparse solves are host callbacks that need the GIL; with asynchronous CPU
 # dispatch an eager operation issued while such a computation runs waits for it holding the
 # GIL (a deadlock, seen on one core). Synchronous dispatch, set before any array exists,
-# rules that out; the DEM's long compiled chunks do not notice it.
-_jax.config.update("jax_cpu_enable_async_dispatch", False)
+# rules that out; the DEM's long compiled chunks do not notice it (README, Performance).
+# SILOJAX_ASYNC_DISPATCH=1 keeps JAX's default, for DEM-only work.
+if _os.environ.get("SILOJAX_ASYNC_DISPATCH", "0") != "1":
+    _jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 __version__ = "0.1.0"
 
