@@ -364,3 +364,19 @@ def test_vmap_over_inflow_speeds_equals_single_runs(near_wall):
     single = jnp.stack([jax.jit(final)(u) for u in us])
     assert np.allclose(batched, single, rtol=1e-10, atol=1e-14)
     assert not np.allclose(batched[0], batched[2])
+
+
+def test_a_run_that_cannot_go_on_says_why_and_keeps_its_last_state():
+    """A particle shot at a wall at 1 km/s: every step is refused, a fresh mesh refuses too,
+    Δt is halved down to its limit, and the run stops with the time and the reason, the log
+    and the last good state attached (nothing inverted, nothing lost)."""
+    mesher = lambda holes: fm.silo(holes=holes, h=0.08, h_hole=0.004)  # noqa: E731
+    prob = coupled.Problem(mesher([(0.2, 0.6, 0.005)]), np.array([0.005]), dt=1e-3, walls=fm.WALLS, substeps=1)
+    prm = coupled.AirParams()
+    s = coupled.initial_state(prob, prm, V=np.array([[-1000.0, 0.0]]))
+    with pytest.raises(RuntimeError, match=r"t = 0 s: a fresh mesh cannot take one step") as e:
+        coupled.run(prob, prm, s, 0.01, mesher, chunk=2, min_dt_fraction=1 / 4)
+    log, last = e.value.log, e.value.state
+    assert float(last.t) == 0.0 and log.steps == 0
+    assert [round(d[1], 12) for d in log.dt_changes] == [5e-4, 2.5e-4]
+    assert log.remeshes and np.allclose(np.asarray(last.X), [[0.2, 0.6]])

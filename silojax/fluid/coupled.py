@@ -363,7 +363,7 @@ def run(prob: Problem, params: AirParams, s: AirState, t_end: float, mesher: Cal
         prob, s = _advance(prob, params, s, t_end, mesher, chunk, save_every, exit_gap, outlet_tag, log, bar,
                            dt0, min_dt_fraction, maybe_save, lambda: next_save)
     except (RuntimeError, FloatingPointError) as e:
-        e.log, e.problem, e.state = log, prob, s   # what was done, for the caller to keep
+        e.log = log                                # what was done, for the caller to keep
         raise
     finally:
         if bar is not None:
@@ -374,15 +374,33 @@ def run(prob: Problem, params: AirParams, s: AirState, t_end: float, mesher: Cal
 
 def _advance(prob, params, s, t_end, mesher, chunk, save_every, exit_gap, outlet_tag, log, bar, dt0,
              min_dt_fraction, maybe_save, next_save_of):
+    state = [prob, s]
+    try:
+        return _loop(state, params, t_end, mesher, chunk, save_every, exit_gap, outlet_tag, log, bar, dt0,
+                     min_dt_fraction, maybe_save, next_save_of)
+    except (RuntimeError, FloatingPointError) as e:
+        e.problem, e.state = state                 # the last good state
+        raise
+
+
+def _loop(state, params, t_end, mesher, chunk, save_every, exit_gap, outlet_tag, log, bar, dt0,
+          min_dt_fraction, maybe_save, next_save_of):
+    prob, s = state
     fresh, clean = False, 0
     while float(s.t) < t_end - 0.5 * prob.dt:
+        state[:] = prob, s
         prob, s, removed = _remove_exited(prob, s, mesher, exit_gap, outlet_tag, log)
         fresh = fresh or removed
         n = max(1, min(chunk, int(round((t_end - float(s.t)) / prob.dt))))
         if save_every is not None:
             n = max(1, min(n, int(round((next_save_of() - float(s.t)) / prob.dt))))
         t_before = float(s.t)
-        s, rec = _compiled_rollout(prob, n)(params, s)
+        s1, rec = _compiled_rollout(prob, n)(params, s)
+        if not np.isfinite(np.asarray(s1.v)).all():
+            raise FloatingPointError(f"air: between t = {t_before:.6g} s and {float(s1.t):.6g} s: the air "
+                                     "velocity became non-finite; the state before that is kept")
+        s = s1
+        state[:] = prob, s
         ok = np.asarray(rec["ok"])
         taken = n if ok.all() else int(np.argmin(ok))
         if taken:
@@ -392,8 +410,6 @@ def _advance(prob, params, s, t_end, mesher, chunk, save_every, exit_gap, outlet
             log.trace.append({"ids": prob.ids, **{k: np.asarray(rec[k])[:taken] for k in ("t", "X", "V", "F")}})
         if bar is not None:
             bar.update(round(float(s.t) - t_before, 9))
-        if not np.isfinite(np.asarray(s.v)).all():
-            raise FloatingPointError(f"air: t = {float(s.t):.6g} s: the velocity is not finite")
         if ok.all():
             fresh, clean = False, clean + 1
             if prob.dt < dt0 and clean >= 2:
@@ -408,6 +424,7 @@ def _advance(prob, params, s, t_end, mesher, chunk, save_every, exit_gap, outlet
             log.dt_changes.append((float(s.t), prob.dt))
         else:
             prob, s = remesh(prob, s, mesher)
+            state[:] = prob, s
             fresh, clean = True, 0
             log.remeshes.append((float(s.t), "quality", prob.domain.n_triangles))
         maybe_save(prob, s)
