@@ -190,7 +190,6 @@ def gradient_check(scene, n_steps=4, rel_step=1e-2):
     prob = scene.problem()
     prm0 = scene.params
     s0 = coupled.initial_state(prob, prm0)
-    hop = np.concatenate([prob.domain.edges[t] for t in ("left hopper", "right hopper")])
     y_target = float(s0.X[0, 1]) - 1e-5
 
     def outputs(theta):
@@ -199,15 +198,12 @@ def gradient_check(scene, n_steps=4, rel_step=1e-2):
 
         def body(s, _):
             s1, _, _ = coupled.step(prob, prm, s)
-            L = jnp.linalg.norm(s1.nodes[hop[:, 1]] - s1.nodes[hop[:, 0]], axis=1)
-            pm = jnp.sum(L * 0.5 * (s1.p[hop[:, 0]] + s1.p[hop[:, 1]])) / jnp.sum(L)
-            return s1, (pm, s1.X[0, 1], s1.t)
+            return s1, (coupled.mean_wall_pressure(prob.domain, s1.nodes, s1.p), s1.X[0, 1], s1.t)
 
         _, (pm, y, t) = jax.lax.scan(body, s, None, length=n_steps)
-        y = jnp.concatenate([s0.X[0, 1:2], y])
-        t = jnp.concatenate([jnp.zeros(1), t])
-        k = jnp.argmax(y < y_target)
-        return jnp.stack([jnp.mean(pm), t[k - 1] + (y[k - 1] - y_target) / (y[k - 1] - y[k]) * (t[k] - t[k - 1])])
+        fall = coupled.crossing_time(jnp.concatenate([jnp.zeros(1), t]), jnp.concatenate([s0.X[0, 1:2], y]),
+                                     y_target)
+        return jnp.stack([jnp.mean(pm), fall])
 
     theta = jnp.array([float(prm0.inflow), float(prm0.viscosity), float(prm0.stiffness_pw)])
     f = jax.jit(outputs)

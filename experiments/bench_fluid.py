@@ -19,7 +19,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -52,15 +51,13 @@ def bench(h, repeat, n_steps=4):
     prob = sc.problem()
     prm0 = sc.params
     s0 = coupled.initial_state(prob, prm0)
-    hop = np.concatenate([prob.domain.edges[t] for t in ("left hopper", "right hopper")])
 
     def roll(theta, n):
         prm = prm0.replace(inflow=theta[0], viscosity=theta[1], stiffness_pw=theta[2])
 
         def body(s, _):
             s1, _, _ = coupled.step(prob, prm, s)
-            L = jnp.linalg.norm(s1.nodes[hop[:, 1]] - s1.nodes[hop[:, 0]], axis=1)
-            return s1, jnp.sum(L * 0.5 * (s1.p[hop[:, 0]] + s1.p[hop[:, 1]])) / jnp.sum(L)
+            return s1, coupled.mean_wall_pressure(prob.domain, s1.nodes, s1.p)
 
         _, pm = jax.lax.scan(body, s0, None, length=n)
         return jnp.mean(pm)

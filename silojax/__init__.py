@@ -6,12 +6,10 @@ Heavy modules (jax-md, matplotlib) are imported lazily so that ``silojax --help`
 """
 import os as _os
 
+import jax as _jax
+
 if _os.environ.get("SILOJAX_X64", "1") != "0":
-    import jax as _jax
-
     _jax.config.update("jax_enable_x64", True)
-
-import jax as _jax  # noqa: E402
 
 # silojax.fluid's sparse solves are host callbacks that need the GIL; with asynchronous CPU
 # dispatch an eager operation issued while such a computation runs waits for it holding the

@@ -72,7 +72,7 @@ _INLET = {"rate": ("num0", 0.0, INF, None), "lower": ("vec2", -INF, INF, None),
           "fraction": ("any", None, None, None), "density": ("num", 0.0, INF, None),
           "seed": ("int", 0, 2**31, 0), "blocked": ("str", ("throttle", "stop"), None, "throttle"),
           "interval": ("num", 0.0, INF, 1e-4), "tries": ("int", 1, 1000, 8)}
-_AIR = {"inflow": ("num0", 0.0, INF, 0.1092), "density": ("num", 0.0, INF, 1.184),
+_AIR = {"inflow": ("num", 0.0, INF, 0.1092), "density": ("num", 0.0, INF, 1.184),
         "viscosity": ("num", 0.0, INF, 1.965e-5), "field": ("str", ("stokes", "navier-stokes"), None, "stokes"),
         "h": ("num", 0.0, INF, 0.02), "grid": ("num", 0.0, INF, 0.005)}
 _TOP = {"scene", "contact", "wall_contact", "walls", "silo", "particles", "particles_file", "particle_blocks",

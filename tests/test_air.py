@@ -194,12 +194,7 @@ def test_gradients_through_a_step_and_a_rollout_match_central_differences(near_w
     LU solves' round-off (≈1e-13 relative, the saddle system's conditioning), which smaller
     steps amplify into the 1e-4 level; at 1e-2 the truncation error is ≈1e-6."""
     prob, prm0, s0 = near_wall
-    hop = np.concatenate([prob.domain.edges["left hopper"], prob.domain.edges["right hopper"]])
     y_target = float(s0.X[0, 1]) - 1e-5
-
-    def hopper_mean(nodes, p):
-        L = jnp.linalg.norm(nodes[hop[:, 1]] - nodes[hop[:, 0]], axis=1)
-        return jnp.sum(L * 0.5 * (p[hop[:, 0]] + p[hop[:, 1]])) / jnp.sum(L)
 
     def outputs(theta, n):
         prm = prm0.replace(inflow=theta[0], viscosity=theta[1], stiffness_pw=theta[2])
@@ -207,13 +202,11 @@ def test_gradients_through_a_step_and_a_rollout_match_central_differences(near_w
 
         def body(s, _):
             s1, ok, q = coupled.step(prob, prm, s)
-            return s1, (hopper_mean(s1.nodes, s1.p), s1.X[0, 1], s1.t)
+            return s1, (coupled.mean_wall_pressure(prob.domain, s1.nodes, s1.p), s1.X[0, 1], s1.t)
 
         s1, (pm, y, t) = jax.lax.scan(body, s, None, length=n)
-        y = jnp.concatenate([s0.X[0, 1:2], y])
-        t = jnp.concatenate([jnp.zeros(1), t])
-        k = jnp.argmax(y < y_target)                          # first step below the target
-        fall = t[k - 1] + (y[k - 1] - y_target) / (y[k - 1] - y[k]) * (t[k] - t[k - 1])
+        fall = coupled.crossing_time(jnp.concatenate([jnp.zeros(1), t]), jnp.concatenate([s0.X[0, 1:2], y]),
+                                     y_target)
         return jnp.stack([jnp.mean(pm), fall if n > 1 else s1.F[0, 1]])
 
     theta = jnp.array([prm0.inflow, prm0.viscosity, prm0.stiffness_pw])

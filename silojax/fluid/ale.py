@@ -120,7 +120,5 @@ def transfer(old: th.Mesh, field, points) -> np.ndarray:
     lam = np.concatenate([1 - xi.sum(1, keepdims=True), xi], 1)
     lam = np.clip(lam, 0.0, None)
     lam /= lam.sum(1, keepdims=True)
-    l1, l2, l3 = lam.T
-    phi = np.stack([l1 * (2 * l1 - 1), l2 * (2 * l2 - 1), l3 * (2 * l3 - 1),
-                    4 * l1 * l2, 4 * l2 * l3, 4 * l3 * l1], 1)  # [N, 6]
+    phi = th.p2_values(*lam.T).T                               # [N, 6]
     return np.einsum("nk,nk...->n...", phi, field[tri[found]])

@@ -77,7 +77,6 @@ def silo_field(width=0.4, height=1.2, angle=45.0, outlet=0.06, *, inflow=0.1092,
     if it does not settle (at the thesis's Re ≈ 2,600 the outlet jet need not be steady)."""
     from . import coupled
     from . import mesh as fmesh
-    from . import taylor_hood as th
 
     if kind not in ("stokes", "navier-stokes"):
         raise ValueError(f"air.field = {kind!r}: allowed 'stokes', 'navier-stokes'")
@@ -90,11 +89,9 @@ def silo_field(width=0.4, height=1.2, angle=45.0, outlet=0.06, *, inflow=0.1092,
     s = coupled.initial_state(prob, prm)
     v, info = s.v, {"kind": kind, "triangles": dom.n_triangles, "steps": 0, "change": 0.0}
     if kind == "navier-stokes":
-        vals = prob.dirichlet_values(prm, np.zeros((0, 2)))
+        nodes, none = jnp.asarray(dom.mesh.nodes), jnp.zeros((0, 2))
         for k in range(steps):
-            v_new, _, _ = th.solve_momentum(dom.mesh, dom.mesh.nodes, mu=viscosity, rho=density, w=v, temam=v,
-                                            dt=dt, v_old=v, dirichlet_nodes=prob._dirichlet,
-                                            dirichlet_values=vals)
+            v_new, _, _ = coupled.fluid_solve(prob, prm, nodes, v, jnp.zeros_like(v), none, dt)
             change = float(jnp.max(jnp.abs(v_new - v)) / jnp.max(jnp.abs(v_new)))
             v = v_new
             info.update(steps=k + 1, change=change)

@@ -143,15 +143,25 @@ class Problem:
     def mesh(self) -> th.Mesh:
         return self.domain.mesh
 
+    def _on_holes(self, V):
+        """Particle q's velocity V_q at each of its hole's nodes [Σ hole nodes, 2]."""
+        return jnp.repeat(jnp.asarray(V), self._hole_sizes, axis=0, total_repeat_length=int(self._hole_sizes.sum()))
+
     def dirichlet_values(self, params: AirParams, V):
         """Values [K, 2] at ``_dirichlet``: 0 on walls, v_0 on the inlet, V_q on particle q."""
-        Vn = jnp.repeat(jnp.asarray(V), self._hole_sizes, axis=0, total_repeat_length=int(self._hole_sizes.sum()))
         return jnp.concatenate([jnp.zeros((len(self._wall), 2)),
-                                params.inflow * jnp.asarray(self._inlet_shape), Vn], 0)
+                                params.inflow * jnp.asarray(self._inlet_shape), self._on_holes(V)], 0)
 
     def mesh_values(self, V):
-        Vn = jnp.repeat(jnp.asarray(V), self._hole_sizes, axis=0, total_repeat_length=int(self._hole_sizes.sum()))
+        """Values at ``_mesh_fixed``: 0 on the silo's boundary, V_q on particle q."""
+        Vn = self._on_holes(V)
         return jnp.concatenate([jnp.zeros((len(self._mesh_fixed) - len(Vn), 2)), Vn], 0)
+
+    def hole_forces(self, residual):
+        """The air's force [Q, 2] (N/m) on each particle from a solve's residual."""
+        if not len(self.radius):
+            return jnp.zeros((0, 2))
+        return jnp.stack([th.boundary_force(residual, h) for h in self.domain.hole_nodes])
 
     def replace(self, **kw) -> "Problem":
         return dataclasses.replace(self, **kw)
@@ -172,9 +182,7 @@ def fluid_solve(prob: Problem, params: AirParams, nodes, v_old, psi, V, dt):
         prob.mesh, nodes, mu=params.viscosity, rho=params.density, w=v_old - psi, temam=v_old,
         dt=dt, v_old=v_old, dirichlet_nodes=prob._dirichlet, dirichlet_values=prob.dirichlet_values(params, V),
         p_fix_node=0 if prob.pin_pressure else None)
-    F = jnp.stack([th.boundary_force(R, h) for h in prob.domain.hole_nodes]) if len(prob.radius) \
-        else jnp.zeros((0, 2))
-    return v, p, F
+    return v, p, prob.hole_forces(R)
 
 
 def step(prob: Problem, params: AirParams, s: AirState):
@@ -216,7 +224,7 @@ def initial_state(prob: Problem, params: AirParams, X=None, V=None, steady: str 
         v, p, R = th.solve_momentum(d.mesh, nodes, mu=params.viscosity, dirichlet_nodes=prob._dirichlet,
                                     dirichlet_values=prob.dirichlet_values(params, V),
                                     p_fix_node=0 if prob.pin_pressure else None)
-        F = jnp.stack([th.boundary_force(R, h) for h in d.hole_nodes]) if len(X) else jnp.zeros((0, 2))
+        F = prob.hole_forces(R)
     else:
         v, p, F = jnp.zeros((M, 2)), jnp.zeros(P), jnp.zeros_like(X)
     return AirState(jnp.asarray(0.0), nodes, v, p, X, V, F)
@@ -260,6 +268,21 @@ def wall_profile(domain: fmesh.Domain, p, tags):
         xs.append(nodes[v])
         ps.append(p[v])
     return np.concatenate(ss), np.concatenate(xs), np.concatenate(ps)
+
+
+def mean_wall_pressure(domain: fmesh.Domain, nodes, p, tags=("left hopper", "right hopper")):
+    """∫ p ds / ∫ ds over the boundary parts ``tags`` (Pa), P1 pressure along the edges, at
+    node positions ``nodes``: jnp, differentiable (the hopper-wall output of the gradients)."""
+    e = np.concatenate([domain.edges[t] for t in tags])
+    L = jnp.linalg.norm(nodes[e[:, 1]] - nodes[e[:, 0]], axis=1)
+    return jnp.sum(L * 0.5 * (p[e[:, 0]] + p[e[:, 1]])) / jnp.sum(L)
+
+
+def crossing_time(t, y, level):
+    """The first time the series y(t) [S] falls below ``level``, interpolated linearly
+    between samples (jnp, differentiable in y; y[0] must be above the level)."""
+    k = jnp.argmax(y < level)
+    return t[k - 1] + (y[k - 1] - level) / (y[k - 1] - y[k]) * (t[k] - t[k - 1])
 
 
 def sample(domain: fmesh.Domain, field, points, nodes=None):

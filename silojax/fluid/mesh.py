@@ -105,30 +105,12 @@ def polygon_with_holes(outline, tags, holes=(), *, h: float, h_hole: float | Non
         fields = []
         if len(holes):
             hh = float(np.min(holes[:, 2]) / 4 if h_hole is None else h_hole)
-            d = gmsh.model.mesh.field.add("Distance")
-            gmsh.model.mesh.field.setNumbers(d, "CurvesList", [a for arcs in arcs_of for a in arcs])
-            gmsh.model.mesh.field.setNumber(d, "Sampling", 200)
-            t = gmsh.model.mesh.field.add("Threshold")
-            gmsh.model.mesh.field.setNumber(t, "InField", d)
-            gmsh.model.mesh.field.setNumber(t, "SizeMin", hh)
-            gmsh.model.mesh.field.setNumber(t, "SizeMax", h)
-            gmsh.model.mesh.field.setNumber(t, "DistMin", 0.0)
-            gmsh.model.mesh.field.setNumber(t, "DistMax", grading * float(np.max(holes[:, 2])))
-            fields.append(t)
+            fields.append(_size_field(gmsh, [a for arcs in arcs_of for a in arcs], hh, h,
+                                      grading * float(np.max(holes[:, 2]))))
         for tag, size in h_edges.items():
             ids = [lines[k] for k, g in enumerate(tags) if g == tag]
-            if not ids:
-                continue
-            d = gmsh.model.mesh.field.add("Distance")
-            gmsh.model.mesh.field.setNumbers(d, "CurvesList", ids)
-            gmsh.model.mesh.field.setNumber(d, "Sampling", 200)
-            t = gmsh.model.mesh.field.add("Threshold")
-            gmsh.model.mesh.field.setNumber(t, "InField", d)
-            gmsh.model.mesh.field.setNumber(t, "SizeMin", size)
-            gmsh.model.mesh.field.setNumber(t, "SizeMax", h)
-            gmsh.model.mesh.field.setNumber(t, "DistMin", 0.0)
-            gmsh.model.mesh.field.setNumber(t, "DistMax", 10 * size)
-            fields.append(t)
+            if ids:
+                fields.append(_size_field(gmsh, ids, size, h, 10 * size))
         if fields:
             m = gmsh.model.mesh.field.add("Min")
             gmsh.model.mesh.field.setNumbers(m, "FieldsList", fields)
@@ -178,6 +160,22 @@ def polygon_with_holes(outline, tags, holes=(), *, h: float, h_hole: float | Non
         edges[f"particle {q}"] = with_mid(hole_edges[q])
     return Domain(mesh, parts, edges, holes, hole_nodes, outline, tags,
                   {"h": h, "h_hole": h_hole, "grading": grading, "h_edges": h_edges})
+
+
+def _size_field(gmsh, curves, size_min, size_max, dist_max):
+    """A gmsh field: element size ``size_min`` on ``curves``, growing linearly with the
+    distance to ``size_max`` at ``dist_max``."""
+    f = gmsh.model.mesh.field
+    d = f.add("Distance")
+    f.setNumbers(d, "CurvesList", curves)
+    f.setNumber(d, "Sampling", 200)
+    t = f.add("Threshold")
+    f.setNumber(t, "InField", d)
+    f.setNumber(t, "SizeMin", size_min)
+    f.setNumber(t, "SizeMax", size_max)
+    f.setNumber(t, "DistMin", 0.0)
+    f.setNumber(t, "DistMax", dist_max)
+    return t
 
 
 def _check_holes(outline, holes):

@@ -38,11 +38,17 @@ QUAD_POINTS = np.array([[_QA, _QA], [1 - 2 * _QA, _QA], [_QA, 1 - 2 * _QA],
 QUAD_WEIGHTS = 0.5 * np.array([0.223381589678011] * 3 + [0.109951743655322] * 3)
 
 
+def p2_values(l1, l2, l3):
+    """P2 shape functions [6, ...] from barycentric coordinates (vertices, then the edge
+    midpoints 0–1, 1–2, 2–0); arrays broadcast."""
+    return np.array([l1 * (2 * l1 - 1), l2 * (2 * l2 - 1), l3 * (2 * l3 - 1),
+                     4 * l1 * l2, 4 * l2 * l3, 4 * l3 * l1])
+
+
 def p2_basis(xi, eta):
     """P2 shape functions [6] and their reference gradients [6, 2] at (ξ, η)."""
     l1, l2, l3 = 1.0 - xi - eta, xi, eta
-    phi = np.array([l1 * (2 * l1 - 1), l2 * (2 * l2 - 1), l3 * (2 * l3 - 1),
-                    4 * l1 * l2, 4 * l2 * l3, 4 * l3 * l1])
+    phi = p2_values(l1, l2, l3)
     dl = np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]])  # ∇λ_i in (ξ, η)
     g = np.array([(4 * l1 - 1) * dl[0], (4 * l2 - 1) * dl[1], (4 * l3 - 1) * dl[2],
                   4 * (l1 * dl[1] + l2 * dl[0]), 4 * (l2 * dl[2] + l3 * dl[1]),
