@@ -1,4 +1,4 @@
-"""Command line: ``silojax run | air | info | plot | presets`` (no module imports this one).
+"""Command line: ``silojax run | calibrate | air | info | plot | presets`` (no module imports this one).
 
 ``silojax run`` takes a TOML scene file or a preset name (``silojax presets`` lists them),
 e.g. ``silojax run thesis-fill --angle 45 --rate 32 -o fill.h5``.
@@ -159,6 +159,47 @@ def cmd_air(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    """Fit contact parameters to a target wall-pressure curve: OUTDIR/result.json, calibration.png."""
+    import json
+    import time
+
+    from . import calibrate as cal
+    from .plot import calibration_figure
+
+    cfg_path = Path(args.config)
+    c = cal.load_config(cfg_path)
+    if args.steps is not None:
+        c["steps"] = args.steps
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    prob = cal.problem_from_config(c, cfg_path.parent)
+    print(f"calibrating {', '.join(prob.names)} on '{prob.observable.kind}' ({prob.target.size} values), "
+          f"{prob.n_samples} samples of {prob.steps_per_sample} steps (dt = {prob.scene.dt:.4g} s, stable up to "
+          f"{prob.report['dt_stable']:.4g} s at the stiffest bounds)" + (f", ensemble of {prob.ensemble}" if prob.ensemble else ""),
+          file=sys.stderr)
+    vg = cal.value_and_grad_fn(prob)
+    check = cal.gradient_check(prob, rel_steps=tuple(c.get("check_steps", (1e-2, 1e-5))), vg=vg)
+    for r in check:
+        print(f"gradient check {r['parameter']}: autodiff {r['autodiff']:.6g}, central difference "
+              f"(h = {r['h']:g} in log p) {r['central']:.6g}, relative error {r['rel_error']:.2e}", file=sys.stderr)
+    res = cal.fit(prob, optimizer=c.get("optimizer", "adam"), learning_rate=c.get("learning_rate", 0.1),
+                  steps=c.get("steps", 40), ftol=c.get("ftol", 1e-4), gtol=c.get("gtol", 1e-6),
+                  progress=not args.no_progress)
+    d = cal.result_dict(res, check)
+    d["wall_time_s"] = time.perf_counter() - t0
+    d["config"] = c
+    (out / "result.json").write_text(json.dumps(d, indent=1))
+    fig = calibration_figure(d, out / "calibration.png")
+    for n, v in res.values.items():
+        print(f"{n}: {res.initial[n]:.6g} -> {v:.6g}")
+    print(f"loss {d['loss'][0]:.3g} -> {min(d['loss']):.3g} in {d['iterations']} iterations "
+          f"({'converged: ' if res.converged else 'not converged: '}{res.reason}), {d['wall_time_s']:.1f} s")
+    print(f"wrote {out / 'result.json'} and {fig}")
+    return 0
+
+
 def _preset_args(p):
     g = p.add_argument_group("preset options (see `silojax presets`)")
     g.add_argument("--angle", type=float, help="bottom angle from the horizontal, degrees")
@@ -184,6 +225,12 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_run)
+    p = sub.add_parser("calibrate", help="fit contact parameters to a target wall-pressure curve by gradients")
+    p.add_argument("config", help="TOML file with a [calibrate] table (see README, Calibration)")
+    p.add_argument("-o", "--output", required=True, help="output folder: result.json, calibration.png")
+    p.add_argument("--steps", type=int, help="optimiser iterations (overrides the file)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(fn=cmd_calibrate)
     p = sub.add_parser("air", help="air–particle flow on a moving mesh (thesis ch. V) from an air scene")
     p.add_argument("scene", help="air scene TOML, or a bundled one: air-silo, air-quick")
     p.add_argument("-o", "--output", required=True, help="results file (.h5)")
@@ -204,9 +251,14 @@ def main(argv=None) -> int:
     from .scenefile import SceneError
     from .stability import UnstableSetup
 
+    errors = (SceneError, UnstableSetup)
+    if args.cmd == "calibrate":
+        from .calibrate import CalibrationError
+
+        errors += (CalibrationError,)
     try:
         return args.fn(args)
-    except (SceneError, UnstableSetup) as e:
+    except errors as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

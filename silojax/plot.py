@@ -390,3 +390,44 @@ def plot_results(path, outdir=None) -> list[Path]:
         ax.legend()
         written.append(_save(fig, outdir / f"{stem}_energy.png"))
     return written
+
+
+def calibration_figure(result: dict, out) -> Path:
+    """Loss and parameters against iteration, and the target, initial and fitted curves of
+    a calibration (``silojax.calibrate.result_dict``)."""
+    plt, _, _ = _mpl()
+    fig, axs = plt.subplots(1, 3, figsize=(15, 4.2))
+    it = np.arange(len(result["loss"]))
+    axs[0].semilogy(it, np.maximum(result["loss"], 1e-300), "k.-")
+    axs[0].set(xlabel="iteration", ylabel="loss (squared relative L2 misfit)", title="loss")
+    names = list(result["parameters"])
+    for n in names:
+        v = [h["values"][n] for h in result["history"]]
+        axs[1].semilogy(it, v, ".-", label=n)
+    axs[1].set(xlabel="iteration", ylabel="value (SI)", title="parameters")
+    axs[1].legend(fontsize=8)
+    c = result["curves"]
+    tgt, ini, fit = (np.asarray(c[k]) for k in ("target", "initial", "fitted"))
+    labels = result["labels"]
+    ax = axs[2]
+    if tgt.ndim == 1:  # a time mean per bin
+        x = np.arange(len(tgt))
+        ax.plot(x, tgt, "ko", label="target")
+        ax.plot(x, ini, "b^--", label="initial", mfc="none")
+        ax.plot(x, fit, "rs-", label="fitted", mfc="none")
+        ax.set_xticks(x, labels, rotation=60, fontsize=7)
+        ax.set(ylabel="mean wall pressure (Pa)", title=f"{result['observable']}: target, initial, fitted")
+    else:
+        t = np.asarray(c["time"])
+        colours = plt.cm.viridis(np.linspace(0, 0.9, tgt.shape[1]))
+        for k in range(tgt.shape[1]):
+            ax.plot(t, tgt[:, k], "-", color=colours[k], lw=2.5, alpha=0.5, label=f"{labels[k]}: target")
+            ax.plot(t, ini[:, k], ":", color=colours[k], label=f"{labels[k]}: initial")
+            ax.plot(t, fit[:, k], "--", color=colours[k], label=f"{labels[k]}: fitted")
+        ax.set(xlabel="time (s)", ylabel="wall pressure (Pa)", title=f"{result['observable']}: target (thick), "
+               "initial (dotted), fitted (dashed)")
+        if tgt.shape[1] <= 4:
+            ax.legend(fontsize=7, ncol=tgt.shape[1])
+    if tgt.ndim == 1:
+        ax.legend(fontsize=8)
+    return _save(fig, Path(out))

@@ -167,18 +167,19 @@ def rollout(scene: Scene, params: Params, st: State, n_steps: int) -> State:
     return steps_function(scene, n_steps)(params, st)
 
 
-@functools.lru_cache(maxsize=16)
-def batched_steps_function(scene: Scene, n_steps: int):
-    """jit(params_batch, state_batch) -> state_batch: ``n_steps`` steps of a vmapped batch.
+def batched_step(scene: Scene, params_axis=0):
+    """step(params, state_batch) -> state_batch for states stacked on a leading axis; params
+    batched too (``params_axis=0``) or shared (``None``).
 
     The rebuild is decided once for the whole batch (rebuild every member when any needs
     it), so it stays a real ``lax.cond``: vmapping jax-md's own update would turn its cond
-    into a select and rebuild every member every step (PERF-NOTES "vmap trap").
+    into a select and rebuild every member every step (the "vmap trap").
     """
     fns = engine.make_step(scene)
-    vneeds, vrebuild, vadvance = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild), jax.vmap(fns.advance)
-    vdue, vinsert = jax.vmap(fns.inlet_due), jax.vmap(fns.insert)
-    vodue, voutlet = jax.vmap(fns.outlet_due), jax.vmap(fns.outlet)
+    vneeds, vrebuild = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild)
+    vadvance = jax.vmap(fns.advance, in_axes=(params_axis, 0))
+    vdue, vinsert = jax.vmap(fns.inlet_due), jax.vmap(fns.insert, in_axes=(params_axis, 0))
+    vodue, voutlet = jax.vmap(fns.outlet_due), jax.vmap(fns.outlet, in_axes=(params_axis, 0))
 
     def step(pb, sb):
         sb = jax.lax.cond(jnp.any(vneeds(sb)), vrebuild, lambda s: s, sb)
@@ -189,6 +190,14 @@ def batched_steps_function(scene: Scene, n_steps: int):
             sb = jax.lax.cond(jnp.any(vodue(sb)), lambda s: voutlet(pb, s), lambda s: s, sb)
         return sb
 
+    return step
+
+
+@functools.lru_cache(maxsize=16)
+def batched_steps_function(scene: Scene, n_steps: int):
+    """jit(params_batch, state_batch) -> state_batch: ``n_steps`` steps of a vmapped batch
+    (``batched_step``: one rebuild decision for the whole batch)."""
+    step = batched_step(scene)
     return jax.jit(lambda pb, sb: jax.lax.fori_loop(0, n_steps, lambda i, s: step(pb, s), sb))
 
 

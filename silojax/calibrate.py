@@ -1,0 +1,947 @@
+"""Calibration by gradients: fit contact parameters so that simulated wall pressures match
+a target curve (a silojax results file, or a measured or digitised CSV).
+
+The fitted parameters are θ = log p, one entry per parameter or per group of tied ones.
+The loss is the squared relative L2 misfit of an observable of the wall pressure,
+
+    L(θ) = Σ w (s(θ) − t)² / Σ w t²,       relative error = √L,
+
+with s the simulated observable (averaged over an ensemble of packings when there is one)
+and t the target's, w optional weights. The wall pressure on a sensor bin is its mean
+normal force over a sample interval divided by the bin's area (length × thickness, Pa).
+
+Observables (all over samples with t0 < t ≤ t1 of the window):
+
+- ``bin-mean``:   time mean per sensor bin (all bins, or ``bins``);
+- ``cd-profile``: the same on the bins along C→D (left hopper wall, gate, right hopper wall);
+- ``segments``:   pressure against time on ``bins``, a moving average over ``smooth`` s;
+- ``walls``:      length-weighted mean pressure of each named wall against time, smoothed.
+
+What moves with a fitted stiffness. With the damping given as a restitution or damping ratio
+(the scene's ``restitution =``), ζ is held and η_n = 2 ζ √(k_n m_eff) follows k_n, so the
+restitution does not change; with ``damping =`` (η in N·s/m) η is held and the restitution
+changes with k_n. Unless ``kt`` is fitted too, k_t follows k_n at the scene's ratio k_t/k_n.
+
+The rollout is the DEM step itself, in ``lax.scan`` over samples; each sample is
+``jax.checkpoint``-ed, so reverse mode stores one state per sample and recomputes the steps
+inside it (memory ∝ samples, not steps). Neighbour rebuilds, insertions and removals are
+decided in the forward pass; the gradient is that of the piecewise-smooth trajectory with
+those decisions held (a rebuild changes no force, so it is exact there; an insertion time
+does not move with θ). Δt is static: it is chosen stable for the stiffest corner of the
+bounds, so no iterate can step an unstable set-up.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import difflib
+import functools
+import math
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import engine, materials, runner, stability
+
+OBSERVABLES = ("bin-mean", "cd-profile", "segments", "walls")
+OPTIMIZERS = ("adam", "lbfgs")
+# name -> (Params field of the law, ContactLaw field, positive upper limit or None)
+PARAMETERS = {
+    "contact.kn": ("pp", "kn", None), "contact.kt": ("pp", "kt", None),
+    "contact.friction": ("pp", "mu", None), "contact.restitution": ("pp", "restitution", 1.0),
+    "wall_contact.kn": ("pw", "kn", None), "wall_contact.kt": ("pw", "kt", None),
+    "wall_contact.friction": ("pw", "mu", None), "wall_contact.restitution": ("pw", "restitution", 1.0),
+}
+CD_WALLS = ("left hopper", "gate", "right hopper")
+
+
+class CalibrationError(ValueError):
+    """A calibration set-up that cannot run: the message names the field, value and range."""
+
+
+def _suggest(name, choices) -> str:
+    close = difflib.get_close_matches(str(name), list(choices), n=1)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def check_parameter(name: str) -> None:
+    if name not in PARAMETERS:
+        raise CalibrationError(f"parameter '{name}' cannot be fitted{_suggest(name, PARAMETERS)}; "
+                               f"allowed: {', '.join(PARAMETERS)}")
+
+
+# --------------------------------------------------------------------------- parameters
+def law_value(law, field_: str):
+    """The current value of a fittable quantity of a ContactLaw (restitution from ζ)."""
+    if field_ == "restitution":
+        z = law.damping
+        return jnp.where(z >= 1.0, 0.0, jnp.exp(-z * jnp.pi / jnp.sqrt(jnp.maximum(1.0 - z * z, 1e-300))))
+    return getattr(law, field_)
+
+
+def set_parameters(params, values: dict):
+    """``params`` with the named values (SI) put into its contact laws.
+
+    k_t follows k_n at the law's ratio k_t/k_n unless ``*.kt`` is among ``values``; a
+    restitution e sets ζ = −ln e / √(π² + ln² e), and η_n = 2ζ√(k_n m_eff) then follows k_n.
+    """
+    laws = {"pp": params.pp, "pw": params.pw}
+    for which in ("pp", "pw"):
+        law = laws[which]
+        mine = {PARAMETERS[n][1]: v for n, v in values.items() if PARAMETERS[n][0] == which}
+        if not mine:
+            continue
+        new = {}
+        if "kn" in mine:
+            new["kn"] = mine["kn"]
+            if "kt" not in mine:
+                new["kt"] = law.kt * (mine["kn"] / law.kn)
+        if "kt" in mine:
+            new["kt"] = mine["kt"]
+        if "mu" in mine:
+            new["mu"] = mine["mu"]
+        if "restitution" in mine:
+            new["damping"] = materials.zeta_from_restitution(mine["restitution"])
+        laws[which] = law.replace(**{k: jnp.asarray(v, law.kn.dtype) for k, v in new.items()})
+    return params.replace(pp=laws["pp"], pw=laws["pw"])
+
+
+# --------------------------------------------------------------------------- observables
+@dataclass(frozen=True)
+class Observable:
+    """A function of the per-sample bin pressures P [T, B] (Pa), for simulation and target.
+
+    ``rows``: the samples inside the window; ``columns``: [B, C] weights turning bins into
+    the observable's columns (a selection, or a length-weighted wall mean); ``smooth``:
+    samples in the moving average (1: none); ``time_mean``: average over the window.
+    """
+
+    kind: str
+    rows: tuple
+    columns: np.ndarray = field(compare=False)
+    labels: tuple
+    smooth: int = 1
+    time_mean: bool = False
+
+    def __call__(self, P):
+        X = P[np.asarray(self.rows)] @ jnp.asarray(self.columns, P.dtype)
+        if self.time_mean:
+            return jnp.mean(X, 0)
+        if self.smooth > 1:
+            c = jnp.cumsum(jnp.concatenate([jnp.zeros_like(X[:1]), X]), 0)
+            X = (c[self.smooth:] - c[:-self.smooth]) / self.smooth
+        return X
+
+    def times(self, sample_times):
+        """Times of the observable's rows (the window's end for a time mean), s."""
+        t = np.asarray(sample_times)[np.asarray(self.rows)]
+        if self.time_mean:
+            return t[-1:]
+        w = self.smooth
+        return np.convolve(t, np.ones(w) / w, "valid") if w > 1 else t
+
+
+def wall_table(config: dict, scene) -> tuple[list[str], np.ndarray]:
+    """(wall names, bin_wall [B]) of a set-up; unnamed walls are 'wall k'."""
+    walls = config.get("walls", [])
+    names = [(w.get("name") or f"wall {k}") for k, w in enumerate(walls)]
+    if len(names) != scene.n_walls:
+        names = [f"wall {k}" for k in range(scene.n_walls)]
+    return names, np.repeat(np.arange(scene.n_walls), scene.wall_bins)
+
+
+def make_observable(kind: str, sample_times, window, *, wall_names, bin_wall, bin_length,
+                    bins=None, walls=None, smooth: float = 0.0) -> Observable:
+    """Build an observable on the sample grid ``sample_times`` (s); raises CalibrationError."""
+    if kind not in OBSERVABLES:
+        raise CalibrationError(f"observable = '{kind}'{_suggest(kind, OBSERVABLES)}: allowed {', '.join(OBSERVABLES)}")
+    t = np.asarray(sample_times)
+    t0, t1 = (float(v) for v in window)
+    if not t1 > t0:
+        raise CalibrationError(f"window = [{t0}, {t1}]: the end must be after the start")
+    eps = 1e-9 * max(1.0, abs(t1))
+    rows = np.flatnonzero((t > t0 + eps) & (t <= t1 + eps))
+    if not len(rows):
+        raise CalibrationError(f"window = [{t0}, {t1}] s holds no sample of the run "
+                               f"(samples every {t[1] - t[0] if len(t) > 1 else float('nan'):.4g} s "
+                               f"from {t[0]:.4g} to {t[-1]:.4g} s)")
+    B = len(bin_wall)
+    if kind in ("bin-mean", "segments", "cd-profile"):
+        if kind == "cd-profile":
+            if not all(w in wall_names for w in CD_WALLS):
+                raise CalibrationError(f"observable = 'cd-profile' needs the silo walls {list(CD_WALLS)}; "
+                                       f"the scene's walls: {wall_names}")
+            sel = np.concatenate([np.flatnonzero(bin_wall == wall_names.index(w)) for w in CD_WALLS])
+        elif bins is None:
+            if kind == "segments":
+                raise CalibrationError("observable = 'segments' needs bins = [i, ...] (sensor bins, 0-based, "
+                                       f"allowed 0..{B - 1})")
+            sel = np.arange(B)
+        else:
+            sel = np.asarray([int(b) for b in bins])
+            bad = [int(b) for b in sel if not 0 <= b < B]
+            if bad:
+                raise CalibrationError(f"bins = {bad}: the scene has sensor bins 0..{B - 1}")
+        cols = np.zeros((B, len(sel)))
+        cols[sel, np.arange(len(sel))] = 1.0
+        labels = tuple(f"bin {b}" for b in sel)
+    else:  # walls
+        names = list(walls) if walls is not None else list(wall_names)
+        cols = np.zeros((B, len(names)))
+        for c, nm in enumerate(names):
+            if nm not in wall_names:
+                raise CalibrationError(f"walls: '{nm}' is not a wall of the scene{_suggest(nm, wall_names)}; "
+                                       f"its walls: {wall_names}")
+            k = np.flatnonzero(bin_wall == wall_names.index(nm))
+            cols[k, c] = bin_length[k] / np.sum(bin_length[k])
+        labels = tuple(names)
+    dt_s = float(t[1] - t[0]) if len(t) > 1 else 1.0
+    w = max(1, int(round(float(smooth) / dt_s))) if kind in ("segments", "walls") else 1
+    if w > len(rows):
+        raise CalibrationError(f"smooth = {smooth} s is longer than the window ({len(rows)} samples of {dt_s:.4g} s)")
+    return Observable(kind, tuple(int(r) for r in rows), cols, labels, w, kind in ("bin-mean", "cd-profile"))
+
+
+# --------------------------------------------------------------------------- targets
+def read_target(path, n_bins: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(time [T] s, pressure [T, B] Pa, NaN where a bin has no value) of a target.
+
+    A ``.h5`` is a silojax results file (``time``, ``walls/pressure``). Anything else is a
+    CSV with a header line ``time,bin,pressure``: one row per (time in s, sensor bin
+    0-based in the results file's order, pressure in Pa), as a digitised curve would be.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise CalibrationError(f"target = '{path}': file not found")
+    if path.suffix in (".h5", ".hdf5"):
+        from . import io
+
+        try:
+            d = io.read_results(path)
+        except (OSError, KeyError) as e:
+            raise CalibrationError(f"target = '{path}': not a silojax results file ({e})") from None
+        if "walls/pressure" not in d:
+            raise CalibrationError(f"target = '{path}' has no walls/pressure (a run without walls?)")
+        t, P = np.asarray(d["time"], float), np.asarray(d["walls/pressure"], float)
+    else:
+        t, P = _read_csv(path)
+    if n_bins is not None and P.shape[1] > n_bins:
+        raise CalibrationError(f"target = '{path}' has bins up to {P.shape[1] - 1}; the scene has "
+                               f"sensor bins 0..{n_bins - 1}")
+    if n_bins is not None and P.shape[1] < n_bins:
+        P = np.concatenate([P, np.full((len(t), n_bins - P.shape[1]), np.nan)], 1)
+    return t, P
+
+
+def _read_csv(path: Path):
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise CalibrationError(f"{path}: empty; expected a header line time,bin,pressure")
+    head = [h.strip().lower() for h in rows[0]]
+    missing = [c for c in ("time", "bin", "pressure") if c not in head]
+    if missing:
+        raise CalibrationError(f"{path} line 1: header {rows[0]} lacks {missing}; expected time,bin,pressure")
+    col = {c: head.index(c) for c in ("time", "bin", "pressure")}
+    recs = []
+    for ln, r in enumerate(rows[1:], start=2):
+        if not any(x.strip() for x in r):
+            continue
+        vals = {}
+        for c, k in col.items():
+            raw = r[k].strip() if k < len(r) else ""
+            try:
+                vals[c] = int(raw) if c == "bin" else float(raw)
+            except ValueError:
+                kind = "a whole number (0-based sensor bin)" if c == "bin" else "a number"
+                raise CalibrationError(f"{path} line {ln}, column '{c}': '{raw}' is not {kind}") from None
+            if c == "bin" and vals[c] < 0:
+                raise CalibrationError(f"{path} line {ln}, column 'bin': {vals[c]} is negative; bins are 0-based")
+            if c != "bin" and not math.isfinite(vals[c]):
+                raise CalibrationError(f"{path} line {ln}, column '{c}': {raw} is not finite")
+        recs.append((vals["time"], vals["bin"], vals["pressure"]))
+    if not recs:
+        raise CalibrationError(f"{path}: no data rows after the header")
+    times = np.unique([r[0] for r in recs])
+    P = np.full((len(times), max(r[1] for r in recs) + 1), np.nan)
+    for tt, b, p in recs:
+        P[np.searchsorted(times, tt), b] = p
+    return times, P
+
+
+def target_observable(obs: Observable, sample_times, t_target, P_target, source="target") -> np.ndarray:
+    """The target's value of ``obs``: its samples in the window averaged (time means) or its
+    curve interpolated onto the simulation's samples (time series)."""
+    t = np.asarray(sample_times)
+    need = np.flatnonzero(np.any(obs.columns != 0, 1))
+    lacking = [int(b) for b in need if np.all(np.isnan(P_target[:, b]))]
+    if lacking:
+        raise CalibrationError(f"{source} has no values for sensor bins {lacking}, which observable "
+                               f"'{obs.kind}' uses")
+    rows_t = t[np.asarray(obs.rows)]
+    if obs.time_mean:
+        lo, hi = rows_t[0] - (t[1] - t[0] if len(t) > 1 else 0.0), rows_t[-1]
+        eps = 1e-9 * max(1.0, abs(hi))
+        sel = (t_target > lo + eps) & (t_target <= hi + eps)
+        if not sel.any():
+            raise CalibrationError(f"{source} has no samples in the window ({lo:.4g}, {hi:.4g}] s "
+                                   f"(it covers {t_target[0]:.4g}..{t_target[-1]:.4g} s)")
+        Pm = np.nanmean(P_target[sel][:, need], 0)
+        full = np.zeros(P_target.shape[1])
+        full[need] = Pm
+        return full @ obs.columns
+    eps = 1e-9 * max(1.0, abs(rows_t[-1]))
+    if t_target[0] > rows_t[0] + eps or t_target[-1] < rows_t[-1] - eps:
+        raise CalibrationError(f"{source} covers {t_target[0]:.4g}..{t_target[-1]:.4g} s, not the window's "
+                               f"samples {rows_t[0]:.4g}..{rows_t[-1]:.4g} s")
+    Pi = np.zeros((len(t), P_target.shape[1]))
+    for b in need:
+        ok = ~np.isnan(P_target[:, b])
+        Pi[:, b] = np.interp(t, t_target[ok], P_target[ok, b])
+    return np.asarray(obs(jnp.asarray(Pi)))
+
+
+# --------------------------------------------------------------------------- problem
+@dataclass
+class Problem:
+    """Everything the loss needs. ``state`` has a leading ensemble axis when ``ensemble``."""
+
+    scene: object
+    params: object
+    state: object
+    groups: tuple  # tuple of tuples of parameter names, one per entry of θ
+    theta0: np.ndarray
+    lower: np.ndarray  # log bounds
+    upper: np.ndarray
+    steps_per_sample: int
+    n_samples: int
+    sample_times: np.ndarray
+    area: np.ndarray  # [B] m², bin length × thickness
+    observable: Observable
+    target: np.ndarray
+    weights: np.ndarray
+    ensemble: int = 0
+    checkpoint: bool = True
+    report: dict | None = None
+    ratios: tuple = ()  # per group: each name's value / the group's first (tied names keep their ratio)
+
+    @property
+    def names(self) -> list[str]:
+        return ["=".join(g) for g in self.groups]
+
+    def _ratios(self):
+        return self.ratios or tuple((1.0,) * len(g) for g in self.groups)
+
+    def values(self, theta) -> dict:
+        """name -> value (SI) for every fitted name: θ is log of each group's first name;
+        the others in a tie keep their ratio to it."""
+        return {n: float(np.exp(th)) * r for g, rs, th in zip(self.groups, self._ratios(), np.asarray(theta))
+                for n, r in zip(g, rs)}
+
+    def replace(self, **kw) -> "Problem":
+        return dataclasses.replace(self, **kw)
+
+
+def pressure_series(problem: Problem, params, state):
+    """(P [n_samples, B] Pa, final state): the mean bin pressure over each sample interval."""
+    scene, sps = problem.scene, problem.steps_per_sample
+    fns = engine.make_step(scene)
+    if problem.ensemble:
+        step = runner.batched_step(scene, params_axis=None)
+    else:
+        step = fns.step
+    area = jnp.asarray(problem.area, state.integ.q.dtype)
+
+    def one_sample(st, _):
+        st = st.replace(sensor_acc=jnp.zeros_like(st.sensor_acc), sensor_steps=jnp.zeros_like(st.sensor_steps))
+        st = jax.lax.fori_loop(0, sps, lambda i, s: step(params, s), st)
+        fn = st.sensor_acc[..., 0] / sps
+        return st, fn / area
+
+    if problem.checkpoint:
+        one_sample = jax.checkpoint(one_sample)
+    st, P = jax.lax.scan(one_sample, state, None, length=problem.n_samples)
+    if problem.ensemble:
+        P = jnp.swapaxes(P, 0, 1)  # [E, T, B]
+    return P, st
+
+
+def _diagnostics(scene, st) -> dict:
+    over = jnp.asarray(False)
+    if st.nbrs is not None:
+        over = jnp.any(st.nbrs.did_buffer_overflow)
+    return {"fail_code": jnp.max(st.fail_code), "overflow": over, "max_overlap": jnp.max(st.max_overlap_seen)}
+
+
+def simulate(problem: Problem, theta, params=None, state=None):
+    """(observable of the simulation [ensemble mean], P [T, B] or [E, T, B], diagnostics)."""
+    vals = {n: jnp.exp(th) * r for g, rs, th in zip(problem.groups, problem._ratios(), theta)
+            for n, r in zip(g, rs)}
+    params = set_parameters(problem.params if params is None else params, vals)
+    P, st = pressure_series(problem, params, problem.state if state is None else state)
+    obs = jax.vmap(problem.observable)(P).mean(0) if problem.ensemble else problem.observable(P)
+    return obs, P, _diagnostics(problem.scene, st)
+
+
+def misfit(problem: Problem, obs):
+    w = jnp.asarray(problem.weights, obs.dtype)
+    t = jnp.asarray(problem.target, obs.dtype)
+    return jnp.sum(w * (obs - t) ** 2) / jnp.sum(w * t**2)
+
+
+def loss(problem: Problem, theta, params=None, state=None):
+    """L(θ) and (observable, diagnostics) as aux."""
+    obs, _, diag = simulate(problem, theta, params, state)
+    return misfit(problem, obs), (obs, diag)
+
+
+def _bind(problem: Problem, fn):
+    """``fn(θ)`` with the problem's params and state passed as arguments of one jit (not
+    folded into the program as constants)."""
+    jf = jax.jit(fn)
+    return lambda theta: jf(theta, problem.params, problem.state)
+
+
+def value_and_grad_fn(problem: Problem):
+    """θ -> ((L, (observable, diagnostics)), dL/dθ), compiled once per problem."""
+    return _bind(problem, jax.value_and_grad(functools.partial(loss, problem), has_aux=True))
+
+
+def loss_fn(problem: Problem):
+    """θ -> L, compiled once per problem."""
+    return _bind(problem, lambda th, p, s: loss(problem, th, p, s)[0])
+
+
+def _check_diag(diag, theta, problem):
+    code = int(diag["fail_code"])
+    if code:
+        from .model import FAIL_CODES
+
+        raise CalibrationError(f"the simulation failed at {problem.values(theta)}: {FAIL_CODES[code]}; "
+                               "narrow the bounds or check the scene with `silojax run`")
+    if bool(diag["overflow"]):
+        raise NeighborOverflow()
+
+
+class NeighborOverflow(RuntimeError):
+    """The rollout's neighbour list overflowed: grow it and evaluate again."""
+
+
+def grow(problem: Problem) -> Problem:
+    """More neighbour slots in the initial state(s) (an overflow in the rollout)."""
+    if problem.ensemble:
+        raise CalibrationError("the neighbour list of an ensemble member overflowed; give the scene's "
+                               "[neighbors] a larger capacity_multiplier")
+    st = runner.grow_neighbor_list(problem.scene, problem.state, slots=True, cells=True)
+    return problem.replace(state=st)
+
+
+def gradient_check(problem: Problem, theta=None, rel_steps=(1e-2, 1e-3, 1e-4), vg=None) -> list[dict]:
+    """jax.grad of L against central differences (L(θ+h) − L(θ−h)) / 2h in log space, per
+    entry of θ and step h. Returns rows {parameter, h, autodiff, central, rel_error}."""
+    theta = np.asarray(problem.theta0 if theta is None else theta, float)
+    vg = vg or value_and_grad_fn(problem)
+    (_, _), g = vg(jnp.asarray(theta))
+    f = loss_fn(problem)
+    rows = []
+    for i, name in enumerate(problem.names):
+        for h in rel_steps:
+            e = np.zeros_like(theta)
+            e[i] = h
+            fd = (float(f(jnp.asarray(theta + e))) - float(f(jnp.asarray(theta - e)))) / (2 * h)
+            ad = float(g[i])
+            rows.append({"parameter": name, "h": h, "autodiff": ad, "central": fd,
+                         "rel_error": abs(ad - fd) / max(abs(fd), 1e-300)})
+    return rows
+
+
+# --------------------------------------------------------------------------- fit
+@dataclass
+class FitResult:
+    theta: np.ndarray
+    values: dict
+    initial: dict
+    history: list  # one dict per iteration: loss, values, gradient, wall_time_s
+    converged: bool
+    reason: str
+    wall_time_s: float
+    observable_initial: np.ndarray
+    observable_final: np.ndarray  # at the best iterate (``theta``)
+    problem: Problem
+
+    @property
+    def loss(self) -> list[float]:
+        return [h["loss"] for h in self.history]
+
+
+def fit(problem: Problem, optimizer: str = "adam", learning_rate: float = 0.1, steps: int = 40,
+        ftol: float = 1e-4, gtol: float = 1e-6, loss_tol: float = 1e-8, patience: int = 3,
+        progress: bool = True, log=None) -> FitResult:
+    """Minimise L(θ) with optax, θ projected onto the bounds after every update.
+
+    Stops (converged) when L < ``loss_tol``, when the largest |dL/dθ| < ``gtol``, or when L
+    changed by less than ``ftol`` relative for ``patience`` iterations; else after ``steps``.
+    """
+    import optax
+
+    if optimizer not in OPTIMIZERS:
+        raise CalibrationError(f"optimizer = '{optimizer}'{_suggest(optimizer, OPTIMIZERS)}: allowed {', '.join(OPTIMIZERS)}")
+    lo, hi = jnp.asarray(problem.lower), jnp.asarray(problem.upper)
+    theta = jnp.clip(jnp.asarray(problem.theta0, float), lo, hi)
+    for _ in range(runner.MAX_REGROW + 1):
+        vg = value_and_grad_fn(problem)
+        try:
+            (L, (obs0, diag)), g = vg(theta)
+            _check_diag(diag, theta, problem)
+            break
+        except NeighborOverflow:
+            problem = grow(problem)
+    else:
+        raise CalibrationError("the neighbour list kept overflowing; raise [neighbors] capacity_multiplier")
+
+    if optimizer == "adam":
+        # the step size decays (cosine) to 1 % over ``steps``: Adam's momentum overshoots a
+        # minimum at a constant rate and circles it (measured on the twin fits)
+        opt = optax.adam(optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=0.01))
+        opt_state = opt.init(theta)
+
+        def update(theta, opt_state, g, L):
+            upd, opt_state = opt.update(g, opt_state, theta)
+            return jnp.clip(optax.apply_updates(theta, upd), lo, hi), opt_state
+        update = jax.jit(update)
+    else:
+        # L-BFGS with optax's zoom line search (learning_rate is not used): each line-search
+        # trial is a forward run, so one iteration costs a few of them
+        opt = optax.lbfgs()
+        opt_state = opt.init(theta)
+
+        def _update(theta, opt_state, g, L, params, state):
+            value_fn = lambda th: loss(problem, th, params, state)[0]  # noqa: E731
+            upd, opt_state = opt.update(g, opt_state, theta, value=L, grad=g, value_fn=value_fn)
+            return jnp.clip(optax.apply_updates(theta, upd), lo, hi), opt_state
+        _update = jax.jit(_update)
+        update = lambda th, os_, g, L: _update(th, os_, g, L, problem.params, problem.state)  # noqa: E731
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, desc="calibrate", unit="it")
+    history, t_start = [], _time.perf_counter()
+    converged, reason, obs = False, f"stopped after steps = {steps}", obs0
+    stall = 0
+    try:
+        for it in range(steps + 1):
+            if it:
+                (L, (obs, diag)), g = vg(theta)
+                _check_diag(diag, theta, problem)
+            rec = {"iteration": it, "loss": float(L), "values": problem.values(theta),
+                   "theta": [float(v) for v in theta], "gradient": [float(v) for v in g],
+                   "wall_time_s": _time.perf_counter() - t_start}
+            history.append(rec)
+            if float(L) <= min(h["loss"] for h in history):
+                obs_best = obs
+            if log:
+                log(rec)
+            if bar is not None:
+                bar.set_postfix_str(f"loss {float(L):.3g}, " + ", ".join(
+                    f"{n} {v:.4g}" for n, v in zip(problem.names, np.exp(np.asarray(theta)))))
+                if it:
+                    bar.update(1)
+            if len(history) > 1:
+                prev = history[-2]["loss"]
+                stall = stall + 1 if abs(prev - float(L)) <= ftol * max(prev, 1e-300) else 0
+            # the projected gradient: a component pushing out of an active bound does not count
+            gp = np.asarray(g)
+            th = np.asarray(theta)
+            gp = np.where(((th <= np.asarray(lo)) & (gp > 0)) | ((th >= np.asarray(hi)) & (gp < 0)), 0.0, gp)
+            if float(L) < loss_tol:
+                converged, reason = True, f"loss {float(L):.3g} < loss_tol {loss_tol:g}"
+            elif np.max(np.abs(gp)) < gtol:
+                converged, reason = True, f"|gradient| {np.max(np.abs(gp)):.3g} < gtol {gtol:g}"
+            elif stall >= patience:
+                converged, reason = True, f"loss changed < ftol {ftol:g} for {patience} iterations"
+            if converged or it == steps:
+                break
+            theta, opt_state = update(theta, opt_state, g, L)
+    finally:
+        if bar is not None:
+            bar.close()
+    best = min(history, key=lambda h: h["loss"])
+    return FitResult(theta=np.asarray(best["theta"]), values=best["values"],
+                     initial=problem.values(problem.theta0), history=history, converged=converged,
+                     reason=reason, wall_time_s=_time.perf_counter() - t_start,
+                     observable_initial=np.asarray(obs0), observable_final=np.asarray(obs_best), problem=problem)
+
+
+# --------------------------------------------------------------------------- set-up
+def stiffest_laws(params, groups, lower, upper, ratios=None):
+    """The laws at the corner of the bounds that needs the smallest Δt: largest k, smallest e."""
+    vals = {}
+    for gi, (g, lo, hi) in enumerate(zip(groups, lower, upper)):
+        for j, n in enumerate(g):
+            r = ratios[gi][j] if ratios else 1.0
+            vals[n] = r * (math.exp(lo) if PARAMETERS[n][1] == "restitution" else math.exp(hi))
+    p = set_parameters(params, vals)
+    return p.pp, p.pw
+
+
+def time_step_for_bounds(setup, groups, lower, upper, ratios=None) -> tuple[float, dict]:
+    """(Δt the calibration needs, the guard's report at the stiffest corner).
+
+    Δt is the set-up's own where it is stable at the stiffest corner; otherwise the guard's
+    automatic Δt there, snapped to divide the sample interval."""
+    scene, state = setup.scene, setup.state
+    pp, pw = stiffest_laws(setup.params, groups, lower, upper, ratios)
+    masses = np.unique(np.round(np.asarray(state.mass).reshape(-1), 15))
+    rep = stability.stability_report(scene.integrator, scene.dt, pp, pw, masses,
+                                     has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
+    if rep["stable"]:
+        return scene.dt, rep
+    every = setup.sample_every
+    dt = every / math.ceil(every / rep["dt_auto"] - 1e-9)
+    rep = stability.stability_report(scene.integrator, dt, pp, pw, masses,
+                                     has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
+    stability.check(rep)
+    return dt, rep
+
+
+def parse_groups(parameters, tie=()) -> tuple:
+    """Entries of θ: each tie group as one, the other parameters alone, in the given order."""
+    if not parameters:
+        raise CalibrationError("parameters = []: name at least one, e.g. [\"contact.kn\"]")
+    for n in parameters:
+        check_parameter(n)
+    if len(set(parameters)) != len(parameters):
+        raise CalibrationError(f"parameters = {list(parameters)}: a name is given twice")
+    seen, groups = set(), []
+    for g in tie:
+        for n in g:
+            if n not in parameters:
+                raise CalibrationError(f"tie: '{n}' is not in parameters = {list(parameters)}")
+            if n in seen:
+                raise CalibrationError(f"tie: '{n}' is in two groups")
+            seen.add(n)
+    ties = {n: tuple(g) for g in tie for n in g}
+    for n in parameters:
+        if n in ties:
+            if ties[n] not in groups:
+                groups.append(ties[n])
+        else:
+            groups.append((n,))
+    return tuple(groups)
+
+
+def current_value(params, name: str) -> float:
+    which, fld, _ = PARAMETERS[name]
+    law = getattr(params, which)
+    if fld == "restitution" and not law.damping_is_ratio:
+        raise CalibrationError(f"{name} can be fitted only when the scene gives that law's damping as "
+                               "restitution or damping_ratio (it gives damping = η in N·s/m)")
+    return float(law_value(law, fld))
+
+
+def prepare(setup, start: float):
+    """``setup`` advanced to t = ``start`` s with its own parameters (``runner.run``: guard,
+    overflow handling): the fixed starting state of a truncated calibration window."""
+    if not (isinstance(start, (int, float)) and 0 <= start < setup.t_end):
+        raise CalibrationError(f"start = {start!r}: allowed [0, {setup.t_end:g}) s (scene.t_end)")
+    if start <= float(setup.state.time):
+        return setup
+    every = setup.sample_every
+    t = every * math.ceil(start / every - 1e-9)
+    res = runner.run(setup.scene, setup.params, setup.state, t, sample_every=every, progress=False,
+                     keep_samples=False, log=None)
+    return dataclasses.replace(setup, state=res.state)
+
+
+def problem_from_setups(setups, groups, *, initial=None, bounds=None, observable="bin-mean", window=None,
+                        target=None, bins=None, walls=None, smooth=0.0, weights=None, start=None,
+                        checkpoint=True, target_name="target") -> Problem:
+    """A Problem from one set-up per ensemble member (same scene), e.g. ``scenefile.setup``.
+
+    ``initial``/``bounds``: name -> value / [lo, hi] in SI (default: the scene's value and
+    [value/10, value × 10], restitution ≤ 1); ``target``: (time, pressure [T, B]), or None
+    for a target of zeros (to be set with ``with_target``). ``start`` (s): the rollout that
+    the gradient goes through begins there, from the state the scene's own parameters reach
+    (``prepare``); no gradient flows into that state.
+    """
+    s0 = setups[0]
+    initial, bounds = dict(initial or {}), dict(bounds or {})
+    for key, d in (("initial", initial), ("bounds", bounds)):
+        for n in d:
+            check_parameter(n)
+            if not any(n in g for g in groups):
+                raise CalibrationError(f"{key}: '{n}' is not among the fitted parameters {[x for g in groups for x in g]}")
+    th0, lo, hi, ratios = [], [], [], []
+    for g in groups:
+        scene_v = [current_value(s0.params, n) for n in g]
+        # a tie keeps the scene's ratios unless initial values are given for its members
+        v0 = float(initial[g[0]]) if g[0] in initial else scene_v[0]
+        ratios.append(tuple((float(initial[n]) / v0 if n in initial else sv / scene_v[0]) for n, sv in zip(g, scene_v)))
+        if any(n in bounds for n in g[1:]):
+            raise CalibrationError(f"bounds: give the bounds of tie {list(g)} on its first name, '{g[0]}' "
+                                   "(the others keep their ratio to it)")
+        b = bounds.get(g[0])
+        cap = PARAMETERS[g[0]][2]
+        if b is None:
+            b = [v0 / 10.0, v0 * 10.0 if cap is None else min(cap, v0 * 10.0)]
+        if (not isinstance(b, (list, tuple)) or len(b) != 2
+                or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in b) or not b[0] < b[1]):
+            raise CalibrationError(f"bounds.{g[0]} = {b!r}: allowed [lower, upper] with 0 < lower < upper")
+        if cap is not None and b[1] > cap:
+            raise CalibrationError(f"bounds.{g[0]} = {list(b)}: allowed upper <= {cap}")
+        if not (v0 > 0 and math.isfinite(v0)):
+            raise CalibrationError(f"initial.{g[0]} = {v0!r}: allowed > 0 (θ is log p)")
+        if not b[0] <= v0 <= b[1]:
+            raise CalibrationError(f"initial.{g[0]} = {v0:.6g} is outside bounds [{b[0]:.6g}, {b[1]:.6g}]")
+        th0.append(math.log(v0))
+        lo.append(math.log(b[0]))
+        hi.append(math.log(b[1]))
+    th0, lo, hi = (np.asarray(v) for v in (th0, lo, hi))
+    dt, rep = time_step_for_bounds(s0, groups, lo, hi, ratios)
+    if dt != s0.scene.dt:
+        raise _NeedDt(dt)
+    if start is not None:
+        setups = [prepare(s, start) for s in setups]
+        s0 = setups[0]
+    scene = s0.scene
+    for s in setups[1:]:
+        if s.scene != scene:
+            raise CalibrationError("ensemble members differ in their scene (their packings change the layout); "
+                                   "use seeds = 1 or a scene whose walls bound the particles")
+    every = s0.sample_every
+    sps = max(1, int(round(every / scene.dt)))
+    t_start = float(s0.state.time)
+    t_end = float(s0.t_end)
+    if window is None:
+        window = (t_start, t_end)
+    t0, t1 = float(window[0]), float(window[1])
+    if t0 < t_start - 1e-12 or t1 > t_end * (1 + 1e-9):
+        raise CalibrationError(f"window = [{t0}, {t1}] s is outside the run [{t_start:.4g}, {t_end:.4g}] s"
+                               + (" (it starts at start =)" if start is not None else ""))
+    n_samples = math.ceil((t1 - t_start) / (sps * scene.dt) - 1e-9)
+    times = t_start + sps * scene.dt * np.arange(1, n_samples + 1)
+    names, bin_wall = wall_table(s0.config, scene)
+    static = runner.wall_static(scene, s0.params)
+    if scene.n_bins == 0:
+        raise CalibrationError("the scene has no walls, so no wall pressure to fit")
+    obs = make_observable(observable, times, (t0, t1), wall_names=names, bin_wall=bin_wall,
+                          bin_length=static["walls/bin_length"], bins=bins, walls=walls, smooth=smooth)
+    if target is None:
+        tgt = np.zeros(obs.columns.shape[1]) if obs.time_mean else np.zeros((len(obs.times(times)), obs.columns.shape[1]))
+    else:
+        tgt = target_observable(obs, times, target[0], target[1], target_name)
+    if weights is None:
+        w = np.ones_like(tgt)
+    else:
+        w = np.asarray(weights, float)
+        if w.shape != (tgt.shape[-1],) or np.any(w < 0) or not np.any(w > 0):
+            raise CalibrationError(f"weights = {list(np.ravel(w))}: allowed {tgt.shape[-1]} non-negative numbers "
+                                   f"(one per {('bin' if obs.kind != 'walls' else 'wall')}: {list(obs.labels)})")
+        w = np.broadcast_to(w, tgt.shape).copy()
+    ens = len(setups) if len(setups) > 1 else 0
+    state = runner.stack([s.state for s in setups]) if ens else s0.state
+    return Problem(scene=scene, params=s0.params, state=state, groups=groups, theta0=th0, lower=lo, upper=hi,
+                   steps_per_sample=sps, n_samples=n_samples, sample_times=times,
+                   area=static["walls/bin_length"] * scene.thickness, observable=obs, target=tgt, weights=w,
+                   ensemble=ens, checkpoint=checkpoint, report=rep, ratios=tuple(ratios))
+
+
+class _NeedDt(Exception):
+    """The set-up's Δt is unstable somewhere inside the bounds: build again with ``dt``."""
+
+    def __init__(self, dt):
+        super().__init__(dt)
+        self.dt = dt
+
+
+def build_problem(make_setup, seeds: int = 1, **kw) -> Problem:
+    """``problem_from_setups`` over ``make_setup(seed_offset, dt)`` (dt None: the scene's),
+    built again with the Δt the bounds need when the scene's is not stable at their corner."""
+    if not (isinstance(seeds, int) and seeds >= 1):
+        raise CalibrationError(f"seeds = {seeds!r}: allowed integers >= 1")
+    dt = None
+    for _ in range(2):
+        setups = [make_setup(s, dt) for s in range(seeds)]
+        try:
+            return problem_from_setups(setups, **kw)
+        except _NeedDt as e:
+            dt = e.dt
+    raise CalibrationError("could not find a stable Δt for the bounds")
+
+
+def with_target(problem: Problem, obs) -> Problem:
+    return problem.replace(target=np.asarray(obs), weights=np.ones_like(np.asarray(obs)))
+
+
+def result_dict(res: FitResult, check: list | None = None) -> dict:
+    p = res.problem
+    return {"parameters": res.values, "initial": res.initial, "loss": res.loss,
+            "relative_error": [math.sqrt(max(v, 0.0)) for v in res.loss],
+            "gradient_check": check or [], "converged": res.converged, "reason": res.reason,
+            "wall_time_s": res.wall_time_s, "iterations": len(res.history) - 1,
+            "observable": p.observable.kind, "labels": list(p.observable.labels),
+            "dt": p.scene.dt, "steps_per_sample": p.steps_per_sample, "samples": p.n_samples,
+            "ensemble": max(p.ensemble, 1),
+            "history": [{k: h[k] for k in ("iteration", "loss", "values", "gradient", "wall_time_s")}
+                        for h in res.history],
+            "curves": {"time": p.observable.times(p.sample_times).tolist(),
+                       "target": np.asarray(p.target).tolist(),
+                       "initial": np.asarray(res.observable_initial).tolist(),
+                       "fitted": np.asarray(res.observable_final).tolist()}}
+
+
+# --------------------------------------------------------------------------- config
+# key: (kind, default); kinds checked by ``_check_config``
+CONFIG_KEYS = {
+    "scene": "str", "preset": "str", "options": "table", "target": "str", "observable": "str",
+    "window": "pair", "parameters": "strlist", "tie": "ties", "initial": "table", "bounds": "table",
+    "optimizer": "str", "learning_rate": "num", "steps": "int", "seeds": "int", "bins": "intlist",
+    "walls": "strlist", "smooth": "num", "weights": "numlist", "every": "num", "ftol": "num",
+    "gtol": "num", "check_steps": "numlist", "start": "num",
+}
+
+
+def _check_config(c: dict) -> None:
+    for k, v in c.items():
+        if k not in CONFIG_KEYS:
+            raise CalibrationError(f"calibrate.{k}: unknown key{_suggest(k, CONFIG_KEYS)}; "
+                                   f"allowed: {', '.join(CONFIG_KEYS)}")
+        kind = CONFIG_KEYS[k]
+        num = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)  # noqa: E731
+        ok = {"str": isinstance(v, str), "table": isinstance(v, dict), "num": num(v),
+              "int": isinstance(v, int) and not isinstance(v, bool),
+              "pair": isinstance(v, list) and len(v) == 2 and all(num(x) for x in v),
+              "strlist": isinstance(v, list) and all(isinstance(x, str) for x in v),
+              "intlist": isinstance(v, list) and all(isinstance(x, int) for x in v),
+              "numlist": isinstance(v, list) and all(num(x) for x in v),
+              "ties": isinstance(v, list) and all(isinstance(g, list) and all(isinstance(x, str) for x in g) for g in v),
+              }[kind]
+        if not ok:
+            what = {"str": "a string", "table": "a table", "num": "a number", "int": "an integer",
+                    "pair": "[start, end] in s", "strlist": "a list of strings", "intlist": "a list of integers",
+                    "numlist": "a list of numbers", "ties": "a list of lists of parameter names"}[kind]
+            raise CalibrationError(f"calibrate.{k} = {v!r}: must be {what}")
+    for k, lo, hi in (("learning_rate", 0.0, math.inf), ("smooth", -1e-300, math.inf), ("every", 0.0, math.inf),
+                      ("ftol", -1e-300, 1.0), ("gtol", -1e-300, math.inf)):
+        if k in c and not (lo < c[k] < hi):
+            raise CalibrationError(f"calibrate.{k} = {c[k]!r}: allowed ({max(lo, 0):g}, {hi:g})")
+    if "steps" in c and not 0 <= c["steps"] <= 100000:
+        raise CalibrationError(f"calibrate.steps = {c['steps']}: allowed 0..100000")
+
+
+def scene_factory(raw0: dict, base: Path = Path("."), every: float | None = None, source: str = "scene"):
+    """make_setup(seed_offset, dt) for a scene given as a dict (a parsed TOML scene file):
+    the particle blocks' and inlet's seeds shifted by ``seed_offset``, Δt and the output
+    interval ``every`` set where given."""
+    from . import scenefile
+
+    def make(seed, dt):
+        raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw0.items()}
+        raw["particle_blocks"] = [dict(b, seed=b.get("seed", 0) + seed) for b in raw0.get("particle_blocks", [])]
+        if not raw["particle_blocks"]:
+            raw.pop("particle_blocks")
+        if "inlet" in raw:
+            raw["inlet"]["seed"] = raw0["inlet"].get("seed", 0) + seed
+        raw.setdefault("scene", {})
+        raw.setdefault("output", {})
+        if every is not None:
+            raw["output"]["every"] = every
+        if dt is not None:
+            raw["scene"]["dt"] = dt
+        try:
+            return scenefile.setup(scenefile.parse(raw, base=base))
+        except scenefile.SceneError as e:
+            raise CalibrationError(f"{source}: {e}") from None
+    return make
+
+
+def setup_factory(c: dict, base: Path):
+    """make_setup(seed_offset, dt) for a [calibrate] table's scene file or preset."""
+    from . import scenefile
+
+    if ("scene" in c) == ("preset" in c):
+        raise CalibrationError("calibrate: give scene = \"FILE.toml\" or preset = \"NAME\" (one of them)")
+    every = c.get("every")
+    if "scene" in c:
+        path = Path(c["scene"])
+        if not path.is_absolute():
+            path = base / path
+        if not path.exists():
+            bundled = Path(__file__).parent / "scenes" / (c["scene"] if c["scene"].endswith(".toml") else c["scene"] + ".toml")
+            if not bundled.exists():
+                raise CalibrationError(f"calibrate.scene = '{c['scene']}': file not found")
+            path = bundled
+        import tomllib
+
+        try:
+            raw0 = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise CalibrationError(f"{path}: not valid TOML: {e}") from None
+        return scene_factory(raw0, path.parent, every, source=str(path))
+
+    from . import presets
+
+    name = c["preset"]
+    if name not in presets.PRESETS:
+        raise CalibrationError(f"calibrate.preset = '{name}'{_suggest(name, presets.PRESETS)}: "
+                               f"allowed {', '.join(presets.PRESETS)}")
+    opts = dict(c.get("options", {}))
+
+    def make(seed, dt):
+        kw = dict(opts)
+        kw["seed"] = kw.get("seed", 0) + seed
+        if every is not None:
+            kw["sample_every"] = every
+        if dt is not None:
+            kw["dt"] = dt
+        try:
+            return presets.PRESETS[name]["build"](**kw)
+        except (TypeError, ValueError) as e:
+            raise CalibrationError(f"preset {name}: {e}") from None
+    return make
+
+
+def load_config(path) -> dict:
+    """The ``[calibrate]`` table of a TOML file, checked."""
+    import tomllib
+
+    path = Path(path)
+    if not path.exists():
+        raise CalibrationError(f"calibration file '{path}' not found")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise CalibrationError(f"{path}: not valid TOML: {e}") from None
+    if "calibrate" not in raw:
+        raise CalibrationError(f"{path} has no [calibrate] table")
+    extra = [k for k in raw if k != "calibrate"]
+    if extra:
+        raise CalibrationError(f"{path}: unknown top-level {extra}; a calibration file holds one [calibrate] table")
+    c = raw["calibrate"]
+    _check_config(c)
+    if "target" not in c:
+        raise CalibrationError("calibrate.target is missing: a silojax results file (.h5) or a CSV time,bin,pressure")
+    if "parameters" not in c:
+        raise CalibrationError("calibrate.parameters is missing, e.g. [\"contact.kn\", \"wall_contact.kn\"]")
+    return c
+
+
+def problem_from_config(c: dict, base: Path = Path(".")) -> Problem:
+    """A Problem from a checked ``[calibrate]`` table (``load_config``); paths relative to ``base``."""
+    groups = parse_groups(c["parameters"], c.get("tie", []))
+    make = setup_factory(c, base)
+    tpath = Path(c["target"])
+    tpath = tpath if tpath.is_absolute() else base / tpath
+    probe = make(0, None)
+    target = read_target(tpath, probe.scene.n_bins)
+    return build_problem(make, seeds=c.get("seeds", 1), groups=groups, initial=c.get("initial"),
+                         bounds=c.get("bounds"), observable=c.get("observable", "bin-mean"),
+                         window=c.get("window"), target=target, bins=c.get("bins"), walls=c.get("walls"),
+                         smooth=c.get("smooth", 0.0), weights=c.get("weights"), start=c.get("start"),
+                         target_name=f"target {tpath}")
