@@ -64,8 +64,9 @@ class CalibrationError(ValueError):
 
 
 def _suggest(name, choices) -> str:
-    close = difflib.get_close_matches(str(name), list(choices), n=1)
-    return f" (did you mean '{close[0]}'?)" if close else ""
+    low = {str(c).lower(): c for c in choices}
+    close = difflib.get_close_matches(str(name).lower(), list(low), n=1)
+    return f" (did you mean '{low[close[0]]}'?)" if close else ""
 
 
 def check_parameter(name: str) -> None:
@@ -775,6 +776,12 @@ def build_problem(make_setup, seeds: int = 1, **kw) -> Problem:
     raise CalibrationError("could not find a stable Δt for the bounds")
 
 
+def steps_per_collision(problem: Problem) -> float:
+    """Steps per shortest contact t_c at the stiffest corner of the bounds: Δt is chosen only
+    for stability there, so a wide upper bound can leave few steps per collision."""
+    return float(problem.report["collision_time_min"] / problem.scene.dt) if problem.report else math.nan
+
+
 def with_target(problem: Problem, obs) -> Problem:
     return problem.replace(target=np.asarray(obs), weights=np.ones_like(np.asarray(obs)))
 
@@ -788,6 +795,7 @@ def result_dict(res: FitResult, check: list | None = None) -> dict:
             "observable": p.observable.kind, "labels": list(p.observable.labels),
             "dt": p.scene.dt, "steps_per_sample": p.steps_per_sample, "samples": p.n_samples,
             "ensemble": max(p.ensemble, 1),
+            "steps_per_collision_at_stiffest": steps_per_collision(p),
             "history": [{k: h[k] for k in ("iteration", "loss", "values", "gradient", "wall_time_s")}
                         for h in res.history],
             "curves": {"time": p.observable.times(p.sample_times).tolist(),

@@ -179,6 +179,10 @@ def cmd_calibrate(args) -> int:
           f"{prob.n_samples} samples of {prob.steps_per_sample} steps (dt = {prob.scene.dt:.4g} s, stable up to "
           f"{prob.report['dt_stable']:.4g} s at the stiffest bounds)" + (f", ensemble of {prob.ensemble}" if prob.ensemble else ""),
           file=sys.stderr)
+    spc = cal.steps_per_collision(prob)
+    if spc < 20:
+        print(f"warning: at the stiffest bounds a collision lasts only {spc:.3g} steps (stable, but coarse); "
+              "a lower upper bound on the stiffness or a smaller [scene] dt resolves it better", file=sys.stderr)
     vg = cal.value_and_grad_fn(prob)
     check = cal.gradient_check(prob, rel_steps=tuple(c.get("check_steps", (1e-2, 1e-5))), vg=vg)
     for r in check:
