@@ -1,0 +1,34 @@
+"""The calibration experiment's quick mode: the numbers behind its findings (its own file so
+that a parallel worker takes it alone)."""
+import json
+
+from conftest import load_experiment
+
+
+def test_calibrate_stiffness_quick(tmp_path):
+    mod = load_experiment("calibrate_stiffness")
+    mod.main(["--quick", "--out", str(tmp_path)])
+    for f in ("summary.json", "summary.md", "honesty.png", "landscape.png", "twin.png"):
+        assert (tmp_path / f).stat().st_size > 0, f
+    s = json.loads((tmp_path / "summary.json").read_text())
+    hon = {(r["case"], r["seeds"], r["h"]): r for r in s["honesty"]}
+    # autodiff is the local derivative: it equals a small-step central difference to 1e-6 on
+    # the forming bed's first 30 ms, where a 1e-2 step already sees other contact events
+    assert hon[("release 30 ms", 1, 1e-5)]["rel_error"] < 1e-6
+    assert hon[("release 30 ms", 1, 1e-2)]["rel_error"] > 1e-2
+    # on the settled bed the gradient holds at both steps over a short window, and the
+    # 30 ms window drifts from it, less so for the mean of two packings at h = 1e-2
+    assert hon[("settled 3 ms", 1, 1e-2)]["rel_error"] < 1e-3
+    assert hon[("settled 30 ms", 1, 1e-2)]["rel_error"] > hon[("settled 3 ms", 1, 1e-2)]["rel_error"]
+    assert hon[("settled 30 ms", 2, 1e-2)]["rel_error"] < hon[("settled 30 ms", 1, 1e-2)]["rel_error"]
+    # the landscape has its minimum at k* on every window
+    f = s["landscape"]["factors"]
+    for name, L in s["landscape"]["loss"].items():
+        assert abs(f[L.index(min(L))] - 1.0) < 1e-9, (name, L)
+    # checkpointing per sample: memory nearly flat in steps, without it linear
+    mem = {(r["steps"], r["checkpoint"]): r["temp_MiB"] for r in s["memory"]}
+    (n1, _), (n2, _) = sorted(mem)[0], sorted(mem)[-1]
+    assert mem[(n2, True)] < 2 * mem[(n1, True)]
+    assert mem[(n2, False)] > 5 * mem[(n1, False)] and mem[(n2, False)] > 20 * mem[(n2, True)]
+    for r in s["twins"]:
+        assert all(abs(e) < 0.05 for e in r["error"].values()), r
