@@ -291,8 +291,10 @@ def make_step(scene: Scene) -> StepFunctions:
     """Pure step functions for ``scene`` (cached so jit caches are shared)."""
     implicit = integrate.implicit_damping(scene.integrator)
     cell = scene.neighbor == "cell-list"
-    origin = jnp.asarray(scene.origin, real_dtype(scene))
-    box_hi = jnp.asarray(scene.box, real_dtype(scene))
+    # NumPy constants: this function is cached, and a jnp array made while it is first called
+    # inside a trace (calibrate's rollouts) would be that trace's tracer, leaked to later ones
+    origin = np.asarray(scene.origin, real_dtype(scene))
+    box_hi = np.asarray(scene.box, real_dtype(scene))
 
     def needs_rebuild(st: State):
         if not cell:

@@ -88,6 +88,24 @@ def test_ensemble_observable_is_the_mean_of_its_members(make):
     np.testing.assert_allclose(np.asarray(o_ens), 0.5 * np.asarray(o_each[0] + o_each[1]), rtol=1e-10)
 
 
+def test_ensemble_with_cell_lists_stacks_and_equals_its_members():
+    """100 discs use jax-md's cell list: the members' lists are brought to one slot count
+    and cell capacity, and the batch-wide rebuild gives each member's own result."""
+    from conftest import load_experiment
+
+    raw = load_experiment("calibrate_stiffness").scene(100, 0.06, 0.0005, 0.1)
+    make100 = cal.scene_factory(raw)
+    kw = dict(groups=TIED, observable="bin-mean", window=(0.004, 0.01))
+    ens = cal.build_problem(make100, seeds=2, **kw)
+    assert ens.scene.neighbor == "cell-list" and ens.state.nbr_idx.ndim == 3
+    th = jnp.asarray(ens.theta0)
+    o_ens = jax.jit(lambda t: cal.simulate(ens, t)[0])(th)
+    o_each = [jax.jit(lambda t, p=p: cal.simulate(p, t)[0])(th)
+              for p in (cal.problem_from_setups([make100(s, None)], **kw) for s in (0, 1))]
+    assert float(jnp.max(jnp.abs(o_each[0] - o_each[1]))) > 1.0
+    np.testing.assert_allclose(np.asarray(o_ens), 0.5 * np.asarray(o_each[0] + o_each[1]), rtol=1e-10, atol=1e-9)
+
+
 def test_stiff_bounds_get_a_stable_time_step(make):
     """An upper bound the scene's Δt cannot step is met with a smaller Δt, not an unstable run."""
     s = make(0, None)
