@@ -158,6 +158,8 @@ def twins(make, window, start, starts, steps, lr):
     rows = []
     for groups, label in ((TIED, "tied"), (SEPARATE, "separate")):
         for s in starts:
+            if groups == TIED and np.ndim(s):
+                continue
             prob = problem(make, groups, window, start)
             star = prob.theta0.copy()
             prob = twin(prob, star)
@@ -174,12 +176,121 @@ def twins(make, window, start, starts, steps, lr):
     return rows
 
 
+# --------------------------------------------------------------------------- 4b: a filling silo
+def fill_scene(count: int, width: float, height: float, rate: float, t_end: float, every: float) -> dict:
+    """A small silo (45° hopper, gate closed) filled through a band at the top (``fast``
+    stiffness, e = 0.3), as ``silojax/scenes/silo-fill-small.toml``."""
+    law = lambda kn, kt, mu: {"kn": kn, "kt": kt, "friction": mu, "restitution": 0.3}  # noqa: E731
+    return {
+        "scene": {"name": "calibration-fill", "t_end": t_end, "dt": "auto"},
+        "contact": law(KN_PP, 2.5740e3, 0.33), "wall_contact": law(KN_PW, 4.5314e3, 0.35),
+        "silo": {"width": width, "height": height, "angle": 45.0, "outlet": 0.2 * width},
+        "inlet": {"rate": rate, "lower": [0.0, 0.8 * height], "upper": [width, height], "count": count,
+                  "radius": [0.003, 0.00375], "fraction": [0.4667, 0.5333], "density": 1033.0},
+        "output": {"every": every},
+    }
+
+
+def fill_twin(raw: dict, window, starts, steps, check_windows):
+    """Hopper walls and gate (``cd-profile``) of a filling silo: the gradient through the whole
+    fill and through a truncated window against central differences, and twin fits."""
+    make = cal.scene_factory(raw, Path("."), source="calibration fill")
+    rows, fits = [], []
+    for label, (win, start) in check_windows.items():
+        t0 = time.perf_counter()
+        prob = cal.build_problem(make, groups=TIED, observable="cd-profile", window=win, start=start,
+                                 bounds={"contact.kn": [KN_PP / 20, KN_PP * 5]})
+        prob = twin(prob, [math.log(KN_PP)]).replace(theta0=np.asarray([math.log(0.7 * KN_PP)]))
+        for r in cal.gradient_check(prob, rel_steps=(1e-2, 1e-5)):
+            rows.append(dict(r, case=label, horizon=win[1] - (start or 0.0), seeds=1))
+        print(f"  fill honesty {label}: {time.perf_counter() - t0:.1f} s "
+              + ", ".join(f"h={r['h']:g} {r['rel_error']:.2e}" for r in rows[-2:]))
+    prob = cal.build_problem(make, groups=TIED, observable="cd-profile", window=window, start=window[0],
+                             bounds={"contact.kn": [KN_PP / 20, KN_PP * 5]})
+    prob = twin(prob, [math.log(KN_PP)])
+    for st in starts:
+        res = cal.fit(prob.replace(theta0=np.asarray([math.log(st * KN_PP)])), steps=steps, progress=False)
+        e = res.values["contact.kn"] / KN_PP - 1
+        fits.append({"start": st, "fitted": res.values, "error": e, "iterations": len(res.history) - 1,
+                     "wall_time_s": res.wall_time_s, "loss": res.loss, "reason": res.reason})
+        print(f"  fill twin from {st}×: k_n {res.values['contact.kn']:.5g} ({100 * e:+.2f} %), "
+              f"{len(res.history) - 1} iterations, {res.wall_time_s:.1f} s")
+    return {"honesty": rows, "fits": fits, "count": raw["inlet"]["count"], "window": list(window)}
+
+
+# --------------------------------------------------------------------------- 5: ALE
+def air_twin(n_steps: int, starts=(0.7, 1.4), steps: int = 20):
+    """Twin fits through the ALE air–particle step: the mean hopper-wall air pressure after each
+    of ``n_steps`` steps (one mesh, no remesh), target at the default inflow speed and wall-
+    repulsion stiffness; fit each from ``starts`` × its true value, the other held. A disc
+    starts inside the left hopper wall's repulsion range, so the stiffness acts at once."""
+    from silojax.fluid import coupled, mesh as fm
+
+    r = 0.005
+    pts, tags = fm.silo_outline()
+    a, b = pts[5], pts[0]
+    t = (b - a) / np.linalg.norm(b - a)
+    nrm = np.array([t[1], -t[0]])
+    nrm = nrm if np.dot(nrm, [0.2, 0.6] - 0.5 * (a + b)) > 0 else -nrm
+    X0 = 0.5 * (a + b) + nrm * (r + 0.5 * coupled.AirParams().force_range - 1e-5)
+    dom = fm.silo(holes=[(X0[0], X0[1], r)], h=0.06, h_hole=0.003)
+    walls = [k for k, g in enumerate(tags) if g in fm.WALLS]
+    seg = (pts[walls], pts[[(k + 1) % len(pts) for k in walls]])
+    prob = coupled.Problem(dom, np.full(1, r), dt=1e-3, walls=fm.WALLS, wall_segments=seg, substeps=10)
+    prm0 = coupled.AirParams()
+    s0 = coupled.initial_state(prob, prm0)
+    true = {"inflow": prm0.inflow, "stiffness_pw": prm0.stiffness_pw}
+
+    def curve(name, theta):
+        prm = prm0.replace(**{name: jnp.exp(theta[0])})
+        s = s0.replace(v=s0.v * jnp.exp(theta[0]) / prm0.inflow) if name == "inflow" else s0
+
+        def body(s, _):
+            s1, ok, q = coupled.step(prob, prm, s)
+            return s1, (coupled.mean_wall_pressure(prob.domain, s1.nodes, s1.p), ok)
+        _, (pm, ok) = jax.lax.scan(body, s, None, length=n_steps)
+        return pm, jnp.all(ok)
+
+    rows = []
+    for name in ("inflow", "stiffness_pw"):
+        th_star = jnp.asarray([math.log(true[name])])
+        target, ok = jax.jit(lambda th: curve(name, th))(th_star)
+        assert bool(ok), "a step was refused (remesh needed): shorten the window"
+
+        def lossf(th, name=name, target=target):
+            pm, ok = curve(name, th)
+            return jnp.sum((pm - target) ** 2) / jnp.sum(target ** 2), pm
+        vg = jax.jit(jax.value_and_grad(lossf, has_aux=True))
+        f = jax.jit(lambda th: lossf(th)[0])
+        g_ad = float(vg(th_star + math.log(0.8))[1][0])
+        h = 1e-2
+        g_fd = (float(f(th_star + math.log(0.8) + h)) - float(f(th_star + math.log(0.8) - h))) / (2 * h)
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(th_star))
+        t_fwd = time.perf_counter() - t0
+        for st in starts:
+            out = cal.minimise(vg, th_star + math.log(st), th_star + math.log(0.1), th_star + math.log(10.0),
+                               values=lambda th, name=name: {name: float(np.exp(th[0]))}, steps=steps,
+                               learning_rate=0.1, progress=False)
+            fitted = out["values"][name]
+            it_time = out["wall_time_s"] / max(len(out["history"]), 1)
+            rows.append({"parameter": name, "true": true[name], "start": st * true[name], "fitted": fitted,
+                         "error": fitted / true[name] - 1, "iterations": len(out["history"]) - 1,
+                         "loss": [h_["loss"] for h_ in out["history"]], "wall_time_s": out["wall_time_s"],
+                         "cost_per_iteration_over_forward": it_time / t_fwd, "gradient_autodiff": g_ad,
+                         "gradient_central": g_fd, "gradient_rel_error": abs(g_ad - g_fd) / max(abs(g_fd), 1e-300),
+                         "steps": n_steps, "triangles": int(len(dom.triangles)) if hasattr(dom, "triangles") else None})
+            print(f"  air twin {name} from {st}×: {fitted:.5g} (true {true[name]:.5g}, {100 * rows[-1]['error']:+.2f} %), "
+                  f"{rows[-1]['iterations']} iterations, {out['wall_time_s']:.1f} s; gradient {g_ad:.4g} vs "
+                  f"central {g_fd:.4g}")
+    return rows
+
+
 # --------------------------------------------------------------------------- report
 def figures(out: Path, hon, land, factors, tw):
     from silojax.plot import _mpl
 
     plt, _, _ = _mpl()
-    cases = sorted({r["case"] for r in hon}, key=lambda c: [r["case"] for r in hon].index(c))
     seeds = sorted({r["seeds"] for r in hon})
     hs = sorted({r["h"] for r in hon}, reverse=True)
     fig, axs = plt.subplots(1, len(seeds), figsize=(6.5 * len(seeds), 4.5), squeeze=False)
@@ -248,6 +359,23 @@ def markdown(summary) -> str:
         lines.append(f"| {r['groups']} | {'/'.join(f'{s:g}' for s in r['start'])} | {r['fitted']['contact.kn']:.5g} | "
                      f"{r['fitted']['wall_contact.kn']:.5g} | {100 * r['error']['contact.kn']:+.2f} % | "
                      f"{100 * r['error']['wall_contact.kn']:+.2f} % | {r['iterations']} | {r['wall_time_s']:.1f} |")
+    fl = summary.get("fill")
+    if fl:
+        lines += ["", f"## A filling silo ({fl['count']} discs, hopper walls and gate, cd-profile)", "",
+                  "| case | h (log k) | autodiff | central | rel. error |", "|---|---|---|---|---|"]
+        lines += [f"| {r['case']} | {r['h']:g} | {r['autodiff']:.5g} | {r['central']:.5g} | {r['rel_error']:.2e} |"
+                  for r in fl["honesty"]]
+        lines += ["", f"Twin fits, window {fl['window']} s (truncated at its start):", "",
+                  "| start (× k*) | fitted k_n | error | iterations | wall time (s) |", "|---|---|---|---|---|"]
+        lines += [f"| {r['start']:g} | {r['fitted']['contact.kn']:.5g} | {100 * r['error']:+.2f} % | "
+                  f"{r['iterations']} | {r['wall_time_s']:.1f} |" for r in fl["fits"]]
+    lines += ["", "## Twin fits through the ALE air step (mean hopper-wall air pressure per step)", "",
+              "| parameter | true | start | fitted | error | iterations | s per iteration / forward | "
+              "gradient (autodiff / central, h = 1e-2) |", "|---|---|---|---|---|---|---|---|"]
+    for r in summary.get("air", []):
+        lines.append(f"| {r['parameter']} | {r['true']:.5g} | {r['start']:.5g} | {r['fitted']:.5g} | "
+                     f"{100 * r['error']:+.2f} % | {r['iterations']} | {r['cost_per_iteration_over_forward']:.2f} | "
+                     f"{r['gradient_autodiff']:.4g} / {r['gradient_central']:.4g} |")
     return "\n".join(lines) + "\n"
 
 
@@ -255,10 +383,15 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a 40-disc bin, few windows (about a minute)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--parts", default="bin,fill,air",
+                    help="comma list of bin (sections 1-4 on the bin), fill (a filling silo), air (the ALE step); "
+                         "parts not run keep their results from an earlier summary.json")
     a = ap.parse_args(argv)
+    parts = set(a.parts.split(","))
     mode = "quick" if a.quick else "full"
     out = Path(a.out or f"results/calibrate_stiffness/{mode}")
     out.mkdir(parents=True, exist_ok=True)
+    old = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     t_all = time.perf_counter()
     touch = 0.004  # s: the lowest discs reach the floor (the release windows start there)
     if a.quick:
@@ -268,6 +401,12 @@ def main(argv=None):
                  "settled 30 ms": ((settle, settle + 0.03), settle, (1, 2))}
         steps, factors = (1e-2, 1e-5), np.geomspace(1 / 3, 3, 5)
         lengths, twin_starts, fit_steps = (1000, 10000), (3.0,), 30
+        # at 0.3 s, 20 discs are still raining in and a 20 ms window already holds too many
+        # contact events for its gradient (measured: 100 % off, a fit 44 % off); by 0.5 s
+        # 30 discs have landed
+        fill = fill_scene(30, 0.1, 0.2, 30.0, 0.6, 0.01)
+        fill_win, fill_checks = (0.5, 0.52), {"fill, whole 0.52 s": ((0.5, 0.52), None),
+                                              "fill, truncated 20 ms": ((0.5, 0.52), 0.5)}
     else:
         count, width, every, settle, t_end = 300, 0.1, 0.0005, 0.3, 0.6
         H = (0.001, 0.003, 0.01, 0.03, 0.1)
@@ -276,28 +415,42 @@ def main(argv=None):
                  **{f"settled {1e3 * h:g} ms": ((settle, settle + h), settle, ens(h)) for h in H}}
         steps, factors = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5), np.geomspace(1 / 3, 3, 13)
         lengths, twin_starts, fit_steps = (1000, 10000, 100000), (0.3, 3.0), 30
-    make = cal.scene_factory(scene(count, width, every, t_end), Path("."), source="calibration bin")
-    print(f"{mode}: {count} discs; gradient honesty")
-    hon = honesty(make, cases, steps)
-    print("landscape")
-    lcases = {k: v for k, v in cases.items() if k.endswith(("30 ms", "100 ms", " 3 ms"))}
-    land = landscape(make, lcases, factors)
-    print("memory and cost")
-    mem = memory(make, settle, lengths)
-    win_fit = (settle, settle + 0.01)
-    cst = cost(problem(make, TIED, win_fit, settle))
-    print(f"  forward {cst['forward_s']:.3g} s, gradient {cst['gradient_s']:.3g} s ({cst['ratio']:.2f}×), "
-          f"without checkpoint {cst['gradient_no_checkpoint_s']:.3g} s ({cst['ratio_no_checkpoint']:.2f}×)")
-    print("twin fits on the settled bin")
-    starts = list(twin_starts) + ([(0.3, 3.0), (3.0, 0.3)] if not a.quick else [])
-    tw = twins(make, win_fit, settle, starts, fit_steps, 0.1)
-    dt = problem(make, TIED, win_fit, settle).scene.dt
-    summary = {"mode": mode, "count": count, "every": every, "dt": dt, "honesty": hon,
-               "landscape": {"factors": list(map(float, factors)), "loss": land}, "memory": mem, "cost": cst,
-               "twins": tw, "wall_time_s": time.perf_counter() - t_all}
+        fill = fill_scene(300, 0.2, 0.4, 100.0, 2.0, 0.01)
+        fill_win, fill_checks = (1.5, 1.52), {"fill, whole 1.52 s": ((1.5, 1.52), None),
+                                              "fill, truncated 20 ms": ((1.5, 1.52), 1.5),
+                                              "fill, truncated 100 ms": ((1.5, 1.6), 1.5)}
+    summary = dict(old, mode=mode, count=count, every=every)
+    if "bin" in parts:
+        make = cal.scene_factory(scene(count, width, every, t_end), Path("."), source="calibration bin")
+        print(f"{mode}: {count} discs; gradient honesty")
+        hon = honesty(make, cases, steps)
+        print("landscape")
+        lcases = {k: v for k, v in cases.items() if k.endswith(("30 ms", "100 ms", " 3 ms"))}
+        land = landscape(make, lcases, factors)
+        print("memory and cost")
+        mem = memory(make, settle, lengths)
+        win_fit = (settle, settle + 0.01)
+        cst = cost(problem(make, TIED, win_fit, settle))
+        print(f"  forward {cst['forward_s']:.3g} s, gradient {cst['gradient_s']:.3g} s ({cst['ratio']:.2f}×), "
+              f"without checkpoint {cst['gradient_no_checkpoint_s']:.3g} s ({cst['ratio_no_checkpoint']:.2f}×)")
+        print("twin fits on the settled bin")
+        starts = list(twin_starts) + ([(0.3, 3.0), (3.0, 0.3)] if not a.quick else [])
+        tw = twins(make, win_fit, settle, starts, fit_steps, 0.1)
+        summary.update(dt=problem(make, TIED, win_fit, settle).scene.dt, honesty=hon,
+                       landscape={"factors": list(map(float, factors)), "loss": land}, memory=mem, cost=cst, twins=tw)
+    if "fill" in parts:
+        print("a filling silo")
+        summary["fill"] = fill_twin(fill, fill_win, (0.5, 2.0) if not a.quick else (2.0,), 20, fill_checks)
+    if "air" in parts:
+        print("twin fits through the ALE air step")
+        summary["air"] = air_twin(4 if a.quick else 8, starts=(0.7,) if a.quick else (0.5, 2.0),
+                                  steps=15 if a.quick else 25)
+    summary["wall_time_s"] = time.perf_counter() - t_all
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    (out / "summary.md").write_text(markdown(summary))
-    figures(out, hon, land, factors, tw)
+    if "honesty" in summary:
+        (out / "summary.md").write_text(markdown(summary))
+        figures(out, summary["honesty"], summary["landscape"]["loss"], summary["landscape"]["factors"],
+                summary["twins"])
     print(f"wrote {out}/summary.json, summary.md, honesty.png, landscape.png, twin.png "
           f"({summary['wall_time_s']:.0f} s)")
     return summary

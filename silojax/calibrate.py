@@ -479,86 +479,81 @@ class FitResult:
         return [h["loss"] for h in self.history]
 
 
-def fit(problem: Problem, optimizer: str = "adam", learning_rate: float = 0.1, steps: int = 40,
-        ftol: float = 1e-4, gtol: float = 1e-6, loss_tol: float = 1e-8, patience: int = 3,
-        progress: bool = True, log=None) -> FitResult:
-    """Minimise L(θ) with optax, θ projected onto the bounds after every update.
+def minimise(value_and_grad, theta0, lower, upper, *, value_fn=None, args=(), values=None, check=None,
+             optimizer: str = "adam", learning_rate: float = 0.1, steps: int = 40, ftol: float = 1e-4,
+             gtol: float = 1e-6, loss_tol: float = 1e-8, patience: int = 3, progress: bool = True,
+             log=None, first=None) -> dict:
+    """Minimise L(θ) with optax, θ projected onto [lower, upper] after every update.
 
-    Stops (converged) when L < ``loss_tol``, when the largest |dL/dθ| < ``gtol``, or when L
-    changed by less than ``ftol`` relative for ``patience`` iterations; else after ``steps``.
+    ``value_and_grad(θ) -> ((L, aux), dL/dθ)``; ``value_fn(θ, *args) -> L`` (traceable; the
+    L-BFGS line search calls it); ``values(θ) -> {name: value}`` for the log; ``check(aux, θ)``
+    may raise. Adam's step decays (cosine) to 1 % over ``steps``: at a constant rate its
+    momentum overshoots a minimum and circles it (measured on the twin fits). L-BFGS uses
+    optax's zoom line search (``learning_rate`` unused), a few forward runs per iteration.
+    Stops (converged) when L < ``loss_tol``, when the largest projected |dL/dθ| < ``gtol``,
+    or when L changed by less than ``ftol`` relative for ``patience`` iterations; else after
+    ``steps``. Returns history (loss, values, θ, gradient, wall time per iteration), the best
+    θ and its aux, the first aux, converged and reason.
     """
     import optax
 
     if optimizer not in OPTIMIZERS:
         raise CalibrationError(f"optimizer = '{optimizer}'{_suggest(optimizer, OPTIMIZERS)}: allowed {', '.join(OPTIMIZERS)}")
-    lo, hi = jnp.asarray(problem.lower), jnp.asarray(problem.upper)
-    theta = jnp.clip(jnp.asarray(problem.theta0, float), lo, hi)
-    for _ in range(runner.MAX_REGROW + 1):
-        vg = value_and_grad_fn(problem)
-        try:
-            (L, (obs0, diag)), g = vg(theta)
-            _check_diag(diag, theta, problem)
-            break
-        except NeighborOverflow:
-            problem = grow(problem)
-    else:
-        raise CalibrationError("the neighbour list kept overflowing; raise [neighbors] capacity_multiplier")
-
+    values = values or (lambda th: {f"theta[{i}]": float(np.exp(v)) for i, v in enumerate(np.asarray(th))})
+    lo, hi = jnp.asarray(lower, float), jnp.asarray(upper, float)
+    theta = jnp.clip(jnp.asarray(theta0, float), lo, hi)
     if optimizer == "adam":
-        # the step size decays (cosine) to 1 % over ``steps``: Adam's momentum overshoots a
-        # minimum at a constant rate and circles it (measured on the twin fits)
         opt = optax.adam(optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=0.01))
-        opt_state = opt.init(theta)
 
-        def update(theta, opt_state, g, L):
+        @jax.jit
+        def update(theta, opt_state, g, L, *a):
             upd, opt_state = opt.update(g, opt_state, theta)
             return jnp.clip(optax.apply_updates(theta, upd), lo, hi), opt_state
-        update = jax.jit(update)
     else:
-        # L-BFGS with optax's zoom line search (learning_rate is not used): each line-search
-        # trial is a forward run, so one iteration costs a few of them
+        if value_fn is None:
+            raise CalibrationError("optimizer = 'lbfgs' needs a traceable value_fn for its line search")
         opt = optax.lbfgs()
-        opt_state = opt.init(theta)
 
-        def _update(theta, opt_state, g, L, params, state):
-            value_fn = lambda th: loss(problem, th, params, state)[0]  # noqa: E731
-            upd, opt_state = opt.update(g, opt_state, theta, value=L, grad=g, value_fn=value_fn)
+        @jax.jit
+        def update(theta, opt_state, g, L, *a):
+            upd, opt_state = opt.update(g, opt_state, theta, value=L, grad=g,
+                                        value_fn=lambda th: value_fn(th, *a))
             return jnp.clip(optax.apply_updates(theta, upd), lo, hi), opt_state
-        _update = jax.jit(_update)
-        update = lambda th, os_, g, L: _update(th, os_, g, L, problem.params, problem.state)  # noqa: E731
-
+    opt_state = opt.init(theta)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=steps, desc="calibrate", unit="it")
     history, t_start = [], _time.perf_counter()
-    converged, reason, obs = False, f"stopped after steps = {steps}", obs0
-    stall = 0
+    converged, reason, stall = False, f"stopped after steps = {steps}", 0
+    aux0 = aux_best = None
     try:
         for it in range(steps + 1):
-            if it:
-                (L, (obs, diag)), g = vg(theta)
-                _check_diag(diag, theta, problem)
-            rec = {"iteration": it, "loss": float(L), "values": problem.values(theta),
+            if it or first is None:
+                (L, aux), g = value_and_grad(theta)
+                if check:
+                    check(aux, theta)
+            else:
+                (L, aux), g = first
+            aux0 = aux if it == 0 else aux0
+            rec = {"iteration": it, "loss": float(L), "values": values(theta),
                    "theta": [float(v) for v in theta], "gradient": [float(v) for v in g],
                    "wall_time_s": _time.perf_counter() - t_start}
             history.append(rec)
             if float(L) <= min(h["loss"] for h in history):
-                obs_best = obs
+                aux_best = aux
             if log:
                 log(rec)
             if bar is not None:
-                bar.set_postfix_str(f"loss {float(L):.3g}, " + ", ".join(
-                    f"{n} {v:.4g}" for n, v in zip(problem.names, np.exp(np.asarray(theta)))))
+                bar.set_postfix_str(f"loss {float(L):.3g}, " + ", ".join(f"{n} {v:.4g}" for n, v in rec["values"].items()))
                 if it:
                     bar.update(1)
             if len(history) > 1:
                 prev = history[-2]["loss"]
                 stall = stall + 1 if abs(prev - float(L)) <= ftol * max(prev, 1e-300) else 0
             # the projected gradient: a component pushing out of an active bound does not count
-            gp = np.asarray(g)
-            th = np.asarray(theta)
+            gp, th = np.asarray(g), np.asarray(theta)
             gp = np.where(((th <= np.asarray(lo)) & (gp > 0)) | ((th >= np.asarray(hi)) & (gp < 0)), 0.0, gp)
             if float(L) < loss_tol:
                 converged, reason = True, f"loss {float(L):.3g} < loss_tol {loss_tol:g}"
@@ -568,15 +563,41 @@ def fit(problem: Problem, optimizer: str = "adam", learning_rate: float = 0.1, s
                 converged, reason = True, f"loss changed < ftol {ftol:g} for {patience} iterations"
             if converged or it == steps:
                 break
-            theta, opt_state = update(theta, opt_state, g, L)
+            theta, opt_state = update(theta, opt_state, g, L, *args)
     finally:
         if bar is not None:
             bar.close()
     best = min(history, key=lambda h: h["loss"])
-    return FitResult(theta=np.asarray(best["theta"]), values=best["values"],
-                     initial=problem.values(problem.theta0), history=history, converged=converged,
-                     reason=reason, wall_time_s=_time.perf_counter() - t_start,
-                     observable_initial=np.asarray(obs0), observable_final=np.asarray(obs_best), problem=problem)
+    return {"history": history, "theta": np.asarray(best["theta"]), "values": best["values"], "aux0": aux0,
+            "aux_best": aux_best, "converged": converged, "reason": reason,
+            "wall_time_s": _time.perf_counter() - t_start}
+
+
+def fit(problem: Problem, optimizer: str = "adam", learning_rate: float = 0.1, steps: int = 40,
+        ftol: float = 1e-4, gtol: float = 1e-6, loss_tol: float = 1e-8, patience: int = 3,
+        progress: bool = True, log=None) -> FitResult:
+    """Fit the problem's parameters (``minimise``); a neighbour-list overflow in the first
+    rollout grows the initial list and compiles again, a failed rollout stops the fit."""
+    theta = jnp.clip(jnp.asarray(problem.theta0, float), problem.lower, problem.upper)
+    for _ in range(runner.MAX_REGROW + 1):
+        vg = value_and_grad_fn(problem)
+        try:
+            first = vg(theta)
+            _check_diag(first[0][1][1], theta, problem)
+            break
+        except NeighborOverflow:
+            problem = grow(problem)
+    else:
+        raise CalibrationError("the neighbour list kept overflowing; raise [neighbors] capacity_multiplier")
+    out = minimise(vg, theta, problem.lower, problem.upper,
+                   value_fn=lambda th, p, s: loss(problem, th, p, s)[0], args=(problem.params, problem.state),
+                   values=problem.values, check=lambda aux, th: _check_diag(aux[1], th, problem),
+                   optimizer=optimizer, learning_rate=learning_rate, steps=steps, ftol=ftol, gtol=gtol,
+                   loss_tol=loss_tol, patience=patience, progress=progress, log=log, first=first)
+    return FitResult(theta=out["theta"], values=out["values"], initial=problem.values(problem.theta0),
+                     history=out["history"], converged=out["converged"], reason=out["reason"],
+                     wall_time_s=out["wall_time_s"], observable_initial=np.asarray(out["aux0"][0]),
+                     observable_final=np.asarray(out["aux_best"][0]), problem=problem)
 
 
 # --------------------------------------------------------------------------- set-up
@@ -891,8 +912,6 @@ def scene_factory(raw0: dict, base: Path = Path("."), every: float | None = None
 
 def setup_factory(c: dict, base: Path):
     """make_setup(seed_offset, dt) for a [calibrate] table's scene file or preset."""
-    from . import scenefile
-
     if ("scene" in c) == ("preset" in c):
         raise CalibrationError("calibrate: give scene = \"FILE.toml\" or preset = \"NAME\" (one of them)")
     every = c.get("every")

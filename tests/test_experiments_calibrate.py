@@ -7,7 +7,7 @@ from conftest import load_experiment
 
 def test_calibrate_stiffness_quick(tmp_path):
     mod = load_experiment("calibrate_stiffness")
-    mod.main(["--quick", "--out", str(tmp_path)])
+    mod.main(["--quick", "--out", str(tmp_path), "--parts", "bin"])
     for f in ("summary.json", "summary.md", "honesty.png", "landscape.png", "twin.png"):
         assert (tmp_path / f).stat().st_size > 0, f
     s = json.loads((tmp_path / "summary.json").read_text())
