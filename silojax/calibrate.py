@@ -225,8 +225,8 @@ def read_target(path, n_bins: int | None = None) -> tuple[np.ndarray, np.ndarray
             d = io.read_results(path)
         except (OSError, KeyError) as e:
             raise CalibrationError(f"target = '{path}': not a silojax results file ({e})") from None
-        if "walls/pressure" not in d:
-            raise CalibrationError(f"target = '{path}' has no walls/pressure (a run without walls?)")
+        if "time" not in d or "walls/pressure" not in d:
+            raise CalibrationError(f"target = '{path}' has no time or walls/pressure (a run without walls?)")
         t, P = np.asarray(d["time"], float), np.asarray(d["walls/pressure"], float)
     else:
         t, P = _read_csv(path)
@@ -291,18 +291,23 @@ def target_observable(obs: Observable, sample_times, t_target, P_target, source=
         if not sel.any():
             raise CalibrationError(f"{source} has no samples in the window ({lo:.4g}, {hi:.4g}] s "
                                    f"(it covers {t_target[0]:.4g}..{t_target[-1]:.4g} s)")
+        empty = [int(b) for b in need if np.all(np.isnan(P_target[sel, b]))]
+        if empty:
+            raise CalibrationError(f"{source} has no values in the window ({lo:.4g}, {hi:.4g}] s for sensor "
+                                   f"bins {empty}, which observable '{obs.kind}' uses")
         Pm = np.nanmean(P_target[sel][:, need], 0)
         full = np.zeros(P_target.shape[1])
         full[need] = Pm
         return full @ obs.columns
     eps = 1e-9 * max(1.0, abs(rows_t[-1]))
-    if t_target[0] > rows_t[0] + eps or t_target[-1] < rows_t[-1] - eps:
-        raise CalibrationError(f"{source} covers {t_target[0]:.4g}..{t_target[-1]:.4g} s, not the window's "
-                               f"samples {rows_t[0]:.4g}..{rows_t[-1]:.4g} s")
     Pi = np.zeros((len(t), P_target.shape[1]))
     for b in need:
         ok = ~np.isnan(P_target[:, b])
-        Pi[:, b] = np.interp(t, t_target[ok], P_target[ok, b])
+        tb = t_target[ok]
+        if tb[0] > rows_t[0] + eps or tb[-1] < rows_t[-1] - eps:
+            raise CalibrationError(f"{source} covers {tb[0]:.4g}..{tb[-1]:.4g} s on sensor bin {int(b)}, not the "
+                                   f"window's samples {rows_t[0]:.4g}..{rows_t[-1]:.4g} s")
+        Pi[:, b] = np.interp(t, tb, P_target[ok, b])
     return np.asarray(obs(jnp.asarray(Pi)))
 
 
@@ -418,14 +423,15 @@ def loss_fn(problem: Problem):
 
 
 def _check_diag(diag, theta, problem):
+    # dropped contacts are what usually makes a run fail, so an overflow is looked at first
+    if bool(diag["overflow"]):
+        raise NeighborOverflow()
     code = int(diag["fail_code"])
     if code:
         from .model import FAIL_CODES
 
         raise CalibrationError(f"the simulation failed at {problem.values(theta)}: {FAIL_CODES[code]}; "
                                "narrow the bounds or check the scene with `silojax run`")
-    if bool(diag["overflow"]):
-        raise NeighborOverflow()
 
 
 class NeighborOverflow(RuntimeError):
@@ -489,7 +495,8 @@ def minimise(value_and_grad, theta0, lower, upper, *, value_fn=None, args=(), va
     L-BFGS line search calls it); ``values(θ) -> {name: value}`` for the log; ``check(aux, θ)``
     may raise. Adam's step decays (cosine) to 1 % over ``steps``: at a constant rate its
     momentum overshoots a minimum and circles it (measured on the twin fits). L-BFGS uses
-    optax's zoom line search (``learning_rate`` unused), a few forward runs per iteration.
+    optax's zoom line search (``learning_rate`` unused), whose every trial is a value and a
+    gradient, so an iteration costs one to a few gradients.
     Stops (converged) when L < ``loss_tol``, when the largest projected |dL/dθ| < ``gtol``,
     or when L changed by less than ``ftol`` relative for ``patience`` iterations; else after
     ``steps``. Returns history (loss, values, θ, gradient, wall time per iteration), the best
@@ -516,8 +523,9 @@ def minimise(value_and_grad, theta0, lower, upper, *, value_fn=None, args=(), va
 
         @jax.jit
         def update(theta, opt_state, g, L, *a):
+            # the line search's trial points are kept inside the bounds, where Δt is stable
             upd, opt_state = opt.update(g, opt_state, theta, value=L, grad=g,
-                                        value_fn=lambda th: value_fn(th, *a))
+                                        value_fn=lambda th: value_fn(jnp.clip(th, lo, hi), *a))
             return jnp.clip(optax.apply_updates(theta, upd), lo, hi), opt_state
     opt_state = opt.init(theta)
     bar = None
@@ -536,6 +544,9 @@ def minimise(value_and_grad, theta0, lower, upper, *, value_fn=None, args=(), va
                     check(aux, theta)
             else:
                 (L, aux), g = first
+            if not np.isfinite(float(L)):
+                raise CalibrationError(f"the loss is {float(L)} at {values(theta)} (a target of zeros, or a "
+                                       "simulation that went wrong)")
             aux0 = aux if it == 0 else aux0
             rec = {"iteration": it, "loss": float(L), "values": values(theta),
                    "theta": [float(v) for v in theta], "gradient": [float(v) for v in g],
@@ -573,31 +584,47 @@ def minimise(value_and_grad, theta0, lower, upper, *, value_fn=None, args=(), va
             "wall_time_s": _time.perf_counter() - t_start}
 
 
-def fit(problem: Problem, optimizer: str = "adam", learning_rate: float = 0.1, steps: int = 40,
-        ftol: float = 1e-4, gtol: float = 1e-6, loss_tol: float = 1e-8, patience: int = 3,
-        progress: bool = True, log=None) -> FitResult:
-    """Fit the problem's parameters (``minimise``); a neighbour-list overflow in the first
-    rollout grows the initial list and compiles again, a failed rollout stops the fit."""
+def ready(problem: Problem):
+    """(problem, value_and_grad, its value at θ0): the first rollout, with the initial
+    neighbour list grown (and compiled again) while it overflows; a failed rollout raises."""
     theta = jnp.clip(jnp.asarray(problem.theta0, float), problem.lower, problem.upper)
     for _ in range(runner.MAX_REGROW + 1):
         vg = value_and_grad_fn(problem)
         try:
             first = vg(theta)
             _check_diag(first[0][1][1], theta, problem)
-            break
+            return problem, vg, first
         except NeighborOverflow:
             problem = grow(problem)
-    else:
-        raise CalibrationError("the neighbour list kept overflowing; raise [neighbors] capacity_multiplier")
-    out = minimise(vg, theta, problem.lower, problem.upper,
-                   value_fn=lambda th, p, s: loss(problem, th, p, s)[0], args=(problem.params, problem.state),
-                   values=problem.values, check=lambda aux, th: _check_diag(aux[1], th, problem),
-                   optimizer=optimizer, learning_rate=learning_rate, steps=steps, ftol=ftol, gtol=gtol,
-                   loss_tol=loss_tol, patience=patience, progress=progress, log=log, first=first)
+    raise CalibrationError("the neighbour list kept overflowing; raise [neighbors] capacity_multiplier")
+
+
+def fit(problem: Problem, optimizer: str = "adam", learning_rate: float = 0.1, steps: int = 40,
+        ftol: float = 1e-4, gtol: float = 1e-6, loss_tol: float = 1e-8, patience: int = 3,
+        progress: bool = True, log=None, prepared=None) -> FitResult:
+    """Fit the problem's parameters (``minimise``) from ``ready(problem)`` (or ``prepared``,
+    its result); a failed rollout stops the fit with the parameters it was run at."""
+    problem, vg, first = prepared or ready(problem)
+    theta = jnp.clip(jnp.asarray(problem.theta0, float), problem.lower, problem.upper)
+    try:
+        out = _fit_loop(problem, vg, first, theta, optimizer, learning_rate, steps, ftol, gtol, loss_tol,
+                        patience, progress, log)
+    except NeighborOverflow:
+        raise CalibrationError("the neighbour list overflowed during the fit (the bed packed more densely than "
+                               "at the start); raise [neighbors] capacity_multiplier") from None
     return FitResult(theta=out["theta"], values=out["values"], initial=problem.values(problem.theta0),
                      history=out["history"], converged=out["converged"], reason=out["reason"],
                      wall_time_s=out["wall_time_s"], observable_initial=np.asarray(out["aux0"][0]),
                      observable_final=np.asarray(out["aux_best"][0]), problem=problem)
+
+
+def _fit_loop(problem, vg, first, theta, optimizer, learning_rate, steps, ftol, gtol, loss_tol, patience,
+              progress, log):
+    return minimise(vg, theta, problem.lower, problem.upper,
+                   value_fn=lambda th, p, s: loss(problem, th, p, s)[0], args=(problem.params, problem.state),
+                   values=problem.values, check=lambda aux, th: _check_diag(aux[1], th, problem),
+                   optimizer=optimizer, learning_rate=learning_rate, steps=steps, ftol=ftol, gtol=gtol,
+                   loss_tol=loss_tol, patience=patience, progress=progress, log=log, first=first)
 
 
 # --------------------------------------------------------------------------- set-up
@@ -675,9 +702,17 @@ def prepare(setup, start: float):
     if start <= float(setup.state.time):
         return setup
     every = setup.sample_every
-    t = every * math.ceil(start / every - 1e-9)
-    res = runner.run(setup.scene, setup.params, setup.state, t, sample_every=every, progress=False,
-                     keep_samples=False, log=None)
+    k = round(start / every)
+    if abs(k * every - start) > 1e-9 * max(start, every):
+        raise CalibrationError(f"start = {start}: allowed a multiple of the sample interval {every:g} s "
+                               f"(e.g. {k * every:g})")
+    from .inlet import InletBlocked
+
+    try:
+        res = runner.run(setup.scene, setup.params, setup.state, k * every, sample_every=every, progress=False,
+                         keep_samples=False, log=None)
+    except (runner.SimulationUnstable, InletBlocked) as e:
+        raise CalibrationError(f"the run up to start = {start} s did not go through: {e}") from None
     return dataclasses.replace(setup, state=res.state)
 
 
@@ -703,13 +738,18 @@ def problem_from_setups(setups, groups, *, initial=None, bounds=None, observable
     for g in groups:
         scene_v = [current_value(s0.params, n) for n in g]
         # a tie keeps the scene's ratios unless initial values are given for its members
+        for n in g:
+            if n in initial and not (isinstance(initial[n], (int, float)) and not isinstance(initial[n], bool)
+                                     and math.isfinite(initial[n]) and initial[n] > 0):
+                raise CalibrationError(f"initial.{n} = {initial[n]!r}: allowed a number > 0")
         v0 = float(initial[g[0]]) if g[0] in initial else scene_v[0]
         ratios.append(tuple((float(initial[n]) / v0 if n in initial else sv / scene_v[0]) for n, sv in zip(g, scene_v)))
         if any(n in bounds for n in g[1:]):
             raise CalibrationError(f"bounds: give the bounds of tie {list(g)} on its first name, '{g[0]}' "
                                    "(the others keep their ratio to it)")
         b = bounds.get(g[0])
-        cap = PARAMETERS[g[0]][2]
+        caps = [PARAMETERS[n][2] / r for n, r in zip(g, ratios[-1]) if PARAMETERS[n][2] is not None]
+        cap = min(caps) if caps else None  # a tied restitution keeps every member ≤ 1
         if b is None:
             b = [v0 / 10.0, v0 * 10.0 if cap is None else min(cap, v0 * 10.0)]
         if (not isinstance(b, (list, tuple)) or len(b) != 2
@@ -882,6 +922,11 @@ def _check_config(c: dict) -> None:
             raise CalibrationError(f"calibrate.{k} = {c[k]!r}: allowed ({max(lo, 0):g}, {hi:g})")
     if "steps" in c and not 0 <= c["steps"] <= 100000:
         raise CalibrationError(f"calibrate.steps = {c['steps']}: allowed 0..100000")
+    for k, choices in (("optimizer", OPTIMIZERS), ("observable", OBSERVABLES)):
+        if k in c and c[k] not in choices:
+            raise CalibrationError(f"calibrate.{k} = '{c[k]}'{_suggest(c[k], choices)}: allowed {', '.join(choices)}")
+    if "check_steps" in c and not all(0 < h < 1 for h in c["check_steps"]):
+        raise CalibrationError(f"calibrate.check_steps = {c['check_steps']}: allowed steps in (0, 1) (in log p)")
 
 
 def scene_factory(raw0: dict, base: Path = Path("."), every: float | None = None, source: str = "scene"):
@@ -891,6 +936,9 @@ def scene_factory(raw0: dict, base: Path = Path("."), every: float | None = None
     from . import scenefile
 
     def make(seed, dt):
+        if seed and not raw0.get("particle_blocks") and "inlet" not in raw0:
+            raise CalibrationError(f"seeds > 1: {source} has no [[particle_blocks]] or [inlet], whose seeds make "
+                                   "the ensemble's packings; use seeds = 1")
         raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw0.items()}
         raw["particle_blocks"] = [dict(b, seed=b.get("seed", 0) + seed) for b in raw0.get("particle_blocks", [])]
         if not raw["particle_blocks"]:
@@ -939,6 +987,9 @@ def setup_factory(c: dict, base: Path):
         raise CalibrationError(f"calibrate.preset = '{name}'{_suggest(name, presets.PRESETS)}: "
                                f"allowed {', '.join(presets.PRESETS)}")
     opts = dict(c.get("options", {}))
+    if "discharge" in name:
+        raise CalibrationError(f"calibrate.preset = '{name}': discharges are not calibrated yet (their bed is made "
+                               "by a separate settling run); use a fill preset or a scene file")
 
     def make(seed, dt):
         kw = dict(opts)

@@ -171,6 +171,7 @@ def cmd_calibrate(args) -> int:
     c = cal.load_config(cfg_path)
     if args.steps is not None:
         c["steps"] = args.steps
+        cal._check_config(c)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -183,14 +184,15 @@ def cmd_calibrate(args) -> int:
     if spc < 20:
         print(f"warning: at the stiffest bounds a collision lasts only {spc:.3g} steps (stable, but coarse); "
               "a lower upper bound on the stiffness or a smaller [scene] dt resolves it better", file=sys.stderr)
-    vg = cal.value_and_grad_fn(prob)
+    prepared = cal.ready(prob)  # the first rollout (neighbour list grown if it overflows)
+    prob, vg = prepared[0], prepared[1]
     check = cal.gradient_check(prob, rel_steps=tuple(c.get("check_steps", (1e-2, 1e-5))), vg=vg)
     for r in check:
         print(f"gradient check {r['parameter']}: autodiff {r['autodiff']:.6g}, central difference "
               f"(h = {r['h']:g} in log p) {r['central']:.6g}, relative error {r['rel_error']:.2e}", file=sys.stderr)
     res = cal.fit(prob, optimizer=c.get("optimizer", "adam"), learning_rate=c.get("learning_rate", 0.1),
                   steps=c.get("steps", 40), ftol=c.get("ftol", 1e-4), gtol=c.get("gtol", 1e-6),
-                  progress=not args.no_progress)
+                  progress=not args.no_progress, prepared=prepared)
     d = cal.result_dict(res, check)
     d["wall_time_s"] = time.perf_counter() - t0
     d["config"] = c

@@ -43,7 +43,10 @@ def test_ties_keep_the_scene_ratio_and_kt_follows_kn(settled):
     assert v["wall_contact.kn"] == pytest.approx(0.7 * KN_PW, rel=1e-12)
     p = cal.set_parameters(settled.params, {"contact.kn": 2 * KN_PP})
     assert float(p.pp.kt / p.pp.kn) == pytest.approx(2.5740e3 / KN_PP, rel=1e-12)
-    assert float(p.pp.damping) == float(settled.params.pp.damping)  # ζ held: e unchanged
+    # ζ held, so e is unchanged and η_n = 2ζ√(k m) grows as √k
+    assert float(cal.law_value(p.pp, "restitution")) == pytest.approx(0.5, rel=1e-12)
+    m = jnp.asarray(1e-4)
+    assert float(p.pp.eta_n(m) / settled.params.pp.eta_n(m)) == pytest.approx(2**0.5, rel=1e-12)
     assert float(p.pw.kn) == pytest.approx(KN_PW)  # the other law untouched
 
 
@@ -74,6 +77,39 @@ def test_twin_recovers_tied_stiffness_from_three_times_too_stiff(make):
     assert res.values["wall_contact.kn"] == pytest.approx(KN_PW, rel=0.05)
     assert res.loss[0] > 1e-3 and min(res.loss) < 1e-3 * res.loss[0]
     assert len(res.history) >= 3 and all("gradient" in h and "wall_time_s" in h for h in res.history)
+
+
+def test_lbfgs_recovers_tied_stiffness(make):
+    prob = cal.build_problem(make, groups=TIED, observable="walls", window=(0.15, 0.16), start=0.15,
+                             bounds={"contact.kn": [2e2, 2e4]})
+    prob = twin(prob, prob.theta0).replace(theta0=prob.theta0 + np.log(0.4))
+    res = cal.fit(prob, optimizer="lbfgs", steps=12, progress=False)
+    assert res.values["contact.kn"] == pytest.approx(KN_PP, rel=0.01)
+    assert res.converged and len(res.history) <= 13
+
+
+def test_cd_profile_on_a_filling_silo():
+    """The silo's hopper walls and gate (30 bins along C→D) through an inlet fill."""
+    make = cal.setup_factory({"scene": "silo-fill-small"}, Path("."))
+    prob = cal.build_problem(make, groups=TIED, observable="cd-profile", window=(0.3, 0.34))
+    assert len(prob.observable.labels) == 30 and prob.scene.has_inlet
+    obs, P, diag = jax.jit(lambda th: cal.simulate(prob, th))(jnp.asarray(prob.theta0))
+    assert int(diag["fail_code"]) == 0 and obs.shape == (30,)
+    assert float(jnp.max(obs)) > 0  # discs have reached the hopper by 0.3 s
+
+
+def test_csv_time_series_target_unsorted_and_per_bin_coverage(make, tmp_path):
+    f = tmp_path / "t.csv"
+    times = 0.15 + 0.002 * np.arange(0, 6)
+    rows = [f"{t:.3f},{b},{100 + b + 1000 * (t - 0.15):.6f}" for t in times[::-1] for b in range(8)]
+    f.write_text("time,bin,pressure\n" + "\n".join(rows) + "\n")
+    prob = cal.build_problem(make, groups=TIED, observable="segments", bins=[0, 5], window=(0.15, 0.16),
+                             target=cal.read_target(f, 8), start=0.15)
+    np.testing.assert_allclose(prob.target[:, 1], 105 + 1000 * (prob.sample_times[:5] - 0.15), rtol=1e-9)
+    f.write_text("time,bin,pressure\n" + "\n".join(r for r in rows if not r.startswith("0.160,5")) + "\n")
+    with pytest.raises(cal.CalibrationError, match="on sensor bin 5, not the window"):
+        cal.build_problem(make, groups=TIED, observable="segments", bins=[0, 5], window=(0.15, 0.16),
+                          target=cal.read_target(f, 8), start=0.15)
 
 
 def test_ensemble_observable_is_the_mean_of_its_members(make):
@@ -178,13 +214,14 @@ def test_cli_round_trip_recovers_kn_from_a_run(tmp_path, capsys):
     cfg = _config(tmp_path, target=str(tmp_path / "target.h5"), observable="walls", start=0.15,
                   window=[0.15, 0.16], parameters=["contact.kn", "wall_contact.kn"],
                   tie=[["contact.kn", "wall_contact.kn"]], initial={"contact.kn": 0.3 * KN_PP},
-                  bounds={"contact.kn": [2e2, 2e4]}, steps=30)
+                  bounds={"contact.kn": [2e2, 2e4]}, steps=40)
     assert main(["calibrate", str(cfg), "-o", str(tmp_path / "out"), "--no-progress"]) == 0
     d = json.loads((tmp_path / "out" / "result.json").read_text())
     assert d["parameters"]["contact.kn"] == pytest.approx(KN_PP, rel=0.05)
     assert d["parameters"]["wall_contact.kn"] == pytest.approx(KN_PW, rel=0.05)
     assert d["initial"]["contact.kn"] == pytest.approx(0.3 * KN_PP)
     assert d["loss"][0] > 1e-2 and min(d["loss"]) < 1e-4
-    assert d["gradient_check"] and all(np.isfinite(r["autodiff"]) for r in d["gradient_check"])
-    assert isinstance(d["converged"], bool) and d["wall_time_s"] > 0
+    local = [r for r in d["gradient_check"] if r["h"] == 1e-5]
+    assert local and all(r["rel_error"] < 1e-4 for r in local), d["gradient_check"]
+    assert d["converged"] is True and d["wall_time_s"] > 0
     assert (tmp_path / "out" / "calibration.png").stat().st_size > 10_000

@@ -21,10 +21,13 @@ def test_calibrate_stiffness_quick(tmp_path):
     assert hon[("settled 3 ms", 1, 1e-2)]["rel_error"] < 1e-3
     assert hon[("settled 30 ms", 1, 1e-2)]["rel_error"] > hon[("settled 3 ms", 1, 1e-2)]["rel_error"]
     assert hon[("settled 30 ms", 2, 1e-2)]["rel_error"] < hon[("settled 30 ms", 1, 1e-2)]["rel_error"]
-    # the landscape has its minimum at k* on every window
+    # on these windows the loss falls all the way to k* and rises all the way after it (one
+    # basin over a factor of 3 each side), and is not flat there
     f = s["landscape"]["factors"]
     for name, L in s["landscape"]["loss"].items():
-        assert abs(f[L.index(min(L))] - 1.0) < 1e-9, (name, L)
+        i = f.index(1.0)
+        assert all(a > b for a, b in zip(L[:i], L[1:i + 1])) and all(a < b for a, b in zip(L[i:], L[i + 1:])), (name, L)
+        assert min(L[i - 1], L[i + 1]) > 1e-4, (name, L)
     # checkpointing per sample: memory nearly flat in steps, without it linear
     mem = {(r["steps"], r["checkpoint"]): r["temp_MiB"] for r in s["memory"]}
     (n1, _), (n2, _) = sorted(mem)[0], sorted(mem)[-1]
