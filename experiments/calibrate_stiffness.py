@@ -176,6 +176,31 @@ def twins(make, window, start, starts, steps, lr):
     return rows
 
 
+def identifiability(make, window, start, factors):
+    """The loss over (pair k_n / k*, wall k_n / k*) on the settled bin's window, target at k*."""
+    prob = twin(problem(make, SEPARATE, window, start), [math.log(KN_PP), math.log(KN_PW)])
+    f = cal.loss_fn(prob)
+    L = [[float(f(jnp.asarray([math.log(KN_PP * a), math.log(KN_PW * b)]))) for b in factors] for a in factors]
+    return {"factors": list(map(float, factors)), "loss": L}
+
+
+def identifiability_figure(out: Path, ident):
+    from silojax.plot import _mpl
+
+    plt, _, _ = _mpl()
+    f = np.asarray(ident["factors"])
+    L = np.log10(np.maximum(np.asarray(ident["loss"]), 1e-12))
+    fig, ax = plt.subplots(figsize=(5.8, 4.8))
+    cs = ax.contourf(f, f, L.T, levels=20, cmap="viridis")
+    fig.colorbar(cs, ax=ax, label="log10 loss")
+    ax.plot([1], [1], "w*", ms=12)
+    ax.set(xscale="log", yscale="log", xlabel="pair k_n / k_n*", ylabel="wall k_n / k_n*",
+           title="loss over pair and wall stiffness (settled bin)")
+    fig.tight_layout()
+    fig.savefig(out / "identifiability.png", dpi=120)
+    plt.close(fig)
+
+
 # --------------------------------------------------------------------------- 4b: a filling silo
 def fill_scene(count: int, width: float, height: float, rate: float, t_end: float, every: float) -> dict:
     """A small silo (45° hopper, gate closed) filled through a band at the top (``fast``
@@ -383,8 +408,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a 40-disc bin, few windows (about a minute)")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--parts", default="bin,fill,air",
-                    help="comma list of bin (sections 1-4 on the bin), fill (a filling silo), air (the ALE step); "
+    ap.add_argument("--parts", default="bin,ident,fill,air",
+                    help="comma list of bin (sections 1-4 on the bin), ident (the loss over pair and wall k_n), "
+                         "fill (a filling silo), air (the ALE step); "
                          "parts not run keep their results from an earlier summary.json")
     a = ap.parse_args(argv)
     parts = set(a.parts.split(","))
@@ -438,6 +464,12 @@ def main(argv=None):
         tw = twins(make, win_fit, settle, starts, fit_steps, 0.1)
         summary.update(dt=problem(make, TIED, win_fit, settle).scene.dt, honesty=hon,
                        landscape={"factors": list(map(float, factors)), "loss": land}, memory=mem, cost=cst, twins=tw)
+    if "ident" in parts:
+        print("identifiability of pair and wall k_n")
+        make = cal.scene_factory(scene(count, width, every, t_end), Path("."), source="calibration bin")
+        summary["identifiability"] = identifiability(make, (settle, settle + 0.01), settle,
+                                                     np.geomspace(1 / 3, 3, 5 if a.quick else 11))
+        identifiability_figure(out, summary["identifiability"])
     if "fill" in parts:
         print("a filling silo")
         summary["fill"] = fill_twin(fill, fill_win, (0.5, 2.0) if not a.quick else (2.0,), 20, fill_checks)
