@@ -243,6 +243,41 @@ def fill_twin(raw: dict, window, starts, steps, check_windows):
     return {"honesty": rows, "fits": fits, "count": raw["inlet"]["count"], "window": list(window)}
 
 
+# --------------------------------------------------------------------------- 4c: a discharge
+def discharge_twin(n: int, window, checks, starts, steps):
+    """Hopper-wall pressure of a discharge (``thesis-discharge``, ``fast``, 45°, varied, the
+    bed settled with k*): the gradient through the discharge from the gate's opening and
+    through truncated windows against central differences, and twin fits on ``window``."""
+    opts = {"angle": 45.0, "mode": "varied", "outlet": 0.06, "n": n, "variant": "fast",
+            "t_end": window[1] + 0.05, "bed_cache": "results/calibrate_stiffness/beds"}
+    make = cal.preset_factory("thesis-discharge", opts, every=0.01)
+    walls = ["left hopper", "right hopper"]
+    rows, fits = [], []
+    bounds = {"contact.kn": [KN_PP / 20, KN_PP * 5]}
+    for label, (win, start) in checks.items():
+        t0 = time.perf_counter()
+        prob = cal.build_problem(make, groups=TIED, observable="walls", walls=walls, window=win, start=start,
+                                 bounds=bounds)
+        prob = twin(prob, [math.log(KN_PP)]).replace(theta0=np.asarray([math.log(0.7 * KN_PP)]))
+        for r in cal.gradient_check(prob, rel_steps=(1e-2, 1e-5)):
+            rows.append(dict(r, case=label, horizon=win[1] - (start or 0.0), seeds=1))
+        print(f"  discharge honesty {label}: {time.perf_counter() - t0:.1f} s "
+              + ", ".join(f"h={r['h']:g} {r['rel_error']:.2e}" for r in rows[-2:]))
+    prob = cal.build_problem(make, groups=TIED, observable="walls", walls=walls, window=window, start=window[0],
+                             bounds=bounds)
+    prob = twin(prob, [math.log(KN_PP)])
+    f = cal.loss_fn(prob)
+    land = {float(a): float(f(jnp.asarray([math.log(a * KN_PP)]))) for a in np.geomspace(1 / 3, 3, 7)}
+    for st in starts:
+        res = cal.fit(prob.replace(theta0=np.asarray([math.log(st * KN_PP)])), steps=steps, progress=False)
+        e = res.values["contact.kn"] / KN_PP - 1
+        fits.append({"start": st, "fitted": res.values, "error": e, "iterations": len(res.history) - 1,
+                     "wall_time_s": res.wall_time_s, "loss": res.loss, "reason": res.reason})
+        print(f"  discharge twin from {st}×: k_n {res.values['contact.kn']:.5g} ({100 * e:+.2f} %), "
+              f"{len(res.history) - 1} iterations, {res.wall_time_s:.1f} s")
+    return {"honesty": rows, "fits": fits, "landscape": land, "n": n, "window": list(window)}
+
+
 # --------------------------------------------------------------------------- 5: ALE
 def air_twin(n_steps: int, starts=(0.7, 1.4), steps: int = 20):
     """Twin fits through the ALE air–particle step: the mean hopper-wall air pressure after each
@@ -374,7 +409,8 @@ def markdown(summary) -> str:
     lines += ["", "## Memory of the reverse pass", "", "| steps | checkpoint per sample | temporaries (MiB) |",
               "|---|---|---|"]
     lines += [f"| {r['steps']} | {r['checkpoint']} | {r['temp_MiB']:.1f} |" for r in summary["memory"]]
-    c = summary["cost"]
+    c = summary["cost"] or {"steps": 0, "forward_s": math.nan, "gradient_s": math.nan, "ratio": math.nan,
+                            "gradient_no_checkpoint_s": math.nan, "ratio_no_checkpoint": math.nan}
     lines += ["", f"Cost over {c['steps']} steps: forward {c['forward_s']:.3g} s; value and gradient "
               f"{c['gradient_s']:.3g} s ({c['ratio']:.2f}× a forward run) with a checkpoint per sample, "
               f"{c['gradient_no_checkpoint_s']:.3g} s ({c['ratio_no_checkpoint']:.2f}×) without.", "", "## Twin fits", "",
@@ -394,6 +430,18 @@ def markdown(summary) -> str:
                   "| start (× k*) | fitted k_n | error | iterations | wall time (s) |", "|---|---|---|---|---|"]
         lines += [f"| {r['start']:g} | {r['fitted']['contact.kn']:.5g} | {100 * r['error']:+.2f} % | "
                   f"{r['iterations']} | {r['wall_time_s']:.1f} |" for r in fl["fits"]]
+    dc = summary.get("discharge")
+    if dc:
+        lines += ["", f"## A discharge ({dc['n']} discs, 45°, fast, varied; hopper walls)", "",
+                  "| case | h (log k) | autodiff | central | rel. error |", "|---|---|---|---|---|"]
+        lines += [f"| {r['case']} | {r['h']:g} | {r['autodiff']:.5g} | {r['central']:.5g} | {r['rel_error']:.2e} |"
+                  for r in dc["honesty"]]
+        lines += ["", "Loss along k_n / k* on the window: " + ", ".join(f"{k:.2f}: {v:.3g}" for k, v in
+                                                                      dc["landscape"].items()), "",
+                  f"Twin fits, window {dc['window']} s (truncated at its start):", "",
+                  "| start (× k*) | fitted k_n | error | iterations | wall time (s) |", "|---|---|---|---|---|"]
+        lines += [f"| {r['start']:g} | {r['fitted']['contact.kn']:.5g} | {100 * r['error']:+.2f} % | "
+                  f"{r['iterations']} | {r['wall_time_s']:.1f} |" for r in dc["fits"]]
     lines += ["", "## Twin fits through the ALE air step (mean hopper-wall air pressure per step)", "",
               "| parameter | true | start | fitted | error | iterations | s per iteration / forward | "
               "gradient (autodiff / central, h = 1e-2) |", "|---|---|---|---|---|---|---|---|"]
@@ -410,7 +458,7 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     ap.add_argument("--parts", default="bin,ident,fill,air",
                     help="comma list of bin (sections 1-4 on the bin), ident (the loss over pair and wall k_n), "
-                         "fill (a filling silo), air (the ALE step); "
+                         "fill (a filling silo), discharge (full-size silo, few discs), air (the ALE step); "
                          "parts not run keep their results from an earlier summary.json")
     a = ap.parse_args(argv)
     parts = set(a.parts.split(","))
@@ -456,9 +504,11 @@ def main(argv=None):
         print("memory and cost")
         mem = memory(make, settle, lengths)
         win_fit = (settle, settle + 0.01)
-        cst = cost(problem(make, TIED, win_fit, settle))
-        print(f"  forward {cst['forward_s']:.3g} s, gradient {cst['gradient_s']:.3g} s ({cst['ratio']:.2f}×), "
-              f"without checkpoint {cst['gradient_no_checkpoint_s']:.3g} s ({cst['ratio_no_checkpoint']:.2f}×)")
+        cst = None
+        if not a.quick:  # timings are for the full run; the quick one is for the tests
+            cst = cost(problem(make, TIED, win_fit, settle))
+            print(f"  forward {cst['forward_s']:.3g} s, gradient {cst['gradient_s']:.3g} s ({cst['ratio']:.2f}×), "
+                  f"without checkpoint {cst['gradient_no_checkpoint_s']:.3g} s ({cst['ratio_no_checkpoint']:.2f}×)")
         print("twin fits on the settled bin")
         starts = list(twin_starts) + ([(0.3, 3.0), (3.0, 0.3)] if not a.quick else [])
         tw = twins(make, win_fit, settle, starts, fit_steps, 0.1)
@@ -473,6 +523,13 @@ def main(argv=None):
     if "fill" in parts:
         print("a filling silo")
         summary["fill"] = fill_twin(fill, fill_win, (0.5, 2.0) if not a.quick else (2.0,), 20, fill_checks)
+    if "discharge" in parts:
+        print("a discharge")
+        dn, dwin = (150, (0.2, 0.24)) if a.quick else (600, (0.4, 0.44))
+        summary["discharge"] = discharge_twin(
+            dn, dwin, {f"discharge, whole {dwin[1]:g} s": (dwin, None),
+                       f"discharge, truncated {1e3 * (dwin[1] - dwin[0]):g} ms": (dwin, dwin[0])},
+            (0.5, 2.0), 20)
     if "air" in parts:
         print("twin fits through the ALE air step")
         summary["air"] = air_twin(4 if a.quick else 8, starts=(0.7,) if a.quick else (0.5, 2.0),

@@ -987,9 +987,13 @@ def setup_factory(c: dict, base: Path):
         raise CalibrationError(f"calibrate.preset = '{name}'{_suggest(name, presets.PRESETS)}: "
                                f"allowed {', '.join(presets.PRESETS)}")
     opts = dict(c.get("options", {}))
-    if "discharge" in name:
-        raise CalibrationError(f"calibrate.preset = '{name}': discharges are not calibrated yet (their bed is made "
-                               "by a separate settling run); use a fill preset or a scene file")
+    return preset_factory(name, opts, every)
+
+
+def preset_factory(name: str, opts: dict, every: float | None = None):
+    """make_setup(seed_offset, dt) for a preset; a discharge starts from its settled bed
+    (made once with the preset's own parameters, cached as ``silojax run`` caches it)."""
+    from . import presets
 
     def make(seed, dt):
         kw = dict(opts)
@@ -999,7 +1003,10 @@ def setup_factory(c: dict, base: Path):
         if dt is not None:
             kw["dt"] = dt
         try:
-            return presets.PRESETS[name]["build"](**kw)
+            s = presets.PRESETS[name]["build"](**kw)
+            if hasattr(s, "make_bed"):
+                s = dataclasses.replace(s, state=s.make_bed(progress=False, log=None))
+            return s
         except (TypeError, ValueError) as e:
             raise CalibrationError(f"preset {name}: {e}") from None
     return make

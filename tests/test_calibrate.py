@@ -98,6 +98,16 @@ def test_cd_profile_on_a_filling_silo():
     assert float(jnp.max(obs)) > 0  # discs have reached the hopper by 0.3 s
 
 
+def test_a_fill_preset_calibrates_on_its_hopper_walls():
+    make = cal.setup_factory({"preset": "thesis-fill", "options": {"n": 40, "variant": "fast", "t_end": 0.5,
+                                                                  "rate": 172.0}, "every": 0.01}, Path("."))
+    prob = cal.build_problem(make, groups=TIED, observable="walls", walls=["gate"], window=(0.0, 0.02))
+    assert prob.scene.has_inlet and prob.observable.labels == ("gate",) and prob.steps_per_sample > 1
+    assert prob.values(prob.theta0)["contact.kn"] == pytest.approx(KN_PP, rel=1e-4)  # `fast`: Table 4.1 / 10
+    with pytest.raises(cal.CalibrationError, match="allowed thesis-fill, thesis-discharge"):
+        cal.setup_factory({"preset": "thesis-fil"}, Path("."))
+
+
 def test_csv_time_series_target_unsorted_and_per_bin_coverage(make, tmp_path):
     f = tmp_path / "t.csv"
     times = 0.15 + 0.002 * np.arange(0, 6)
