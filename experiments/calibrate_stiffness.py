@@ -216,31 +216,43 @@ def fill_scene(count: int, width: float, height: float, rate: float, t_end: floa
     }
 
 
-def fill_twin(raw: dict, window, starts, steps, check_windows):
-    """Hopper walls and gate (``cd-profile``) of a filling silo: the gradient through the whole
-    fill and through a truncated window against central differences, and twin fits."""
-    make = cal.scene_factory(raw, Path("."), source="calibration fill")
+def silo_twin(label: str, make, obs: dict, window, check_windows, starts, steps, landscape=None) -> dict:
+    """Tied k_n on a silo's walls (``obs``: observable keywords): the gradient against central
+    differences on ``check_windows`` (name -> (window, start)), the loss along k_n at
+    ``landscape`` × k* (optional), and twin fits from ``starts`` × k* on ``window``, truncated
+    at its start."""
     rows, fits = [], []
-    for label, (win, start) in check_windows.items():
+    bounds = {"contact.kn": [KN_PP / 20, KN_PP * 5]}
+    for name, (win, start) in check_windows.items():
         t0 = time.perf_counter()
-        prob = cal.build_problem(make, groups=TIED, observable="cd-profile", window=win, start=start,
-                                 bounds={"contact.kn": [KN_PP / 20, KN_PP * 5]})
+        prob = cal.build_problem(make, groups=TIED, window=win, start=start, bounds=bounds, **obs)
         prob = twin(prob, [math.log(KN_PP)]).replace(theta0=np.asarray([math.log(0.7 * KN_PP)]))
         for r in cal.gradient_check(prob, rel_steps=(1e-2, 1e-5)):
-            rows.append(dict(r, case=label, horizon=win[1] - (start or 0.0), seeds=1))
-        print(f"  fill honesty {label}: {time.perf_counter() - t0:.1f} s "
+            rows.append(dict(r, case=name, horizon=win[1] - (start or 0.0), seeds=1))
+        print(f"  {label} honesty {name}: {time.perf_counter() - t0:.1f} s "
               + ", ".join(f"h={r['h']:g} {r['rel_error']:.2e}" for r in rows[-2:]))
-    prob = cal.build_problem(make, groups=TIED, observable="cd-profile", window=window, start=window[0],
-                             bounds={"contact.kn": [KN_PP / 20, KN_PP * 5]})
-    prob = twin(prob, [math.log(KN_PP)])
+    prob = twin(cal.build_problem(make, groups=TIED, window=window, start=window[0], bounds=bounds, **obs),
+                [math.log(KN_PP)])
+    out = {"honesty": rows, "fits": fits, "window": list(window)}
+    if landscape is not None:
+        f = cal.loss_fn(prob)
+        out["landscape"] = {float(a): float(f(jnp.asarray([math.log(a * KN_PP)]))) for a in landscape}
     for st in starts:
         res = cal.fit(prob.replace(theta0=np.asarray([math.log(st * KN_PP)])), steps=steps, progress=False)
         e = res.values["contact.kn"] / KN_PP - 1
         fits.append({"start": st, "fitted": res.values, "error": e, "iterations": len(res.history) - 1,
                      "wall_time_s": res.wall_time_s, "loss": res.loss, "reason": res.reason})
-        print(f"  fill twin from {st}×: k_n {res.values['contact.kn']:.5g} ({100 * e:+.2f} %), "
+        print(f"  {label} twin from {st}×: k_n {res.values['contact.kn']:.5g} ({100 * e:+.2f} %), "
               f"{len(res.history) - 1} iterations, {res.wall_time_s:.1f} s")
-    return {"honesty": rows, "fits": fits, "count": raw["inlet"]["count"], "window": list(window)}
+    return out
+
+
+def fill_twin(raw: dict, window, starts, steps, check_windows):
+    """Hopper walls and gate (``cd-profile``) of a filling silo: the gradient through the whole
+    fill and through a truncated window, and twin fits (``silo_twin``)."""
+    make = cal.scene_factory(raw, Path("."), source="calibration fill")
+    out = silo_twin("fill", make, {"observable": "cd-profile"}, window, check_windows, starts, steps)
+    return dict(out, count=raw["inlet"]["count"])
 
 
 # --------------------------------------------------------------------------- 4c: a discharge
@@ -251,31 +263,9 @@ def discharge_twin(n: int, window, checks, starts, steps):
     opts = {"angle": 45.0, "mode": "varied", "outlet": 0.06, "n": n, "variant": "fast",
             "t_end": window[1] + 0.05, "bed_cache": "results/calibrate_stiffness/beds"}
     make = cal.preset_factory("thesis-discharge", opts, every=0.01)
-    walls = ["left hopper", "right hopper"]
-    rows, fits = [], []
-    bounds = {"contact.kn": [KN_PP / 20, KN_PP * 5]}
-    for label, (win, start) in checks.items():
-        t0 = time.perf_counter()
-        prob = cal.build_problem(make, groups=TIED, observable="walls", walls=walls, window=win, start=start,
-                                 bounds=bounds)
-        prob = twin(prob, [math.log(KN_PP)]).replace(theta0=np.asarray([math.log(0.7 * KN_PP)]))
-        for r in cal.gradient_check(prob, rel_steps=(1e-2, 1e-5)):
-            rows.append(dict(r, case=label, horizon=win[1] - (start or 0.0), seeds=1))
-        print(f"  discharge honesty {label}: {time.perf_counter() - t0:.1f} s "
-              + ", ".join(f"h={r['h']:g} {r['rel_error']:.2e}" for r in rows[-2:]))
-    prob = cal.build_problem(make, groups=TIED, observable="walls", walls=walls, window=window, start=window[0],
-                             bounds=bounds)
-    prob = twin(prob, [math.log(KN_PP)])
-    f = cal.loss_fn(prob)
-    land = {float(a): float(f(jnp.asarray([math.log(a * KN_PP)]))) for a in np.geomspace(1 / 3, 3, 7)}
-    for st in starts:
-        res = cal.fit(prob.replace(theta0=np.asarray([math.log(st * KN_PP)])), steps=steps, progress=False)
-        e = res.values["contact.kn"] / KN_PP - 1
-        fits.append({"start": st, "fitted": res.values, "error": e, "iterations": len(res.history) - 1,
-                     "wall_time_s": res.wall_time_s, "loss": res.loss, "reason": res.reason})
-        print(f"  discharge twin from {st}×: k_n {res.values['contact.kn']:.5g} ({100 * e:+.2f} %), "
-              f"{len(res.history) - 1} iterations, {res.wall_time_s:.1f} s")
-    return {"honesty": rows, "fits": fits, "landscape": land, "n": n, "window": list(window)}
+    obs = {"observable": "walls", "walls": ["left hopper", "right hopper"]}
+    out = silo_twin("discharge", make, obs, window, checks, starts, steps, landscape=np.geomspace(1 / 3, 3, 7))
+    return dict(out, n=n)
 
 
 # --------------------------------------------------------------------------- 5: ALE
@@ -284,21 +274,11 @@ def air_twin(n_steps: int, starts=(0.7, 1.4), steps: int = 20):
     of ``n_steps`` steps (one mesh, no remesh), target at the default inflow speed and wall-
     repulsion stiffness; fit each from ``starts`` × its true value, the other held. A disc
     starts inside the left hopper wall's repulsion range, so the stiffness acts at once."""
-    from silojax.fluid import coupled, mesh as fm
+    from silojax.fluid import coupled
+    from silojax.fluid.scene import near_wall
 
-    r = 0.005
-    pts, tags = fm.silo_outline()
-    a, b = pts[5], pts[0]
-    t = (b - a) / np.linalg.norm(b - a)
-    nrm = np.array([t[1], -t[0]])
-    nrm = nrm if np.dot(nrm, [0.2, 0.6] - 0.5 * (a + b)) > 0 else -nrm
-    X0 = 0.5 * (a + b) + nrm * (r + 0.5 * coupled.AirParams().force_range - 1e-5)
-    dom = fm.silo(holes=[(X0[0], X0[1], r)], h=0.06, h_hole=0.003)
-    walls = [k for k, g in enumerate(tags) if g in fm.WALLS]
-    seg = (pts[walls], pts[[(k + 1) % len(pts) for k in walls]])
-    prob = coupled.Problem(dom, np.full(1, r), dt=1e-3, walls=fm.WALLS, wall_segments=seg, substeps=10)
-    prm0 = coupled.AirParams()
-    s0 = coupled.initial_state(prob, prm0)
+    prob, prm0, s0 = near_wall()
+    dom = prob.domain
     true = {"inflow": prm0.inflow, "stiffness_pw": prm0.stiffness_pw}
 
     def curve(name, theta):

@@ -607,8 +607,11 @@ def fit(problem: Problem, optimizer: str = "adam", learning_rate: float = 0.1, s
     problem, vg, first = prepared or ready(problem)
     theta = jnp.clip(jnp.asarray(problem.theta0, float), problem.lower, problem.upper)
     try:
-        out = _fit_loop(problem, vg, first, theta, optimizer, learning_rate, steps, ftol, gtol, loss_tol,
-                        patience, progress, log)
+        out = minimise(vg, theta, problem.lower, problem.upper,
+                       value_fn=lambda th, p, s: loss(problem, th, p, s)[0], args=(problem.params, problem.state),
+                       values=problem.values, check=lambda aux, th: _check_diag(aux[1], th, problem),
+                       optimizer=optimizer, learning_rate=learning_rate, steps=steps, ftol=ftol, gtol=gtol,
+                       loss_tol=loss_tol, patience=patience, progress=progress, log=log, first=first)
     except NeighborOverflow:
         raise CalibrationError("the neighbour list overflowed during the fit (the bed packed more densely than "
                                "at the start); raise [neighbors] capacity_multiplier") from None
@@ -616,15 +619,6 @@ def fit(problem: Problem, optimizer: str = "adam", learning_rate: float = 0.1, s
                      history=out["history"], converged=out["converged"], reason=out["reason"],
                      wall_time_s=out["wall_time_s"], observable_initial=np.asarray(out["aux0"][0]),
                      observable_final=np.asarray(out["aux_best"][0]), problem=problem)
-
-
-def _fit_loop(problem, vg, first, theta, optimizer, learning_rate, steps, ftol, gtol, loss_tol, patience,
-              progress, log):
-    return minimise(vg, theta, problem.lower, problem.upper,
-                   value_fn=lambda th, p, s: loss(problem, th, p, s)[0], args=(problem.params, problem.state),
-                   values=problem.values, check=lambda aux, th: _check_diag(aux[1], th, problem),
-                   optimizer=optimizer, learning_rate=learning_rate, steps=steps, ftol=ftol, gtol=gtol,
-                   loss_tol=loss_tol, patience=patience, progress=progress, log=log, first=first)
 
 
 # --------------------------------------------------------------------------- set-up
@@ -886,7 +880,7 @@ def result_dict(res: FitResult, check: list | None = None) -> dict:
 
 
 # --------------------------------------------------------------------------- config
-# key: (kind, default); kinds checked by ``_check_config``
+# key: kind of value, checked by ``_check_config``
 CONFIG_KEYS = {
     "scene": "str", "preset": "str", "options": "table", "target": "str", "observable": "str",
     "window": "pair", "parameters": "strlist", "tie": "ties", "initial": "table", "bounds": "table",
@@ -964,21 +958,16 @@ def setup_factory(c: dict, base: Path):
         raise CalibrationError("calibrate: give scene = \"FILE.toml\" or preset = \"NAME\" (one of them)")
     every = c.get("every")
     if "scene" in c:
+        from . import scenefile
+
         path = Path(c["scene"])
         if not path.is_absolute():
             path = base / path
         if not path.exists():
-            bundled = Path(__file__).parent / "scenes" / (c["scene"] if c["scene"].endswith(".toml") else c["scene"] + ".toml")
-            if not bundled.exists():
+            path = scenefile.bundled(c["scene"])
+            if path is None:
                 raise CalibrationError(f"calibrate.scene = '{c['scene']}': file not found")
-            path = bundled
-        import tomllib
-
-        try:
-            raw0 = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise CalibrationError(f"{path}: not valid TOML: {e}") from None
-        return scene_factory(raw0, path.parent, every, source=str(path))
+        return scene_factory(scenefile.read_toml(path), path.parent, every, source=str(path))
 
     from . import presets
 
@@ -1014,15 +1003,10 @@ def preset_factory(name: str, opts: dict, every: float | None = None):
 
 def load_config(path) -> dict:
     """The ``[calibrate]`` table of a TOML file, checked."""
-    import tomllib
+    from .scenefile import read_toml
 
     path = Path(path)
-    if not path.exists():
-        raise CalibrationError(f"calibration file '{path}' not found")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise CalibrationError(f"{path}: not valid TOML: {e}") from None
+    raw = read_toml(path, "calibration file")
     if "calibrate" not in raw:
         raise CalibrationError(f"{path} has no [calibrate] table")
     extra = [k for k in raw if k != "calibrate"]

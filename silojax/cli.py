@@ -136,13 +136,14 @@ def cmd_air(args) -> int:
 
     from .fluid import scene as fscene
 
+    from .scenefile import bundled
+
     path = args.scene
     if not Path(path).exists():
-        pkg = Path(__file__).parent / "scenes" / (path if path.endswith(".toml") else path + ".toml")
-        if not pkg.exists():
-            print(f"error: air scene '{path}' not found (bundled: air-silo, air-quick)", file=sys.stderr)
+        path = bundled(path)
+        if path is None:
+            print(f"error: air scene '{args.scene}' not found (bundled: air-silo, air-quick)", file=sys.stderr)
             return 2
-        path = pkg
     try:
         sc = fscene.load(path)
     except ValueError as e:  # the scene's own checks name the field, value and range

@@ -433,13 +433,27 @@ def setup(cfg: dict) -> SceneSetup:
                       cfg, rep)
 
 
+BUNDLED = Path(__file__).parent / "scenes"
+
+
+def bundled(name: str) -> Path | None:
+    """The bundled scene file ``silojax/scenes/NAME[.toml]``, or None."""
+    p = BUNDLED / (name if name.endswith(".toml") else name + ".toml")
+    return p if p.exists() else None
+
+
+def read_toml(path, what: str = "scene file") -> dict:
+    """A TOML file as a dict; SceneError when it is missing or not valid TOML."""
+    path = Path(path)
+    if not path.exists():
+        raise SceneError(f"{what} '{path}' not found")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: not valid TOML: {e}") from None
+
+
 def load_scene(path) -> SceneSetup:
     """Read, validate and set up a TOML scene file."""
     path = Path(path)
-    if not path.exists():
-        raise SceneError(f"scene file '{path}' not found")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{path}: not valid TOML: {e}") from None
-    return setup(parse(raw, base=path.parent))
+    return setup(parse(read_toml(path), base=path.parent))

@@ -170,19 +170,9 @@ def test_bad_input_is_refused_with_the_field_named():
 def near_wall():
     """A coarse silo with one particle just inside the repulsion range of the left hopper wall
     (its push, half the weight, acts from the first step), so every parameter acts."""
-    r = 0.005
-    pts, tags = fm.silo_outline()
-    a, b = pts[5], pts[0]
-    t = (b - a) / np.linalg.norm(b - a)
-    n = np.array([t[1], -t[0]])
-    n = n if np.dot(n, [0.2, 0.6] - 0.5 * (a + b)) > 0 else -n      # into the silo
-    X0 = 0.5 * (a + b) + n * (r + 0.5 * coupled.AirParams().force_range - 1e-5)
-    dom = fm.silo(holes=[(X0[0], X0[1], r)], h=0.06, h_hole=0.003)
-    walls = [k for k, g in enumerate(tags) if g in fm.WALLS]
-    seg = (pts[walls], pts[[(k + 1) % len(pts) for k in walls]])
-    prob = coupled.Problem(dom, np.full(1, r), dt=1e-3, walls=fm.WALLS, wall_segments=seg, substeps=10)
-    prm = coupled.AirParams()
-    return prob, prm, coupled.initial_state(prob, prm)
+    from silojax.fluid.scene import near_wall as make
+
+    return make()
 
 
 def test_gradients_through_a_step_and_a_rollout_match_central_differences(near_wall):

@@ -155,6 +155,25 @@ def load(path) -> AirScene:
 
 # --- the run ----------------------------------------------------------------------------
 
+def near_wall(r: float = 0.005, h: float = 0.06, h_hole: float = 0.003, dt: float = 1e-3):
+    """(Problem, AirParams, AirState): a coarse silo with one particle of radius ``r`` just
+    inside the repulsion range of the left hopper wall (its push, half the weight, acts from
+    the first step), so inflow, viscosity and wall stiffness all act on the hopper-wall
+    pressure; used by the gradient tests and the calibration experiment."""
+    pts, tags = fmesh.silo_outline()
+    a, b = pts[5], pts[0]
+    t = (b - a) / np.linalg.norm(b - a)
+    n = np.array([t[1], -t[0]])
+    n = n if np.dot(n, [0.2, 0.6] - 0.5 * (a + b)) > 0 else -n      # into the silo
+    X0 = 0.5 * (a + b) + n * (r + 0.5 * coupled.AirParams().force_range - 1e-5)
+    dom = fmesh.silo(holes=[(X0[0], X0[1], r)], h=h, h_hole=h_hole)
+    walls = [k for k, g in enumerate(tags) if g in fmesh.WALLS]
+    seg = (pts[walls], pts[[(k + 1) % len(pts) for k in walls]])
+    prob = coupled.Problem(dom, np.full(1, r), dt=dt, walls=fmesh.WALLS, wall_segments=seg, substeps=10)
+    prm = coupled.AirParams()
+    return prob, prm, coupled.initial_state(prob, prm)
+
+
 def centreline(scene: AirScene, n: int = 121):
     """Points along the flow path: the silo's axis from the inlet (top) to the outlet."""
     y = np.linspace(scene.height, 0.0, n)
