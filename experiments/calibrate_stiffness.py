@@ -349,10 +349,13 @@ def figures(out: Path, hon, land, factors, tw):
     fig.savefig(out / "honesty.png", dpi=120)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    f = np.asarray(factors)
+    away = np.abs(np.log(f)) > 1e-9  # k* itself is the target: its loss is 0 to round-off
     for name, L in land.items():
-        ax.loglog(factors, np.maximum(L, 1e-30), ".-", label=name)
+        ax.loglog(f[away], np.asarray(L)[away], ".-", label=name)
     ax.axvline(1.0, color="k", lw=0.8)
-    ax.set(xlabel="k_n / k_n* (pair and wall tied)", ylabel="loss", title="loss along log k_n (target at k_n*)")
+    ax.set(xlabel="k_n / k_n* (pair and wall tied)", ylabel="loss",
+           title="loss along log k_n (target at k_n*, where it is 0)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "landscape.png", dpi=120)
