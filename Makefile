@@ -16,10 +16,11 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/silojax run silojax/scenes/demo-bin.toml -o results/demo/demo.h5
+	$(VENV)/bin/silojax run silojax/scenes/demo-bin.toml -o results/demo/demo.h5 --overwrite
 	$(VENV)/bin/silojax plot results/demo/demo.h5 -o results/demo
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check silojax tests experiments
 	$(PY) -m pytest -q -n 2 --dist loadscope --durations=12 tests
 
 bench: $(STAMP)

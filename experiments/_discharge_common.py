@@ -4,13 +4,10 @@ into ``<results>/<tag>/<mode>_a<angle>_D<outlet>.h5`` (a checkpoint beside it, t
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from silojax import bed, presets  # noqa: E402
 

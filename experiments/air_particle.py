@@ -1,4 +1,4 @@
-"""Air–particle flow in the silo on a moving mesh (thesis chapter V, Figs 5.1–5.4; issue 6).
+"""Air–particle flow in the silo on a moving mesh (thesis chapter V, Figs 5.1–5.4).
 
     python experiments/air_particle.py --quick     # coarse mesh, 3 particles, 0.03 s (tests)
     python experiments/air_particle.py             # the thesis scene: ≈3,000 triangles, 0.6 s
@@ -20,16 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-import silojax  # noqa: E402,F401  (float64)
 from silojax.fluid import scene as fscene  # noqa: E402
 
 
@@ -185,6 +182,7 @@ def gradient_check(scene, n_steps=4, rel_step=1e-2):
     ALE steps of this scene's mesh, against central differences; relative errors."""
     import jax
     import jax.numpy as jnp
+
     from silojax.fluid import coupled
 
     prob = scene.problem()
@@ -276,4 +274,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

@@ -1,4 +1,4 @@
-"""Time per ALE air–particle step and per gradient, against mesh size (issue 6).
+"""Time per ALE air–particle step and per gradient, against mesh size.
 
     python experiments/bench_fluid.py            # four meshes of the silo, 9 particles
     python experiments/bench_fluid.py --quick    # two small meshes (seconds)
@@ -15,15 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
-
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-import silojax  # noqa: E402,F401
 from silojax.fluid import scene as fscene  # noqa: E402
 
 
@@ -31,6 +27,7 @@ def best(f, *a, repeat=3):
     """Best wall time of ``repeat`` calls after a warm-up; the LU cache is emptied before each
     call, so a repeated call refactorises as a new step would."""
     import jax
+
     from silojax.fluid import sparse
     jax.block_until_ready(f(*a))
     ts = []
@@ -45,6 +42,7 @@ def best(f, *a, repeat=3):
 def bench(h, repeat, n_steps=4):
     import jax
     import jax.numpy as jnp
+
     from silojax.fluid import coupled
 
     sc = fscene.AirScene(h=h, h_particle=min(0.002, h / 4))
@@ -109,4 +107,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

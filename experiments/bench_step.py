@@ -25,9 +25,11 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "bench"
 
 
 def one(n: int, dtype: str, friction: bool, steps: int, repeats: int) -> dict:
-    if dtype == "float32":
-        os.environ["SILOJAX_X64"] = "0"
     import jax
+
+    import silojax
+
+    silojax.configure(x64=dtype == "float64")
 
     from silojax import materials, runner, scenes
 
@@ -115,4 +117,7 @@ def main():
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

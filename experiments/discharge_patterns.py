@@ -1,4 +1,4 @@
-"""Discharge patterns (thesis §4.3.2, Figs 4.11–4.18, 4.24–4.25; SPEC §5): bottom angle,
+"""Discharge patterns (thesis §4.3.2, Figs 4.11–4.18, 4.24–4.25): bottom angle,
 arching, flow zones, velocity and rotation fields.
 
     python experiments/discharge_patterns.py --quick      # a small silo, about a minute (the tests)
@@ -30,14 +30,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
+import _discharge_common as C  # noqa: E402
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _discharge_common as C  # noqa: E402
 from silojax import flow, plot  # noqa: E402
 from silojax.io import read_results  # noqa: E402
 
@@ -126,7 +123,8 @@ def write_markdown(path: Path, s: dict):
         z = c.get("zones", {}).get("fractions", {})
         L.append(f"| {c['mode']} | {c['angle']:g} | {c['outlet']:g} | {c['t_end']:.3g} | {c['removed']} | {c['in_silo']} "
                  f"| {sr['rate_kg_s']:.3g} | {sr['rate_particles_s']:.0f} | " if sr else
-                 f"| {c['mode']} | {c['angle']:g} | {c['outlet']:g} | {c['t_end']:.3g} | {c['removed']} | {c['in_silo']} | – | – | ")
+                 f"| {c['mode']} | {c['angle']:g} | {c['outlet']:g} | {c['t_end']:.3g} | {c['removed']} "
+                 f"| {c['in_silo']} | – | – | ")
         L[-1] += (f"{c['v_depth_m'] * 1e3:.3g} | " + (f"yes, t = {c['t_arch_s']:.3g} s, {c['arch_discs']} discs"
                   if c["arched"] else "no") + " | "
                   + " / ".join(f"{z.get(k, float('nan')):.0%}" for k in ("pipe", "pipe-feed", "plug", "stagnant"))
@@ -166,4 +164,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

@@ -1,5 +1,5 @@
-"""Wall pressure while the silo discharges (thesis §4.3.2, Figs 4.19, 4.20, 4.26, 4.27;
-SPEC §5): varied against constant mass-flow, bottom angle.
+"""Wall pressure while the silo discharges (thesis §4.3.2, Figs 4.19, 4.20, 4.26, 4.27): varied
+against constant mass-flow, bottom angle.
 
     python experiments/discharge_pressure.py --quick     # a small silo (the tests)
     python experiments/discharge_pressure.py --angles 30 45 60 --n 7500 --t-end 100
@@ -21,14 +21,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
+import _discharge_common as C  # noqa: E402
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _discharge_common as C  # noqa: E402
 from silojax import plot  # noqa: E402
 from silojax.io import read_results  # noqa: E402
 
@@ -106,7 +103,8 @@ def write_markdown(path: Path, s: dict):
                  f"{th * 1e3 if th else '–'} | {c['removed']} | {c['run'].get('wall_time_s', float('nan')):.0f} |")
     L += ["", "| thesis finding | ours | holds |", "|---|---|---|"]
     for f in s["findings"]:
-        ours = ", ".join(f"{k} = {np.round(v, 1).tolist() if isinstance(v, list) else (round(v, 1) if isinstance(v, float) else v)}"
+        rounded = lambda v: np.round(v, 1).tolist() if isinstance(v, list) else (round(v, 1) if isinstance(v, float) else v)  # noqa: E731
+        ours = ", ".join(f"{k} = {rounded(v)}"
                          for k, v in f.items() if k not in ("finding", "holds"))
         L.append(f"| {f['finding']} | {ours} | {'yes' if f['holds'] else 'no'} |")
     path.write_text("\n".join(L) + "\n")
@@ -131,4 +129,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

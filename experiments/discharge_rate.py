@@ -1,4 +1,4 @@
-"""Discharge rate against outlet width: the 2D Beverloo law (not in the thesis; issue 4).
+"""Discharge rate against outlet width: the 2D Beverloo law (not in the thesis).
 
     python experiments/discharge_rate.py --quick          # a small silo (the tests)
     python experiments/discharge_rate.py --outlets 0.04 0.05 0.06 0.08 --angle 45 --n 1500
@@ -19,14 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
+import _discharge_common as C  # noqa: E402
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _discharge_common as C  # noqa: E402
 from silojax import flow, plot  # noqa: E402
 from silojax.io import read_results  # noqa: E402
 
@@ -134,4 +131,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

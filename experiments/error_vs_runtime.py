@@ -1,10 +1,10 @@
-"""Error against run time (issue 5): integrator × Δt × float32/float64 on three scenes.
+"""Error against run time: integrator × Δt × float32/float64 on three scenes.
 
 Scenes
 - ``collision``: one disc (r = 3.75 mm, soybean) hits a wall at 0.5 m/s, no gravity, the
   ``fast`` variant's wall law (k_n = 5,664.5 N/m, e = 0.3), frictionless. Reference: the
   linear spring–dashpot solution, δ(τ) = (v₀/ω_d) e^{−ζω₀τ} sin(ω_d τ) for 0 ≤ τ ≤ π/ω_d, then
-  flight at e v₀ (SPEC §3). Errors: the disc's position at the end, and the wall-force curve
+  flight at e v₀ (docs/model.md). Errors: the disc's position at the end, and the wall-force curve
   (the force averaged over each output interval, exactly m Δv/Δt of the analytic motion).
 - ``column``: 100 discs of the Table 4.1 mix dropped in a 5 cm wide column for 0.02 s (floor and two
   walls, 5 sensor bins each), k_n of the ``fast`` variant, e = 0.3, frictionless. Reference:
@@ -43,16 +43,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import numpy as np
 
 from silojax import engine, materials, presets, runner, scenes, stability  # noqa: E402
 
@@ -251,7 +247,7 @@ def run_one(sc, integ, dt, dtype, repeats=3):
     compiled = fn.lower(params, st).compile()
     t_compile = time.perf_counter() - t0
     best = math.inf
-    for i in range(repeats):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         end, rec = compiled(params, st)
         jax.block_until_ready(end)
@@ -341,7 +337,8 @@ def markdown(rows, table, metas):
             s += f"; {m['wall_time_s']:.1f} s"
         lines.append(s)
     lines += ["", "Cheapest choice per accuracy level (wall-clock time of the compiled run on this machine):", "",
-              "| scene | error | level | integrator | dtype | Δt (s) | run time (s) | error |", "|---|---|---|---|---|---|---|---|"]
+              "| scene | error | level | integrator | dtype | Δt (s) | run time (s) | error |",
+              "|---|---|---|---|---|---|---|---|"]
     for t in table:
         c = t["choice"]
         kind = "position (m, rms)" if t["error"] == "position_error" else "pressure (rel. L2)"
@@ -442,4 +439,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

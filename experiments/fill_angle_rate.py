@@ -1,4 +1,4 @@
-"""Filling the silo (thesis §4.3.1, Figs 4.7–4.10; SPEC §5): bottom angle × inlet rate.
+"""Filling the silo (thesis §4.3.1, Figs 4.7–4.10): bottom angle × inlet rate.
 
     python experiments/fill_angle_rate.py --quick          # a small silo, seconds (run by the tests)
     python experiments/fill_angle_rate.py --angles 15 45 60 --rates 32 172 --n 7500 --t-end 130
@@ -26,15 +26,12 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from silojax import plot, presets, runner  # noqa: E402
+from silojax import plot, presets  # noqa: E402
 from silojax.io import read_results  # noqa: E402
 from silojax.scenes import SOYBEAN_DENSITY  # noqa: E402
 from silojax.sensors import cd_bins, cd_profile  # noqa: E402
@@ -82,8 +79,7 @@ def analyse(outdir: Path) -> dict:
         if not len(d["time"]):
             continue
         runs[(variant, float(a[1:]), float(q[1:]))] = d
-        for p in plot.plot_results(f, outdir / "figures"):
-            pass
+        plot.plot_results(f, outdir / "figures")
     if not runs:
         raise SystemExit(f"no results in {outdir}")
     plt, _, _ = plot._mpl()
@@ -272,4 +268,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

@@ -1,4 +1,4 @@
-"""Stability map (issue 5): stable, unstable or refused, over k_n × ζ × Δt for every integrator.
+"""Stability map: stable, unstable or refused, over k_n × ζ × Δt for every integrator.
 
 The test system is a small packed bed: 60 equal discs (quick: 18) (r = 3.75 mm, soybean density) in a
 triangular lattice, touching, in a box (floor and two side walls), under gravity, with a
@@ -33,16 +33,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import numpy as np
 
 from silojax import engine, integrate, materials, runner, stability  # noqa: E402
 from silojax.scenes import SOYBEAN_DENSITY  # noqa: E402
@@ -127,8 +123,8 @@ def energy_scale(st, kn, s, kick_v, kick_w, g=G):
     """E_s in the scaled units of a run with time scaling ``s`` (s² times the physical one)."""
     v = kick_speed(kn, g)
     m = np.asarray(st.mass)
-    I = np.asarray(st.inertia)
-    ke = 0.5 * np.sum(m * np.sum((kick_v * v) ** 2, 1) + I * (kick_w * v) ** 2)
+    inertia = np.asarray(st.inertia)
+    ke = 0.5 * np.sum(m * np.sum((kick_v * v) ** 2, 1) + inertia * (kick_w * v) ** 2)
     grav = len(m) * MASS * g * (MASS * g / kn)
     return (ke + grav) * s * s
 
@@ -163,7 +159,9 @@ def run_map(integrators, kns, zetas, fs, steps, cols=6, bed_rows=3, mu=0.3, log=
                     pts.append(dict(integrator=integ, kn=kn, zeta=z, f=f, dt=dt, dt_guard=bound,
                                     accepted=bool(dt <= bound)))
         pb, sb = runner.stack(plist), runner.stack(slist)
-        end = runner.batched_rollout(scene, pb, sb, steps)
+        # the map runs Δt on both sides of the bound (and each member stands for another Δt
+        # at the compiled one): the guard would refuse it by design
+        end = runner.batched_rollout(scene, pb, sb, steps, guard=False)
         unstable, growth, fail = classify(scene, pb, sb, end, np.array(escales))
         for p, u, g_, fc in zip(pts, unstable, growth, fail):
             p.update(unstable=bool(u), growth=float(g_), fail_code=int(fc))
@@ -295,7 +293,8 @@ def main(argv=None):
         summary[integ] = dict(violations=int(sum(r["violations"] for r in sel)),
                               f_stable_min=min(fin), f_stable_max=max(fin),
                               points=sum(r["integrator"] == integ for r in rows))
-    meta = dict(steps=steps, cols=args.cols, rows=args.rows, mu=args.mu, dt_ref=DT_REF, kick=KICK, growth=GROWTH, mass=MASS, radius=R,
+    meta = dict(steps=steps, cols=args.cols, rows=args.rows, mu=args.mu, dt_ref=DT_REF, kick=KICK, growth=GROWTH,
+                mass=MASS, radius=R,
                 bed_factor=[stability.BED_FACTOR_NORMAL, stability.BED_FACTOR_TANGENTIAL], ladder=fs)
     (out / "stability.json").write_text(json.dumps(dict(meta=meta, summary=summary, limits=lims,
                                                         points=rows), indent=1))
@@ -307,4 +306,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import silojax
+
+    silojax.configure()
     main()

@@ -1,23 +1,14 @@
 """silojax: a differentiable granular-flow (DEM) simulator for silos, in JAX.
 
-float64 is the default (SPEC brief: "float64 is the default on CPU"): importing silojax
-enables ``jax_enable_x64``; a scene may still ask for float32 (``[scene] dtype``).
-Heavy modules (jax-md, matplotlib) are imported lazily so that ``silojax --help`` is quick.
+Importing silojax changes nothing in JAX. Call ``silojax.configure()`` once, before any
+array is made, for the settings silojax is tested with: float64 (the default dtype of every
+scene) and synchronous CPU dispatch (which the air model's host-callback solves need). The
+command line, the tests and the notebooks call it; a scene that asks for float64 while
+JAX is in 32-bit mode is refused with a message saying so.
+
+Heavy modules (jax, jax-md, matplotlib) are imported lazily, so ``silojax --help`` is quick.
 """
-import os as _os
-
-import jax as _jax
-
-if _os.environ.get("SILOJAX_X64", "1") != "0":
-    _jax.config.update("jax_enable_x64", True)
-
-# silojax.fluid's sparse solves are host callbacks that need the GIL; with asynchronous CPU
-# dispatch an eager operation issued while such a computation runs waits for it holding the
-# GIL (a deadlock, seen on one core). Synchronous dispatch, set before any array exists,
-# rules that out; the DEM's long compiled chunks do not notice it (README, Performance).
-# SILOJAX_ASYNC_DISPATCH=1 keeps JAX's default, for DEM-only work.
-if _os.environ.get("SILOJAX_ASYNC_DISPATCH", "0") != "1":
-    _jax.config.update("jax_cpu_enable_async_dispatch", False)
+from __future__ import annotations
 
 __version__ = "0.1.0"
 
@@ -34,6 +25,33 @@ _LAZY = {
     "load_scene": "silojax.scenefile",
     "stability_report": "silojax.stability",
 }
+
+
+def configure(*, x64: bool = True, async_dispatch: bool | None = False) -> None:
+    """Set JAX's process-wide options for silojax; call before any array exists.
+
+    ``x64``: 64-bit floats (``jax_enable_x64``), which scenes use unless they ask for
+    float32. ``async_dispatch``: JAX's asynchronous CPU dispatch. silojax.fluid's sparse
+    solves are host callbacks that need the GIL; with asynchronous dispatch an eager
+    operation issued while such a computation runs can wait for it holding the GIL (a
+    deadlock, seen on one core), so the default turns it off. The DEM's long compiled
+    chunks run at the same speed either way (README, Performance). ``None`` leaves JAX's
+    setting alone. The dispatch mode is fixed once JAX has made its CPU client: changing it
+    later raises RuntimeError rather than being silently ignored.
+    """
+    import jax
+
+    jax.config.update("jax_enable_x64", bool(x64))
+    if async_dispatch is None:
+        return
+    from jax._src import xla_bridge  # (no public way to ask whether the CPU client exists)
+
+    if xla_bridge.backends_are_initialized():
+        if bool(jax.config.read("jax_cpu_enable_async_dispatch")) != bool(async_dispatch):
+            raise RuntimeError("silojax.configure(async_dispatch=...) must come before JAX makes its first "
+                               "array: call it at the start of the program")
+        return
+    jax.config.update("jax_cpu_enable_async_dispatch", bool(async_dispatch))
 
 
 def __getattr__(name):

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import io
-from .contact import wall_distance
+from .geometry import wall_distance
 
 LATTICE_GAP = 1.03  # lattice pitch / largest diameter
 BAND = 0.05  # m, height of one colour band (about 7 diameters)

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import engine, materials, runner, stability
+from . import engine, materials, runner, sensors, stability
 
 OBSERVABLES = ("bin-mean", "cd-profile", "segments", "walls")
 OPTIMIZERS = ("adam", "lbfgs")
@@ -348,7 +348,7 @@ class Problem:
         return {n: float(np.exp(th)) * r for g, rs, th in zip(self.groups, self._ratios(), np.asarray(theta))
                 for n, r in zip(g, rs)}
 
-    def replace(self, **kw) -> "Problem":
+    def replace(self, **kw) -> Problem:
         return dataclasses.replace(self, **kw)
 
 
@@ -363,7 +363,7 @@ def pressure_series(problem: Problem, params, state):
     area = jnp.asarray(problem.area, state.integ.q.dtype)
 
     def one_sample(st, _):
-        st = st.replace(sensor_acc=jnp.zeros_like(st.sensor_acc), sensor_steps=jnp.zeros_like(st.sensor_steps))
+        st = sensors.cleared(st)
         st = jax.lax.fori_loop(0, sps, lambda i, s: step(params, s), st)
         fn = st.sensor_acc[..., 0] / sps
         return st, fn / area
@@ -646,7 +646,7 @@ def time_step_for_bounds(setup, groups, lower, upper, ratios=None) -> tuple[floa
     if rep["stable"]:
         return scene.dt, rep
     every = setup.sample_every
-    dt = every / math.ceil(every / rep["dt_auto"] - 1e-9)
+    dt = stability.snap_dt(rep["dt_auto"], every)
     rep = stability.stability_report(scene.integrator, dt, pp, pw, masses,
                                      has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
     stability.check(rep)

@@ -9,7 +9,6 @@ import argparse
 import sys
 from pathlib import Path
 
-
 PRESET_OPTIONS = ("angle", "rate", "mode", "variant", "outlet", "n", "t_end", "every", "dtype", "seed")
 COMMON_OPTIONS = ("dtype", "seed")
 
@@ -34,15 +33,27 @@ def _load(path, args=None):
     if given:
         raise SceneError(f"options {', '.join('--' + k.replace('_', '-') for k in given)} belong to presets "
                          f"({', '.join(presets.PRESETS)}); '{path}' is a scene file — set them in it")
-    if not Path(path).exists() and not path.endswith(".toml"):
-        raise SceneError(f"'{path}' is neither a scene file nor a preset; presets: {', '.join(presets.PRESETS)}")
+    if not Path(path).exists():
+        from .scenefile import BUNDLED, bundled
+
+        found = bundled(path)
+        if found is None:
+            names = sorted(f.stem for f in BUNDLED.glob("*.toml"))
+            raise SceneError(f"'{path}' is neither a scene file nor a preset; presets: {', '.join(presets.PRESETS)}; "
+                             f"bundled scenes: {', '.join(names)}")
+        path = str(found)
     return load_scene(path)
 
 
 def cmd_presets(args) -> int:
     from .presets import describe
+    from .scenefile import BUNDLED
 
     print(describe())
+    print("\nbundled scene files (silojax run NAME, silojax info NAME; silojax air for air-*):")
+    for f in sorted(BUNDLED.glob("*.toml")):
+        first = next((ln[1:].strip() for ln in f.read_text().splitlines() if ln.startswith("#")), "")
+        print(f"  {f.stem:16s} {first}")
     return 0
 
 
@@ -89,30 +100,66 @@ def cmd_info(args) -> int:
     return 0
 
 
+def _run_files(out: Path, ck: str, resume: bool, overwrite: bool) -> None:
+    """Refuse to overwrite a run's files by accident, and to resume one that is not there."""
+    from .scenefile import SceneError
+
+    chunks = out.with_name(out.name + ".d")
+    if resume:
+        if not Path(ck).exists():
+            raise SceneError(f"--resume: no checkpoint at {ck} (a run writes one after every chunk); "
+                             "run without --resume to start from t = 0")
+        return
+    there = [str(p) for p in (out, chunks, Path(ck)) if p.exists()]
+    if there and not overwrite:
+        raise SceneError(f"{', '.join(there)} already there (from an earlier run, perhaps a stopped one): "
+                         "continue it with --resume, or start again with --overwrite")
+
+
 def cmd_run(args) -> int:
     from .inlet import InletBlocked
     from .runner import SimulationUnstable
     from .stability import format_report
 
     s = _load(args.scene, args)
-    print(format_report(s.report), file=sys.stderr)
+    say = (lambda *a: None) if args.quiet else (lambda m: print(m, file=sys.stderr))  # noqa: E731
+    if args.verbose:
+        say(format_report(s.report))
+    else:
+        r = s.report
+        say(f"dt = {r['dt']:.4g} s, stable up to {r['dt_stable']:.4g} s ({r['integrator']}; "
+            "silojax info or --verbose shows every contact mode)")
     for note in getattr(s, "notes", []):
-        print("note: " + note, file=sys.stderr)
+        say("note: " + note)
     out = Path(args.output)
     opts = getattr(s, "options", {})
     ck = args.checkpoint or opts.get("checkpoint") or str(out.with_suffix(".checkpoint.npz"))
+    _run_files(out, ck, args.resume, args.overwrite)
     try:
-        res = s.run(out=out, checkpoint=ck, resume=args.resume, progress=not args.no_progress)
+        res = s.run(out=out, checkpoint=ck, resume=args.resume, progress=not (args.no_progress or args.quiet))
     except (SimulationUnstable, InletBlocked) as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:
+        import json
+
+        import numpy as np
+
+        t = "t = 0 s (no chunk finished)"
+        if Path(ck).exists():
+            with np.load(ck, allow_pickle=False) as z:
+                t = f"t = {json.loads(str(z['__meta__'])).get('time', float('nan')):.6g} s"
+        print(f"\ninterrupted at {t}; results kept in {out.with_name(out.name + '.d')} and {ck}; "
+              f"continue with: silojax run {args.scene} -o {out} --resume", file=sys.stderr)
+        return 130
     if res.stopped:
         print(f"ended early: {res.stopped}")
-    if getattr(s, "bed_path", None):
+    if getattr(s, "bed_path", None) and not args.quiet:
         print(f"initial bed: {s.bed_path}")
     print(f"wrote {out} and {out.with_suffix('.xdmf')} (open the .xdmf in ParaView); "
           f"checkpoint {ck}")
-    print(f"{res.steps} steps in {res.wall_time:.1f} s: {res.particle_steps_per_second:.3g} particle-steps/s")
+    if not args.quiet:
+        print(f"{res.steps} steps in {res.wall_time:.1f} s: {res.particle_steps_per_second:.3g} particle-steps/s")
     return 0
 
 
@@ -135,7 +182,6 @@ def cmd_air(args) -> int:
     import json
 
     from .fluid import scene as fscene
-
     from .scenefile import bundled
 
     path = args.scene
@@ -153,7 +199,11 @@ def cmd_air(args) -> int:
         sc.t_end = args.t_end
     for k, v in sc.reynolds().items():
         print(f"{k}: {v:.4g}")
-    summary, _ = fscene.run_scene(sc, args.output, progress=not args.no_progress, quiet=args.no_progress)
+    try:
+        summary, _ = fscene.run_scene(sc, args.output, progress=not args.no_progress, quiet=args.no_progress)
+    except RuntimeError as e:  # the coupled run cannot go on (its message says why and where)
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     print(json.dumps({k: summary[k] for k in ("triangles at t = 0", "steps", "remeshes", "particles left",
                                               "min element quality", "wall time s")}, default=float))
     print(f"wrote {args.output}")
@@ -179,7 +229,8 @@ def cmd_calibrate(args) -> int:
     prob = cal.problem_from_config(c, cfg_path.parent)
     print(f"calibrating {', '.join(prob.names)} on '{prob.observable.kind}' ({prob.target.size} values), "
           f"{prob.n_samples} samples of {prob.steps_per_sample} steps (dt = {prob.scene.dt:.4g} s, stable up to "
-          f"{prob.report['dt_stable']:.4g} s at the stiffest bounds)" + (f", ensemble of {prob.ensemble}" if prob.ensemble else ""),
+          f"{prob.report['dt_stable']:.4g} s at the stiffest bounds)"
+          + (f", ensemble of {prob.ensemble}" if prob.ensemble else ""),
           file=sys.stderr)
     spc = cal.steps_per_collision(prob)
     if spc < 20:
@@ -221,8 +272,18 @@ def _preset_args(p):
     g.add_argument("--seed", type=int, help="random seed (size mix, inlet positions)")
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("silojax")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="silojax", description="Differentiable DEM for silos (JAX).")
+    ap.add_argument("--version", action="version", version=f"silojax {_version()}")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("run", help="run a scene file or a preset and write HDF5 results")
     p.add_argument("scene", help="scene TOML file, or a preset name (see `silojax presets`)")
@@ -230,7 +291,10 @@ def main(argv=None) -> int:
     p.add_argument("-o", "--output", required=True, help="results file (.h5)")
     p.add_argument("--checkpoint", help="checkpoint file (default OUT.checkpoint.npz)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace the results and checkpoint of an earlier run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, report or notes: errors and the last line")
+    p.add_argument("-v", "--verbose", action="store_true", help="print the stability table of every contact mode")
     p.set_defaults(fn=cmd_run)
     p = sub.add_parser("calibrate", help="fit contact parameters to a target wall-pressure curve by gradients")
     p.add_argument("config", help="TOML file with a [calibrate] table (see README, Calibration)")
@@ -255,10 +319,16 @@ def main(argv=None) -> int:
     p = sub.add_parser("presets", help="list the ready-made thesis scenes and their options")
     p.set_defaults(fn=cmd_presets)
     args = ap.parse_args(argv)
+    import silojax
+
+    from .io import ResultsError
     from .scenefile import SceneError
     from .stability import UnstableSetup
 
-    errors = (SceneError, UnstableSetup)
+    # float64, and synchronous CPU dispatch for the air model's host-callback solves
+    # (silojax.configure); the DEM's compiled chunks run as fast either way.
+    silojax.configure()
+    errors = (SceneError, UnstableSetup, ResultsError)
     if args.cmd == "calibrate":
         from .calibrate import CalibrationError
 
@@ -268,6 +338,17 @@ def main(argv=None) -> int:
     except errors as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # no traceback for a user; SILOJAX_DEBUG=1 shows it
+        import os
+
+        if os.environ.get("SILOJAX_DEBUG"):
+            raise
+        print(f"error: {type(e).__name__}: {e}\n(an unexpected failure: SILOJAX_DEBUG=1 shows where; "
+              "please report it)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Contact geometry and force laws (SPEC §3; thesis §4.2, eqs 4.5–4.20).
+"""Contact geometry and force laws (thesis §4.2, eqs 4.5–4.20).
 
 Everything here acts elementwise on arrays of contacts, so the same functions serve
 particle–particle slots ``[N, K]`` and particle–wall pairs ``[N, W]``; x and y are
@@ -10,12 +10,12 @@ Sign conventions (2D, ẑ out of the plane). For a contact of body i with body j
 - the relative velocity of i's contact point is  v_c = (v_i − v_j) − (R_i ω_i + R_j ω_j) t,
   so v_n = v_c · n (< 0 approaching) and v_t = v_c · t  (eq. 4.8 with the signs made explicit);
 - the force on i is F = F_n n + F_t t and the torque on i is τ_i = −R_i F_t (eq. 4.20).
-A wall is the body j with R_j = 0, v_j = 0, ω_j = 0.
+A wall is the body j with R_j = 0, v_j = 0, ω_j = 0; its closest point is
+``geometry.closest_point_xy``.
 """
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
 _TINY = 1e-30
 
@@ -28,7 +28,7 @@ def safe_norm(d, axis=-1):
 
 
 def normal_force(delta, vn, kn, eta, limit_damping: bool = False):
-    """F_n = k_n δ − η v_n (SPEC §3; thesis 4.7 with v_n < 0 approaching).
+    """F_n = k_n δ − η v_n (thesis 4.7 with v_n < 0 approaching).
 
     With ``limit_damping`` the dashpot may not pull the bodies together (F_n ≥ 0), as in
     LAMMPS's ``limit_damping`` keyword; off by default so that the analytic linear
@@ -48,7 +48,7 @@ def tangential_force(model: str, xi, vt, fn, kt, eta_t, mu, dt):
       is rescaled so that −k_t ξ − η_t v_t = F_t (it stores no more than the slip allows).
     thesis (eqs 4.9–4.11 as written): history-free, δ_s = v_t Δt of one step,
       F_t = −sign(δ_s) min(k_t |δ_s|, μ|F_n|), i.e. a viscous force k_t Δt v_t whose strength
-      depends on Δt (SPEC §3 flags this); ξ stays 0.
+      depends on Δt (docs/model.md flags this); ξ stays 0.
     frictionless: F_t = 0.
     """
     if model == "frictionless":
@@ -78,26 +78,3 @@ def frame_xy(dx, dy):
     dist = jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
     inv = jnp.where(ok, 1.0 / jnp.where(ok, dist, 1.0), 0.0)
     return dx * inv, dy * inv, dist
-
-
-def closest_point_xy(x, y, ax, ay, bx, by):
-    """Closest point (p_x, p_y) of segments a→b to points (x, y), and its parameter s in [0, 1].
-
-    Clamping s gives the rounded ends of the wall, i.e. the three cases (i)–(iii) of
-    thesis §4.2.2 in one expression. Arguments broadcast component-wise.
-    """
-    ex, ey = bx - ax, by - ay
-    L2 = ex * ex + ey * ey
-    s = jnp.clip(((x - ax) * ex + (y - ay) * ey) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-    return ax + s * ex, ay + s * ey, s
-
-
-def wall_distance(p, a, b):
-    """Distance of points p [N, 2] from segments a→b ([W, 2] each, or one [2]): [N, W] or [N], m
-    (``closest_point_xy``, the walls' own contact geometry), in NumPy."""
-    p, a, b = np.asarray(p, float), np.asarray(a, float), np.asarray(b, float)
-    one = a.ndim == 1
-    a, b = np.atleast_2d(a), np.atleast_2d(b)
-    px, py, _ = closest_point_xy(p[:, 0:1], p[:, 1:2], a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
-    dist = np.hypot(p[:, 0:1] - np.asarray(px), p[:, 1:2] - np.asarray(py))
-    return dist[:, 0] if one else dist

@@ -1,5 +1,5 @@
 """The open outlet: particles that fall out of the silo leave it, and in the constant
-mass-flow silo come back in at the top (thesis §4.3.2, SPEC §5 discharge).
+mass-flow silo come back in at the top (thesis §4.3.2, docs/model.md discharge).
 
 The gate is opened by switching its wall off (``Params.wall_on``), so a bed settled with
 the gate closed and its discharge are one scene, compiled once. Every ``scene.outlet_every``

@@ -1,4 +1,4 @@
-"""The DEM step: contact forces, integration, wall sensors and in-run checks (SPEC §3–§4).
+"""The DEM step: contact forces, integration, wall sensors and in-run checks (docs/model.md).
 
 ``make_step(scene)`` returns pure functions of (params, state):
 
@@ -17,14 +17,15 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import contact, discharge, inlet, integrate, neighbors
-from .model import Params, Scene, State, layout, real_dtype
+from . import contact, discharge, drag, geometry, inlet, integrate, neighbors
+from .model import Params, Scene, State, disc_mass, layout, real_dtype
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
 # Largest initial overlap δ/min(R_i, R_j) (pairs) or δ/R_i (walls) ``init_state`` accepts.
@@ -54,7 +55,7 @@ def _apply_law(scene: Scene, law, delta, vn, vt, eta, hist, touch, nx, ny, R, im
     applied: the same model as the explicit schemes, reached as Δt → 0.
     """
     if implicit:
-        # (A spring-only cap, used before issue 5, is a different friction law: the error
+        # (A spring-only cap, used earlier, is a different friction law: the error
         # study found a Δt-independent 6 % in the wall pressure of a discharge against
         # velocity Verlet.)
         fn = law.kn * delta
@@ -91,17 +92,84 @@ def _pair_overlap(st: State, x, y, xj, yj, Rj):
     return nx, ny, dist, delta, st.active[:, None] & (delta > 0)
 
 
-def _wall_overlap(params: Params, st: State, x, y):
+def wall_joints(a, b, tol: float = 1e-9) -> tuple:
+    """Where the walls meet: ``((w, end_w, v, end_v), ...)`` for every wall end of w (0 = a,
+    1 = b) that coincides with an end of another wall v, in NumPy, for ``Scene.wall_joints``.
+
+    Ends closer than ``tol`` × the walls' extent count as one joint. The joints are static (a
+    scene compiles only the ones it has); the walls themselves stay traced, so a batch over
+    bottom angles keeps its joints as long as it keeps its topology.
+    """
+    a, b = np.asarray(a, float).reshape(-1, 2), np.asarray(b, float).reshape(-1, 2)
+    if len(a) < 2:
+        return ()
+    ends = np.stack([a, b], 1)  # [W, 2 ends, 2]
+    eps = tol * (float(np.max(np.abs(ends))) + 1.0)
+    out = []
+    for w in range(len(a)):
+        for ew in (0, 1):
+            for v in range(len(a)):
+                for ev in (0, 1):
+                    if v != w and np.max(np.abs(ends[w, ew] - ends[v, ev])) <= eps:
+                        out.append((w, ew, v, ev))
+    return tuple(out)
+
+
+def _joint_mask(touch, s, joints: tuple, a, b, x, y):
+    """``touch`` with a disc at a joint of walls counted once, [N, W].
+
+    Each wall is a segment with rounded ends, so a disc over the joint of two walls meets
+    both. A contact with wall w's end J (s = 0 or 1) is dropped when a wall v meeting w at J
+    touches the same disc along its face (0 < s < 1) and w's end adds nothing v does not:
+    - v and w are collinear (a wall cut into pieces): the end is v's face (else a disc on the
+      joint feels twice the force, and one beside it a sideways push from the end cap);
+    - w lies behind v's line as the disc sees it (a convex corner): J is part of v's face
+      and the solid behind it is v's.
+    At a concave corner (w on the disc's side of v's line: the silo's four corners seen from
+    inside) both contacts stay: the disc overlaps w's solid too, and w's end contact grows
+    from zero as the disc nears the corner, so the force stays continuous in time. Where
+    only end contacts meet at a joint (a disc beyond both ends, at a convex corner or a
+    collinear joint), the lower-numbered wall keeps its contact. A wall switched off (an
+    open gate) touches nothing, so it covers nothing. ``joints``: ``wall_joints``; x, y [N, 1].
+    """
+    cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]  # noqa: E731
+    e = b - a
+    eu = e / jnp.maximum(jnp.sqrt(jnp.sum(e * e, -1)), 1e-300)[:, None]
+    at_end = (touch & (s <= 0), touch & (s >= 1))  # end contacts at a, at b
+    inner = touch & (s > 0) & (s < 1)
+    drops = [jnp.zeros_like(touch[:, 0]) for _ in range(touch.shape[1])]
+    for w, ew, v, ev in joints:
+        far = (a, b)[1 - ew][w]  # w's other end, against v's line
+        side_far = cross(eu[v], far - a[v])
+        side_disc = cross(eu[v][None], jnp.concatenate([x, y], 1) - a[v][None])  # [N]
+        collinear = jnp.abs(cross(eu[v], eu[w])) < 1e-6
+        behind = collinear | (side_disc * side_far < 0)
+        drop = at_end[ew][:, w] & ((inner[:, v] & behind) | (at_end[ev][:, v] if v < w else False))
+        drops[w] = drops[w] | drop
+    return touch & ~jnp.stack(drops, 1)
+
+
+def _wall_overlap(params: Params, st: State, x, y, joints: tuple = ()):
     """Contact parameter s, normal, distance, overlap and mask of every particle–wall pair,
-    x and y as [N, 1]."""
+    x and y as [N, 1]; a disc at a joint of walls is counted once (``_joint_mask``)."""
     a, b = params.wall_a, params.wall_b
-    px, py, s = contact.closest_point_xy(x, y, a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
+    px, py, s = geometry.closest_point_xy(x, y, a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
     nx, ny, dist = contact.frame_xy(x - px, y - py)
     delta = st.radius[:, None] - dist
     touch = st.active[:, None] & (delta > 0) & (dist > 0)
     if params.wall_on is not None:  # an open gate takes no part
         touch = touch & params.wall_on[None, :]
+    if joints:
+        touch = _joint_mask(touch, s, joints, a, b, x, y)
     return s, nx, ny, dist, delta, touch
+
+
+def wall_contacts(scene: Scene, params: Params, st: State):
+    """Overlap δ (m) and contact mask of every particle–wall pair, [N, W] each, as the force
+    counts them (a disc at a joint once)."""
+    x = st.position
+    *_, delta, touch = _wall_overlap(params, st, x[:, 0:1], x[:, 1:2], scene.wall_joints)
+    return delta, touch
 
 
 def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
@@ -128,7 +196,7 @@ def _wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit
     x, y, vx, vy, w = q[:, 0:1], q[:, 1:2], u[:, 0:1], u[:, 1:2], u[:, 2:3]
     R, m = st.radius[:, None], st.mass[:, None]
     a, b = params.wall_a, params.wall_b
-    s, nx, ny, dist, delta, touch = _wall_overlap(params, st, x, y)
+    s, nx, ny, dist, delta, touch = _wall_overlap(params, st, x, y, scene.wall_joints)
     vn = vx * nx + vy * ny
     vt = vy * nx - vx * ny - R * w
     eta = params.pw.eta_n(m)  # [N, 1]: one square root per particle, not per wall
@@ -171,8 +239,7 @@ class DEMDynamics:
             aux["wall"] = wall
         F = F + st.mass[:, None] * params.gravity[None, :]
         if scene.air:
-            from .fluid import background
-            F = F + background.drag(params.air, q[:, :2], u[:, :2], st.radius, scene.thickness)
+            F = F + drag.drag(params.air, q[:, :2], u[:, :2], st.radius, scene.thickness)
         f = jnp.concatenate([F, tau[:, None]], axis=1) * st.active[:, None]
         aux["overlap_ratio"] = ratio
         return f, (hist_pp, hist_pw), aux
@@ -385,7 +452,7 @@ def initial_overlaps(params: Params, position, radius, mass, active) -> dict:
     Pairs come from a k-d tree over the active centres (``scipy.spatial.cKDTree``, pairs
     closer than 2 R_max): memory grows with the number of close pairs, not N², so a
     10,000-disc bed costs milliseconds. Walls are segments with rounded ends, as in the
-    step (``contact.wall_distance``), only those switched on (``params.wall_on``).
+    step (``geometry.wall_distance``), only those switched on (``params.wall_on``).
 
     Returns ``ratio`` (largest δ/min(R_i, R_j) or δ/R_i), ``kind`` ("pair" / "wall" / None),
     ``i``, ``j`` (particle, partner particle or wall), ``delta`` (m), ``k_n`` (N/m),
@@ -414,7 +481,7 @@ def initial_overlaps(params: Params, position, radius, mass, active) -> dict:
             cands.append((d / np.minimum(R[a], R[b]), d, act[a], act[b], "pair", k, m[a] * m[b] / (m[a] + m[b])))
     wa, wb = np.asarray(params.wall_a, np.float64), np.asarray(params.wall_b, np.float64)
     if len(wa):
-        d = R[:, None] - contact.wall_distance(x, wa, wb)
+        d = R[:, None] - geometry.wall_distance(x, wa, wb)
         if params.wall_on is not None:
             d = np.where(np.asarray(params.wall_on, bool)[None, :], d, 0.0)
         p, w = np.nonzero(d > 0)
@@ -489,7 +556,7 @@ def init_state(
     R = jnp.broadcast_to(jnp.asarray(radius, dt_), (n,))
     rho = jnp.broadcast_to(jnp.asarray(density, dt_), (n,))
     act = jnp.ones((n,), bool) if active is None else jnp.asarray(active, bool).reshape(n)
-    mass = rho * jnp.pi * R**2 * scene.thickness
+    mass = disc_mass(rho, R, scene.thickness)
     inertia = 0.5 * mass * R**2
     if park is None:
         park = jnp.full((n, 2), _FAR / 10, dt_) + jnp.arange(n, dtype=dt_)[:, None]
@@ -568,7 +635,8 @@ def make_scene(
     R = np.broadcast_to(np.asarray(radius, float), (n,))
     cutoff, park, origin, box = layout(n, R, np.asarray(positions, float).reshape(n, 2), wa, wb,
                                        skin, domain)
-    scene = Scene(n=n, dt=float(dt), wall_bins=tuple(int(b) for b in wall_bins), neighbor=strategy,
+    scene = Scene(n=n, dt=float(dt), wall_bins=tuple(int(b) for b in wall_bins), wall_joints=wall_joints(wa, wb),
+                  neighbor=strategy,
                   skin=float(skin), cutoff=cutoff, origin=origin, box=box, **kw)
     return scene, park
 
@@ -578,7 +646,7 @@ def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=
     """Traced parameters; ``inlet_params`` (``silojax.inlet.make_params``) when the scene
     has an inlet, ``outlet_params`` (``silojax.discharge.make_params``) when it has an open
     outlet; ``wall_on`` [W] bool marks the walls that take part (default all);
-    ``air_field`` (``silojax.fluid.background.AirField``) when the scene has air drag."""
+    ``air_field`` (``silojax.drag.AirField``, built by ``silojax.fluid.background``) when the scene has air drag."""
     dt_ = real_dtype(scene)
     if scene.has_inlet != (inlet_params is not None):
         raise ValueError("inlet parameters are needed exactly when the scene has an inlet "
@@ -623,7 +691,7 @@ def energies(scene: Scene, params: Params, st: State) -> dict:
         e = 0.5 * params.pp.kn * delta**2 + 0.5 * params.pp.kt * st.hist_pp**2
         el = el + 0.5 * jnp.sum(jnp.where(touch, e, 0.0))  # each pair sits in two slots
     if scene.n_walls:
-        *_, delta, touch = _wall_overlap(params, st, x[:, 0:1], x[:, 1:2])
+        delta, touch = wall_contacts(scene, params, st)
         e = 0.5 * params.pw.kn * delta**2 + 0.5 * params.pw.kt * st.hist_pw**2
         el = el + jnp.sum(jnp.where(touch, e, 0.0))
     return {"kinetic_translational": ke_t, "kinetic_rotational": ke_r,

@@ -38,7 +38,8 @@ import math
 
 import numpy as np
 
-from .contact import wall_distance
+from . import silo
+from .geometry import wall_distance
 
 ZONES = ("stagnant", "plug", "pipe-feed", "pipe")
 STAGNANT, PLUG, PIPE_FEED, PIPE = range(4)
@@ -275,7 +276,7 @@ def bulk_density(d: dict, sample: int = 0, density: float | None = None) -> floa
     sc = d["scene"]
     rho = density or sc["scene"]["density"]
     W, D, ang = sc["silo"]["width"], sc["silo"]["outlet"], sc["silo"]["angle"]
-    h = 0.5 * (W - D) * math.tan(math.radians(ang))
+    h = silo.hopper_height(W, ang, D)
     act = d["particles/active"][sample]
     p, r = d["particles/position"][sample][act], d["particles/radius"][sample][act]
     # the top: the mean of the 20 highest discs' tops, less a radius (a rough free surface)

@@ -1,4 +1,4 @@
-"""The inlet: particles enter through a band at the top at Q ml/s (SPEC §2, §5 filling).
+"""The inlet: particles enter through a band at the top at Q ml/s (docs/model.md filling).
 
 Q is *solid* volume per second, each disc counting π r² t (t the out-of-plane thickness),
 so a particle of radius r is owed after its volume has accrued:
@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import contact
+from . import geometry
 from ._pytree import pytree_dataclass
 
 BLOCKED_MODES = ("throttle", "stop")
@@ -74,6 +74,14 @@ class InletState:
     failed_attempts: jnp.ndarray  # int32 attempts that hit a particle or a wall
 
 
+ML = 1e-6  # m³ in one ml: inlet rates are given in ml/s of solid (the thesis's unit)
+
+
+def from_ml_s(q_ml_s):
+    """An inlet rate in ml/s of solid as m³/s (1 ml/s = 1e-6 m³/s); arrays pass through."""
+    return q_ml_s * ML
+
+
 def make_params(rate_ml_s, lower, upper, velocity=(0.0, 0.0), t_start=0.0, t_stop=math.inf,
                 dtype=jnp.float64) -> InletParams:
     """Inlet parameters from Q in ml/s and the band corners (m)."""
@@ -86,7 +94,7 @@ def make_params(rate_ml_s, lower, upper, velocity=(0.0, 0.0), t_start=0.0, t_sto
     if not t_stop > t_start:
         raise InletError(f"inlet.t_stop = {t_stop!r} s must be after inlet.t_start = {t_start!r} s")
     a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    return InletParams(a(rate_ml_s * 1e-6), a(lo), a(hi), a(velocity), a(t_start),
+    return InletParams(a(from_ml_s(rate_ml_s)), a(lo), a(hi), a(velocity), a(t_start),
                        a(min(t_stop, 1e30)))
 
 
@@ -108,7 +116,7 @@ def due(scene, st):
 
 
 def particle_volume(scene, radius):
-    """π r² t, m³ (SPEC §2)."""
+    """π r² t, m³ (docs/model.md)."""
     return jnp.pi * radius**2 * scene.thickness
 
 
@@ -131,7 +139,7 @@ def is_free(params, pos, active, radius, cand, r):
     free = jnp.all(~active | (d2 > (r + radius) ** 2))
     a, b = params.wall_a, params.wall_b
     if a.shape[0]:
-        px, py, _ = contact.closest_point_xy(cand[0], cand[1], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+        px, py, _ = geometry.closest_point_xy(cand[0], cand[1], a[:, 0], a[:, 1], b[:, 0], b[:, 1])
         clear = (cand[0] - px) ** 2 + (cand[1] - py) ** 2 > r**2
         if params.wall_on is not None:
             clear = clear | ~params.wall_on
@@ -227,9 +235,9 @@ def check_band(rate_ml_s: float, lower, upper, velocity, gravity, radii, thickne
             f"leave the band ({w:.4g} m × {h:.4g} m): it takes one band-full and refuses the rest; "
             "give inlet.velocity a downward component (e.g. [0, -0.5]) or gravity = [0, -9.81]")
     tf = fall_time(h, v_down, g)
-    phi = rate_ml_s * 1e-6 * tf / (thickness * w * h)
+    phi = from_ml_s(rate_ml_s) * tf / (thickness * w * h)
     per_particle = float(np.mean(np.pi * np.asarray(radii) ** 2 * thickness))
-    rep = {"fill_fraction": phi, "fall_time": tf, "particles_per_second": rate_ml_s * 1e-6 / per_particle}
+    rep = {"fill_fraction": phi, "fall_time": tf, "particles_per_second": from_ml_s(rate_ml_s) / per_particle}
     if interval is not None and tries is not None:
         need = rep["particles_per_second"] * interval
         rep["insertions_per_block"] = need

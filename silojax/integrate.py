@@ -1,4 +1,4 @@
-"""Time integrators (SPEC §4): velocity Verlet, the thesis's two schemes, and an IMEX scheme.
+"""Time integrators (docs/model.md): velocity Verlet, the thesis's two schemes, and an IMEX scheme.
 
 Integrators know nothing of contacts. They advance generalised coordinates q (x, y, θ per
 particle) and velocities u (v_x, v_y, ω) through a ``Dynamics`` object that provides

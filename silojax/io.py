@@ -270,10 +270,29 @@ def load_checkpoint(path):
     return leaves, meta
 
 
-def read_results(path) -> dict:
-    """All datasets of a results file as NumPy arrays (keys like 'particles/position')."""
-    out = {}
+class ResultsError(ValueError):
+    """A path that is not a silojax results file."""
+
+
+def check_results(path) -> Path:
+    """``path`` as a Path, or ResultsError saying why it is not a readable results file."""
+    path = Path(path)
+    if not path.exists():
+        raise ResultsError(f"results file '{path}' not found")
+    if not h5py.is_hdf5(path):
+        raise ResultsError(f"'{path}' is not a results file (HDF5, as written by silojax run or "
+                           "silojax air); a scene file is run first: silojax run SCENE.toml -o OUT.h5")
     with h5py.File(path, "r") as f:
+        if "scene" not in f or "json" not in f["scene"].attrs:
+            raise ResultsError(f"'{path}' is HDF5 but not a silojax results file (no 'scene' record)")
+    return path
+
+
+def read_results(path) -> dict:
+    """All datasets of a results file as NumPy arrays (keys like 'particles/position');
+    ResultsError when ``path`` is not one (``check_results``)."""
+    out = {}
+    with h5py.File(check_results(path), "r") as f:
         def visit(name, obj):
             if isinstance(obj, h5py.Dataset):
                 out[name] = obj[()]

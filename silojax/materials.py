@@ -1,4 +1,4 @@
-"""Contact-law parameters and the damping conventions of SPEC §2–§3.
+"""Contact-law parameters and the damping conventions of docs/model.md.
 
 A linear spring–dashpot contact between bodies of effective mass ``m_eff`` (kg) with normal
 stiffness ``k`` (N/m) and dashpot coefficient ``eta`` (N·s/m) is the damped oscillator
@@ -9,7 +9,7 @@ For ζ < 1 the contact lasts t_c = π / (ω₀ √(1 − ζ²)) and the coeffici
 e = exp(−ζ π / √(1 − ζ²)); for ζ ≥ 1 the linear model (which allows the dashpot to pull)
 never separates by itself: e = 0 and t_c = ∞.  The inverse is ζ = −ln e / √(π² + ln² e).
 
-Damping can be given three ways (SPEC §2):
+Damping can be given three ways (docs/model.md):
 - ``damping``        a coefficient η (N·s/m), used as is for every pair;
 - ``damping_ratio``  ζ, turned into η = 2 ζ √(k m_eff) *per contact* with its own m_eff;
 - ``restitution``    e, converted to ζ (exact for the linear model) and then as above.
@@ -128,7 +128,7 @@ def make_law(
 
 
 def thesis_table_4_1(model: str = "cundall-strack", dtype=None) -> tuple[ContactLaw, ContactLaw]:
-    """Table 4.1 verbatim (SPEC §2): (particle–particle, particle–wall)."""
+    """Table 4.1 verbatim (docs/model.md): (particle–particle, particle–wall)."""
     pp = make_law(2.8322e4, 2.5740e4, 0.33, damping=1.3048e2, model=model, dtype=dtype)
     pw = make_law(5.6645e4, 4.5314e4, 0.35, damping=1.3962e2, model=model, dtype=dtype)
     return pp, pw

@@ -1,4 +1,4 @@
-"""Scene (static), Params (traced) and State (changing) — SPEC §2–§4.
+"""Scene (static), Params (traced) and State (changing) — docs/model.md.
 
 - ``Scene`` is a frozen, hashable description of what exists and how it is stepped:
   particle capacity, number of walls and their sensor bins, integrator, Δt, neighbour
@@ -10,7 +10,7 @@
   and the first failure seen by the in-run checks.
 
 Particle mass m = ρ π r² t and inertia I = m r²/2, with t the out-of-plane thickness
-(SPEC §2). Inactive particles sit at fixed parking spots outside the domain with zero
+(docs/model.md). Inactive particles sit at fixed parking spots outside the domain with zero
 inverse mass, so insertion and removal under jit are a change of mask and position.
 """
 from __future__ import annotations
@@ -44,6 +44,9 @@ class Scene:
     dt: float
     integrator: str = "velocity-verlet"
     wall_bins: tuple = ()
+    # (w, end_w, v, end_v) where wall w's end meets wall v's (engine.wall_joints): the contact
+    # compiles a disc-at-a-joint rule for each, and nothing for a scene whose walls do not meet
+    wall_joints: tuple = ()
     neighbor: str = "all-pairs"
     skin: float = 1e-3
     cutoff: float = 0.0
@@ -64,7 +67,7 @@ class Scene:
     # steps (0: no outlet), at most ``outlet_tries`` re-entries per block
     outlet_every: int = 0
     outlet_tries: int = 4
-    # drag from a fixed air field (silojax.fluid.background, ``[air]``): False compiles none
+    # drag from a fixed air field (silojax.drag, ``[air]``): False compiles none
     air: bool = False
 
     @property
@@ -96,7 +99,7 @@ class Scene:
             raise ValueError("scene.limit_damping = true is not available with integrator = "
                              "'implicit-dashpot' (the implicit dashpot may pull); use one or the other")
 
-    def replace(self, **kw) -> "Scene":
+    def replace(self, **kw) -> Scene:
         return dataclasses.replace(self, **kw)
 
 
@@ -110,7 +113,7 @@ class Params:
     inlet: object = None  # silojax.inlet.InletParams when the scene has an inlet
     outlet: object = None  # silojax.discharge.OutletParams when the scene has an open outlet
     wall_on: object = None  # [W] bool: walls that take part (an open gate is off); None: all
-    air: object = None  # silojax.fluid.background.AirField when the scene has air drag
+    air: object = None  # silojax.drag.AirField when the scene has air drag
 
 
 @pytree_dataclass
@@ -142,25 +145,57 @@ class State:
     inlet: object = None  # silojax.inlet.InletState when the scene has an inlet
     outlet: object = None  # silojax.discharge.OutletState when the scene has an open outlet
 
+    # Views of the integrator's generalised coordinates; ``...`` keeps a batch axis (a
+    # ``batched_rollout``'s states are [B, N, ...]).
     @property
     def position(self):
-        return self.integ.q[:, :2]
+        """[..., N, 2] m."""
+        return self.integ.q[..., :2]
 
     @property
     def velocity(self):
-        return self.integ.u[:, :2]
+        """[..., N, 2] m/s."""
+        return self.integ.u[..., :2]
 
     @property
     def angle(self):
-        return self.integ.q[:, 2]
+        """[..., N] rad."""
+        return self.integ.q[..., 2]
 
     @property
     def omega(self):
-        return self.integ.u[:, 2]
+        """[..., N] rad/s."""
+        return self.integ.u[..., 2]
+
+
+class PrecisionModeError(RuntimeError):
+    """A float64 scene while JAX computes in 32 bits (it would silently run in float32)."""
 
 
 def real_dtype(scene: Scene):
-    return jnp.float64 if scene.dtype == "float64" else jnp.float32
+    """The scene's float type; a float64 scene needs JAX's 64-bit mode (``silojax.configure``)."""
+    if scene.dtype != "float64":
+        return jnp.float32
+    import jax
+
+    if not jax.config.jax_enable_x64:
+        raise PrecisionModeError(
+            "scene.dtype = 'float64' but JAX is in 32-bit mode, so every array would be float32: "
+            "call silojax.configure() at the start of the program (or give the scene dtype = 'float32')")
+    return jnp.float64
+
+
+def disc_mass(density, radius, thickness):
+    """m = ρ π r² t, kg: a disc of radius r (m) and density ρ (kg/m³), t (m) thick out of the
+    plane (``Scene.thickness``). NumPy or jnp arrays, or numbers."""
+    return density * np.pi * radius**2 * thickness
+
+
+def distinct_masses(density, radius, thickness) -> np.ndarray:
+    """The distinct disc masses of a size mix (kg, rounded at 1e-15 kg), as the stability
+    guard takes them."""
+    return np.unique(np.round(np.asarray(disc_mass(np.asarray(density, float), np.asarray(radius, float),
+                                                   thickness)), 15))
 
 
 def park_positions(n: int, x0: float, y0: float, spacing: float, rows: int) -> np.ndarray:

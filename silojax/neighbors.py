@@ -1,4 +1,4 @@
-"""Neighbour strategies (SPEC brief "Neighbour lists"): all pairs, or a jax-md cell list.
+"""Neighbour strategies: all pairs, or a jax-md cell list.
 
 Both give a dense table ``idx [N, K]`` of candidate partners per particle, with N as the
 empty-slot sentinel, so one contact kernel serves both and the tangential springs live in

@@ -190,7 +190,7 @@ def draw_layers(ax, pos, rad, active, layer, walls=None, highlight=None):
     pc = PatchCollection([Circle(pos[i], rad[i]) for i in sel], facecolors=col, lw=0)
     ax.add_collection(pc)
     if walls is not None:
-        for k, (a, b) in enumerate(zip(*walls)):
+        for a, b in zip(*walls):
             ax.plot([a[0], b[0]], [a[1], b[1]], "k-", lw=1.5)
     ax.set_aspect("equal")
     ax.autoscale_view()

@@ -1,6 +1,6 @@
 """Ready-made thesis scenes (``silojax presets``; ``silojax run thesis-fill --angle 45 ...``).
 
-``thesis-fill`` (thesis §4.3.1, SPEC §5): the SPEC §1 silo (W = 0.4 m, H = 1.2 m, gate
+``thesis-fill`` (thesis §4.3.1, docs/model.md): the thesis's silo (W = 0.4 m, H = 1.2 m, gate
 closed, D = 0.08 m) filled from empty through a band across the top at Q ml/s with
 Table 4.1's 3,500 + 4,000 soybeans, wall pressure on 10 segments per hopper wall and gate.
 
@@ -25,9 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import engine, inlet, materials, silo, stability
+from .model import distinct_masses
 from .scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
 
 THESIS_DT = 5.2711e-6
+SAMPLE_EVERY = 0.2  # s: the thesis's input file, 5 samples per second
 VARIANTS = ("verbatim", "fast")
 FAST_SOFTENING = 10.0
 FAST_RESTITUTION = 0.3
@@ -78,7 +80,7 @@ def time_step(variant, dt, integrator, pp, pw, radii, thickness, sample_every, n
     """(integrator, Δt, stability report) of a preset: the guard's Δt for velocity Verlet,
     or for ``verbatim`` the thesis's Δt with the implicit dashpot when velocity Verlet is
     unstable there (said in ``notes``); Δt snapped to divide ``sample_every``."""
-    masses = np.unique(np.round(SOYBEAN_DENSITY * np.pi * np.asarray(radii) ** 2 * thickness, 15))
+    masses = distinct_masses(SOYBEAN_DENSITY, radii, thickness)
     if integrator is None:
         integrator = "velocity-verlet"
         if variant == "verbatim":
@@ -93,8 +95,7 @@ def time_step(variant, dt, integrator, pp, pw, radii, thickness, sample_every, n
                     f"{dt:.5g} s, so this preset takes the normal dashpot implicitly "
                     "(integrator = implicit-dashpot), which is stable there.")
     rep = stability.stability_report(integrator, dt, pp, pw, masses)
-    k = math.ceil(sample_every / rep["dt"] - 1e-9)
-    dt_used = sample_every / k
+    dt_used = stability.snap_dt(rep["dt"], sample_every)
     rep = stability.stability_report(integrator, dt_used, pp, pw, masses)
     stability.check(rep)
     return integrator, dt_used, rep
@@ -105,6 +106,8 @@ def _silo_common(angle, outlet, width, height, n, t_end, sample_every, variant, 
     """What the silo presets share: checked inputs, the size mix, contact laws, integrator
     and Δt, walls and sensor bins. ``headroom``: the band at the top the bed must stay below."""
     _check_range("t_end", t_end, 0.0, 1e7)
+    if sample_every is None:
+        sample_every = min(SAMPLE_EVERY, t_end)
     _check_range("sample_every", sample_every, 0.0, t_end)
     if not (isinstance(n, int) and n >= 1):
         raise ValueError(f"n = {n!r}: allowed integers >= 1")
@@ -123,7 +126,7 @@ def _silo_common(angle, outlet, width, height, n, t_end, sample_every, variant, 
     a, b = silo.silo_walls(width, height, angle, outlet)
     a, b = np.asarray(a, float), np.asarray(b, float)
     bins = silo.wall_bins(*wall_segments)  # (vertical, hopper, gate)
-    return R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins
+    return R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins, sample_every
 
 
 def silo_fill(
@@ -142,7 +145,7 @@ def silo_fill(
     band_width: float | None = None,
     inlet_velocity=(0.0, 0.0),
     inlet_stop: float = math.inf,
-    sample_every: float = 0.2,  # the thesis input file: 5 samples per second
+    sample_every: float | None = None,  # default SAMPLE_EVERY, or t_end if shorter
     radii=TABLE_4_1_RADII,
     fractions=TABLE_4_1_FRACTIONS,
     thickness: float = 7.5e-3,
@@ -159,12 +162,13 @@ def silo_fill(
     """A silo filled from empty at Q = ``rate`` ml/s (see the module docstring).
 
     ``n`` is the number of particles the inlet inserts (its queue), in the size mix
-    ``radii``/``fractions``; it stops when they are all in or at ``inlet_stop`` (s). The band spans ``band_width`` (default: the whole silo width)
+    ``radii``/``fractions``; it stops when they are all in or at ``inlet_stop`` (s). The band spans
+    ``band_width`` (default: the whole silo width)
     centred, ``band_height`` below the top. ``dt`` "auto" takes the guard's Δt (velocity
     Verlet) or the thesis's Δt (verbatim), snapped to divide ``sample_every``.
     """
     _check_range("rate", rate, 0.0, 1e6)
-    R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins = _silo_common(
+    R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins, sample_every = _silo_common(
         angle, outlet, width, height, n, t_end, sample_every, variant, radii, fractions, seed,
         band_height, laws, dt, integrator, thickness, wall_segments)
     bw = width if band_width is None else band_width
@@ -188,7 +192,7 @@ def silo_fill(
     state = engine.init_state(scene, params, centre, radius=R, density=SOYBEAN_DENSITY,
                               active=np.zeros(n, bool), species=species, park=park,
                               inlet_seed=seed, neighbor_slots=10)
-    fill_time = n * float(np.mean(np.pi * R**2 * thickness)) / (rate * 1e-6) if rate > 0 else math.inf
+    fill_time = n * float(np.mean(np.pi * R**2 * thickness)) / inlet.from_ml_s(rate) if rate > 0 else math.inf
     config = {
         "preset": "silo-fill", "variant": variant,
         "silo": {"width": width, "height": height, "angle": angle, "outlet": outlet, "gate": True},
@@ -309,7 +313,7 @@ def silo_discharge(
     variant: str = "verbatim",
     dt="auto",
     integrator: str | None = None,
-    sample_every: float = 0.2,
+    sample_every: float | None = None,
     radii=TABLE_4_1_RADII,
     fractions=TABLE_4_1_FRACTIONS,
     thickness: float = 7.5e-3,
@@ -343,7 +347,7 @@ def silo_discharge(
             silo.check_discharge_outlet(width, outlet, 2 * max(radii))
         except silo.GeometryError as e:
             raise ValueError(str(e)) from None
-    R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins = _silo_common(
+    R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins, sample_every = _silo_common(
         angle, outlet, width, height, n, t_end, sample_every, variant, radii, fractions, seed,
         reentry_height, laws, dt, integrator, thickness, wall_segments)
     top = 1.5 * height
@@ -362,7 +366,7 @@ def silo_discharge(
     params = closed.replace(wall_on=jnp.asarray([True, True, False, True, True]))
     state = engine.init_state(scene, params, pos, radius=R, density=SOYBEAN_DENSITY, species=species,
                               park=park, inlet_seed=seed, neighbor_slots=10)
-    h = 0.5 * (width - outlet) * math.tan(math.radians(angle))
+    h = silo.hopper_height(width, angle, outlet)
     # (numbers as floats: the hash of 30 and of 30.0 must be the same bed)
     bed_config = {"n": n, "seed": seed, "silo": [float(v) for v in (width, height, angle, outlet)],
                   "radii": list(radii),

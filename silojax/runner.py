@@ -1,4 +1,4 @@
-"""The runner: chunks of ``lax.scan`` steps driven from Python (SPEC brief "Runner").
+"""The runner: chunks of ``lax.scan`` steps driven from Python.
 
 Between chunks it
 - checks neighbour-list overflow and, if any, grows the capacity and re-runs the chunk
@@ -25,7 +25,6 @@ import numpy as np
 
 from . import engine, inlet, io, neighbors, sensors, stability
 from .model import FAIL_CODES, Params, Scene, State
-
 
 MAX_REGROW = 4  # neighbour-list re-allocations tried on a chunk that failed while overflowing
 
@@ -97,7 +96,7 @@ def wall_static(scene: Scene, params: Params) -> dict:
 
 
 def add_stresses(rec: dict, static: dict, thickness: float) -> dict:
-    """Pressure and shear stress (Pa) on each bin: force / (bin length × thickness), SPEC §2."""
+    """Pressure and shear stress (Pa) on each bin: force / (bin length × thickness), docs/model.md."""
     if "walls/normal_force" in rec:
         area = static["walls/bin_length"] * thickness
         rec["walls/pressure"] = rec["walls/normal_force"] / area
@@ -145,8 +144,7 @@ def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particle
     step = engine.make_step(scene)[3]
 
     def one_sample(params, st):
-        st = st.replace(sensor_acc=jnp.zeros_like(st.sensor_acc),
-                        sensor_steps=jnp.zeros_like(st.sensor_steps))
+        st = sensors.cleared(st)
         st = jax.lax.fori_loop(0, steps_per_sample, lambda i, s: step(params, s), st)
         return st, sample_record(scene, params, st, particles)
 
@@ -162,9 +160,83 @@ def steps_function(scene: Scene, n_steps: int):
     return jax.jit(lambda params, st: jax.lax.fori_loop(0, n_steps, lambda i, s: step(params, s), st))
 
 
-def rollout(scene: Scene, params: Params, st: State, n_steps: int) -> State:
-    """``n_steps`` steps as one jitted loop (no overflow handling: for short, known runs)."""
-    return steps_function(scene, n_steps)(params, st)
+def samples_to(steps: int, steps_per_sample: int) -> int:
+    """Samples of ``steps_per_sample`` steps that cover ``steps``: the run reaches t_end,
+    and passes it only when t_end is not a whole number of sample intervals. When the
+    interval is not a whole number of steps (``sps`` rounded), t_end / interval lands a
+    fraction of a step past a whole number; up to 1 % of an interval counts as reaching it
+    (not as one more sample).
+    """
+    return max(0, math.ceil(steps / steps_per_sample - 0.01))
+
+
+def _concrete(*trees) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for t in trees for x in jax.tree.leaves(t))
+
+
+def check_stable(scene: Scene, params: Params, state: State, batched: bool = False) -> None:
+    """The stability guard of ``run`` for any entry point: raises ``stability.UnstableSetup``
+    when Δt is above the bound of the contact laws and masses. A batch (params and states on
+    a leading axis) is checked member by member, and the message names the first unstable
+    one. Under a trace (``jax.grad`` or ``jax.vmap`` around a rollout) the numbers are not
+    known and nothing is checked: check the stiffest parameters outside, as ``calibrate``
+    does over its bounds."""
+    if not _concrete(params.pp, params.pw, state.mass):
+        return
+    if not batched:
+        _check_once(scene, params, state)
+        return
+    size = int(np.shape(params.pp.kn)[0]) if np.ndim(params.pp.kn) else 1
+    for i in range(size):
+        member = jax.tree.map(lambda x: x[i] if np.ndim(x) else x, (params.pp, params.pw, state.mass))
+        try:
+            _check_once(scene, params.replace(pp=member[0], pw=member[1]), state.replace(mass=member[2]))
+        except stability.UnstableSetup as e:
+            raise stability.UnstableSetup(f"batch member {i} of {size}: {e}") from None
+
+
+_CHECKED: dict = {}  # guard verdicts by their inputs: a loop of short rollouts asks once
+
+
+def _check_once(scene: Scene, params: Params, state: State) -> None:
+    """``stability.check(guard_report(...))``, remembered by the numbers it depends on (the
+    report costs ~0.5 s; a loop of one-step rollouts would pay it every step)."""
+    masses = tuple(np.unique(np.round(np.asarray(state.mass), 15)).tolist())
+    laws = tuple((jax.tree.structure(law), tuple(np.asarray(x).tolist() for x in jax.tree.leaves(law)))
+                 for law in (params.pp, params.pw))
+    key = (scene.integrator, scene.dt, scene.n_walls > 0, scene.n > 1, masses, laws)
+    if key not in _CHECKED:
+        if len(_CHECKED) > 1024:
+            _CHECKED.clear()
+        try:
+            stability.check(guard_report(scene, params, state))
+            _CHECKED[key] = None
+        except stability.UnstableSetup as e:
+            _CHECKED[key] = str(e)
+    if _CHECKED[key] is not None:
+        raise stability.UnstableSetup(_CHECKED[key])
+
+
+def check_overflow(st: State, where: str) -> State:
+    """Raise when a neighbour list overflowed during a rollout (contacts were dropped);
+    ``run`` grows the list and re-runs instead. Not checked under a trace."""
+    if st.nbrs is not None and _concrete(st.nbrs) and bool(np.any(np.asarray(st.nbrs.did_buffer_overflow))):
+        raise RuntimeError(f"{where}: the neighbour list overflowed, so contacts were dropped; "
+                           "allocate more slots (init_state(..., neighbor_slots=...)) or use runner.run, "
+                           "which grows the list and re-runs")
+    return st
+
+
+def rollout(scene: Scene, params: Params, st: State, n_steps: int, *, guard: bool = True) -> State:
+    """``n_steps`` steps as one jitted loop, for short runs and gradients.
+
+    The stability guard runs first (``check_stable``; ``guard=False`` skips it). There is no
+    overflow *handling*: a neighbour list that overflowed raises (``check_overflow``) when
+    the result is concrete; under ``jax.grad`` it cannot be seen, so size the list for the run.
+    """
+    if guard:
+        check_stable(scene, params, st)
+    return check_overflow(steps_function(scene, n_steps)(params, st), "rollout")
 
 
 def batched_step(scene: Scene, params_axis=0):
@@ -201,9 +273,14 @@ def batched_steps_function(scene: Scene, n_steps: int):
     return jax.jit(lambda pb, sb: jax.lax.fori_loop(0, n_steps, lambda i, s: step(pb, s), sb))
 
 
-def batched_rollout(scene: Scene, params_batch: Params, states_batch: State, n_steps: int) -> State:
-    """``rollout`` for a batch: params and states stacked on a leading axis."""
-    return batched_steps_function(scene, n_steps)(params_batch, states_batch)
+def batched_rollout(scene: Scene, params_batch: Params, states_batch: State, n_steps: int, *,
+                    guard: bool = True) -> State:
+    """``rollout`` for a batch: params and states stacked on a leading axis (``stack``); every
+    member is checked by the guard, and an overflow in any member raises."""
+    if guard:
+        check_stable(scene, params_batch, states_batch, batched=True)
+    return check_overflow(batched_steps_function(scene, n_steps)(params_batch, states_batch),
+                          "batched_rollout")
 
 
 def stack(trees):
@@ -237,7 +314,7 @@ def _leaves(st: State) -> dict:
 
 
 def checkpoint_meta(scene: Scene, st: State, n_samples: int) -> dict:
-    meta = {"scene": dataclasses.asdict(scene), "n_samples_written": n_samples}
+    meta = {"scene": dataclasses.asdict(scene), "n_samples_written": n_samples, "time": float(st.time)}
     if st.nbrs is not None:
         meta["nbrs"] = {"max_occupancy": int(st.nbrs.max_occupancy),
                         "cell_list_capacity": int(st.nbrs.cell_list_capacity)
@@ -315,7 +392,7 @@ def run(
         log(f"note: output interval {sample_every:g} s is not a whole number of steps of {dt:g} s; "
             f"sampling every {sps} steps = {sps * dt:g} s")
     steps_left = int(round((t_end - float(state.time)) / dt))
-    n_samples = math.ceil(steps_left / sps - 1e-9)  # run to t_end (the last sample may pass it)
+    n_samples = samples_to(steps_left, sps)
     if n_samples <= 0:
         return RunResult(state=state, report=rep)
     per_chunk = max(1, chunk_steps // sps)
@@ -330,6 +407,8 @@ def run(
 
         bar = tqdm(total=float(t_end), initial=float(state.time), unit="s", unit_scale=False,
                    desc="simulated", bar_format="{l_bar}{bar}| {n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]")
+        if log is print:  # messages above the bar, not through it
+            log = tqdm.write
     collected: dict[str, list] = {}
     reallocs = 0
     stopped = None
@@ -422,7 +501,7 @@ def _inlet_check(scene, start, new, writer, checkpoint, log):
     if refused <= 0:
         return
     msg = (f"inlet throttled between t = {float(start.time):.4g} and {float(new.time):.4g} s: "
-           f"{refused * 1e6:.4g} ml not inserted ({float(new.inlet.refused_volume) * 1e6:.4g} ml in all) "
+           f"{refused / inlet.ML:.4g} ml not inserted ({float(new.inlet.refused_volume) / inlet.ML:.4g} ml in all) "
            "because the band was crowded (or the bed reached it); no particle was placed overlapping")
     if scene.inlet_blocked == "stop":
         if checkpoint is not None:
@@ -438,7 +517,7 @@ def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_sa
     resume stays on the output grid) and raise with the state one step before it."""
     fail_step = int(new.fail_step)
     k = fail_step - int(start.step) - 1
-    good = rollout(scene, params, start, k) if k > 0 else start
+    good = rollout(scene, params, start, k, guard=False) if k > 0 else start
     keep = rec["counts/step"] <= fail_step - 1
     if keep.any():
         part = {key: v[keep] for key, v in rec.items()}
@@ -450,7 +529,7 @@ def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_sa
     if checkpoint is not None:
         last = int(rec["counts/step"][keep][-1]) if keep.any() else int(start.step)
         at_sample = good if last == fail_step - 1 else (
-            rollout(scene, params, start, last - int(start.step)) if last > int(start.step) else start)
+            rollout(scene, params, start, last - int(start.step), guard=False) if last > int(start.step) else start)
         save_checkpoint(checkpoint, scene, at_sample, writer.n_samples if writer else 0)
     code = int(new.fail_code)
     who = int(new.fail_particle)

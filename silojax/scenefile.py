@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from . import integrate, materials, neighbors
+from .model import distinct_masses
 
 
 class SceneError(ValueError):
@@ -122,7 +123,11 @@ def _check(section: str, table: dict, schema: dict) -> dict:
         raise SceneError(f"[{section}] must be a table, got {table!r}")
     for k in table:
         if k not in schema:
-            raise SceneError(f"unknown key '{section}.{k}' (= {table[k]!r}); allowed keys: "
+            import difflib
+
+            near = difflib.get_close_matches(k, list(schema), n=1)
+            hint = f" — did you mean '{section}.{near[0]}'?" if near else ""
+            raise SceneError(f"unknown key '{section}.{k}' (= {table[k]!r}){hint}; allowed keys: "
                              f"{', '.join(sorted(schema))}")
     out = {}
     for k, (kind, lo, hi, default) in schema.items():
@@ -143,7 +148,8 @@ def _check(section: str, table: dict, schema: dict) -> dict:
                 ok = 0.0 < v <= 1.0
             if not ok:
                 rng = f"[{lo}, {hi}]" if kind in ("num0", "num_any") else f"({lo}, {hi}]"
-                raise SceneError(f"{key} = {v!r} is out of range; allowed {rng}")
+                raise SceneError(f"{key} = {v!r} is out of range; allowed {rng}"
+                                 + (' or "auto" (the stability guard picks it)' if kind == "dt" else ""))
             out[k] = float(v)
         elif kind == "int":
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
@@ -218,23 +224,45 @@ def read_particles_file(path: Path) -> list[dict]:
         return [{"position": list(map(float, pos[i])), "velocity": list(map(float, vel[i])),
                  "angular_velocity": float(om[i]), "radius": float(rad[i]), "density": float(rho[i]),
                  "species": int(sp[i]), "layer": int(ly[i])} for i in range(n)]
+    columns = "x,y[,vx,vy,omega],radius,density[,species,layer]"
     rows = []
     with open(path, newline="") as fh:
-        for i, r in enumerate(csv.DictReader(fh)):
-            try:
-                rows.append({"position": [float(r["x"]), float(r["y"])],
-                             "velocity": [float(r.get("vx", 0) or 0), float(r.get("vy", 0) or 0)],
-                             "angular_velocity": float(r.get("omega", 0) or 0),
-                             "radius": float(r["radius"]), "density": float(r["density"]),
-                             "species": int(r.get("species", 0) or 0), "layer": int(r.get("layer", 0) or 0)})
-            except (KeyError, ValueError) as e:
-                raise SceneError(f"particles_file '{path}' row {i + 1}: {e!r}; columns are "
-                                 "x,y[,vx,vy,omega],radius,density[,species,layer]") from None
+        reader = csv.DictReader(fh)
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        missing = [k for k in ("x", "y", "radius", "density") if k not in header]
+        if missing:
+            raise SceneError(f"particles_file '{path}', line 1: the header {','.join(header) or '(empty)'} "
+                             f"lacks column{'s' if len(missing) > 1 else ''} {', '.join(missing)}; "
+                             f"the header names the columns {columns}")
+        unknown = [k for k in header if k not in ("x", "y", "vx", "vy", "omega", "radius", "density",
+                                                   "species", "layer")]
+        if unknown:
+            raise SceneError(f"particles_file '{path}', line 1: unknown column{'s' if len(unknown) > 1 else ''} "
+                             f"{', '.join(unknown)}; allowed {columns}")
+        reader.fieldnames = header
+        for r in reader:
+            line = reader.line_num
+
+            def num(key, kind=float, default=None):
+                v = (r.get(key) or "").strip()
+                if not v:
+                    if default is None:
+                        raise SceneError(f"particles_file '{path}', line {line}: column {key} is empty")
+                    return default
+                try:
+                    return kind(v)
+                except ValueError:
+                    raise SceneError(f"particles_file '{path}', line {line}, column {key}: '{v}' is not "
+                                     f"{'an integer' if kind is int else 'a number'}") from None
+
+            rows.append({"position": [num("x"), num("y")], "velocity": [num("vx", default=0.0), num("vy", default=0.0)],
+                         "angular_velocity": num("omega", default=0.0), "radius": num("radius"),
+                         "density": num("density"), "species": num("species", int, 0), "layer": num("layer", int, 0)})
     return rows
 
 
 def silo_walls_config(c: dict) -> dict:
-    """``[silo]``: the walls of SPEC §1's silo (``silojax.silo``), appended to ``[[walls]]``."""
+    """``[silo]``: the walls of the thesis's silo (``silojax.silo``), appended to ``[[walls]]``."""
     from . import silo
 
     if c["angle"] is None:
@@ -352,9 +380,7 @@ def _inlet_config(c: dict) -> dict:
 
 def setup(cfg: dict) -> SceneSetup:
     """Scene, params and initial state from a normalised config (``parse``)."""
-    from . import engine, stability
-
-    from . import inlet
+    from . import engine, inlet, stability
 
     sc = cfg["scene"]
     P = list(cfg["particles"])
@@ -373,13 +399,13 @@ def setup(cfg: dict) -> SceneSetup:
     wa = np.array([w["start"] for w in walls]).reshape(-1, 2)
     wb = np.array([w["end"] for w in walls]).reshape(-1, 2)
     pp, pw = _make_law(cfg["contact"]), _make_law(cfg["wall_contact"])
-    masses = np.unique(np.round(rho * np.pi * R**2 * sc["thickness"], 15))
+    masses = distinct_masses(rho, R, sc["thickness"])
     rep = stability.stability_report(sc["integrator"], sc["dt"], pp, pw, masses,
                                      has_walls=len(walls) > 0, has_pairs=n > 1)
     dt = rep["dt"]
     if sc["dt"] == "auto":  # a whole number of steps per output interval
         every = cfg["output"]["every"]
-        dt = every / math.ceil(every / dt)
+        dt = stability.snap_dt(dt, every)
         rep["dt"] = dt
     nb = cfg["neighbors"]
     inlet_kw = {}
@@ -418,6 +444,16 @@ def setup(cfg: dict) -> SceneSetup:
         cfg["air"]["computed"] = info
     params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip, air_field=air_field)
     active = np.arange(n) < n_active
+    if "silo" in cfg:  # a closed silo: every particle starts inside its walls
+        from . import silo
+
+        g = cfg["silo"]
+        out = silo.first_outside(g["width"], g["angle"], g["outlet"], pos[:n_active], gate=g["gate"])
+        if out is not None:
+            i, wall = out
+            raise SceneError(f"particle {i} at ({pos[i][0]:.4g}, {pos[i][1]:.4g}) m is outside the silo, beyond "
+                             f"its {wall} wall; the silo spans x in [0, {g['width']:g}] m above the hopper "
+                             "walls and the gate (move it, or the silo)")
     try:
         state = engine.init_state(
             scene, params, pos, np.array([p["velocity"] for p in P]),

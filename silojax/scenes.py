@@ -1,4 +1,4 @@
-"""Ready-made scenes built from plain numbers (SPEC §2 materials).
+"""Ready-made scenes built from plain numbers (docs/model.md materials).
 
 - ``lattice_discs``: non-overlapping discs on a square lattice in a box, radii drawn from a
   size mix (used by ``[[particle_blocks]]`` in scene files too);
@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import engine, materials
+from .model import distinct_masses
 
 TABLE_4_1_RADII = (0.003, 0.00375)
 TABLE_4_1_FRACTIONS = (3500 / 7500, 4000 / 7500)
@@ -55,11 +56,12 @@ def vertical_bin(
     skin: float = 1e-3,
     dtype: str = "float64",
     capacity_multiplier: float = 1.5,
+    thickness: float = 7.5e-3,
 ):
     """A bin [0, width] × [0, height] with left, floor and right walls.
 
     Defaults: Table 4.1 stiffness and friction with damping given as restitution 0.5 (the
-    verbatim η is stiff, SPEC §2). Returns (scene, params, state).
+    verbatim η is stiff, docs/model.md). Returns (scene, params, state).
     """
     from .stability import stability_report
 
@@ -75,12 +77,12 @@ def vertical_bin(
     wa = np.array([w[0] for w in walls])
     wb = np.array([w[1] for w in walls])
     if dt == "auto":
-        masses = np.unique(SOYBEAN_DENSITY * np.pi * R**2 * 7.5e-3)
+        masses = distinct_masses(SOYBEAN_DENSITY, R, thickness)
         dt = stability_report(integrator, "auto", pp, pw, masses)["dt"]
     scene, park = engine.make_scene(n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
                                     wall_bins=(wall_bins,) * 3, neighbor=neighbor, skin=skin,
                                     integrator=integrator, dtype=dtype,
-                                    capacity_multiplier=capacity_multiplier)
+                                    capacity_multiplier=capacity_multiplier, thickness=thickness)
     params = engine.make_params(scene, pp, pw, (0.0, -9.81), wa, wb)
     state = engine.init_state(scene, params, pos, radius=R, density=SOYBEAN_DENSITY,
                               species=species, layer=layer, park=park)

@@ -1,4 +1,4 @@
-"""Sensors beyond the wall bins (SPEC §1, §5): bed height, particle counts, and the
+"""Sensors beyond the wall bins (docs/model.md): bed height, particle counts, and the
 average pressure along the path C→D of thesis Fig. 4.5.
 
 In-run sensors (``bed_height``) are jnp functions of the state, recorded at every sample
@@ -28,6 +28,27 @@ def bed_height(st, below=jnp.inf, v_rest: float = V_REST, rank: int = BED_RANK):
     top = jnp.where(sel, y + st.radius, 0.0)
     k = min(rank, top.shape[0])
     return jax.lax.top_k(top, k)[0][k - 1]
+
+
+def cleared(st):
+    """``st`` with its wall-bin accumulators at zero: the start of a sample interval."""
+    return st.replace(sensor_acc=jnp.zeros_like(st.sensor_acc), sensor_steps=jnp.zeros_like(st.sensor_steps))
+
+
+def wall_force(scene, st, wall: int):
+    """Mean force on wall ``wall`` (an index into the scene's walls) over the steps in the
+    state's accumulators since they were last cleared: (F_n, F_t along a→b, F_x, F_y), N.
+
+    F = Σ_bins Σ_steps F_bin / steps, the sum over the wall's sensor bins (``State.sensor_acc``
+    holds all walls' bins end to end). A batch of states ([B, ...]) gives [B, 4].
+    """
+    bins = scene.wall_bins
+    if not 0 <= wall < len(bins):
+        raise ValueError(f"wall = {wall}: allowed 0..{len(bins) - 1} (the scene has {len(bins)} walls)")
+    start = sum(bins[:wall])
+    acc = st.sensor_acc[..., start:start + bins[wall], :].sum(-2)
+    steps = jnp.maximum(st.sensor_steps, 1).astype(acc.dtype)
+    return acc / steps[..., None]
 
 
 def inside_polygon(points, poly) -> np.ndarray:

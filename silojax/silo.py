@@ -1,4 +1,4 @@
-"""Silo geometry (SPEC §1, thesis Fig. 4.5) as a traced function of (W, H, α, D).
+"""Silo geometry (thesis Fig. 4.5) as a traced function of (W, H, α, D).
 
 A vertical-sided silo of width W with a symmetric hopper: two straight walls at the bottom
 angle α *from the horizontal* meet an outlet of width D, centred at x = W/2, y = 0. The
@@ -31,11 +31,19 @@ class GeometryError(ValueError):
     pass
 
 
+def hopper_height(width, alpha_deg, outlet):
+    """h = (W − D)/2 · tan α, m: the height of the vertical–hopper corners above the outlet
+    (α in degrees from the horizontal). Python numbers give a float; arrays (traced or
+    not) give a jnp array, so the silo's walls can be vmapped and differentiated over α."""
+    if all(isinstance(v, (int, float)) for v in (width, alpha_deg, outlet)):
+        return 0.5 * (width - outlet) * math.tan(math.radians(alpha_deg))
+    return 0.5 * (jnp.asarray(width) - outlet) * jnp.tan(jnp.deg2rad(jnp.asarray(alpha_deg)))
+
+
 def silo_walls(width, height, alpha_deg, outlet):
     """Wall end points ``(a [5, 2], b [5, 2])`` in m for bottom angle ``alpha_deg`` (degrees)."""
     W, H, D = (jnp.asarray(v) for v in (width, height, outlet))
-    al = jnp.deg2rad(jnp.asarray(alpha_deg))
-    h = 0.5 * (W - D) * jnp.tan(al)
+    h = jnp.asarray(hopper_height(width, alpha_deg, outlet))
     xl, xr = 0.5 * (W - D), 0.5 * (W + D)
     z = jnp.zeros_like(h)
     pts = [((z, H + z), (z, h)), ((z, h), (xl + z, z)), ((xl + z, z), (xr + z, z)),
@@ -61,7 +69,7 @@ def cd_bins(bins: tuple) -> slice:
 
 def area(width: float, height: float, alpha_deg: float, outlet: float) -> float:
     """Area inside the silo up to its top, m² (hopper trapezoid + vertical section)."""
-    h = 0.5 * (width - outlet) * math.tan(math.radians(alpha_deg))
+    h = hopper_height(width, alpha_deg, outlet)
     return 0.5 * (width + outlet) * h + width * (height - h)
 
 
@@ -85,7 +93,7 @@ def check_geometry(width: float, height: float, alpha_deg: float, outlet: float,
         raise GeometryError(f"silo.width = {width!r} m: allowed (0, inf)")
     if not 0.0 < outlet < width:
         raise GeometryError(f"silo.outlet = {outlet!r} m: allowed (0, width = {width})")
-    h = 0.5 * (width - outlet) * math.tan(math.radians(alpha_deg))
+    h = hopper_height(width, alpha_deg, outlet)
     if not height > h:
         raise GeometryError(
             f"silo.height = {height!r} m: the hopper alone is {h:.4g} m high at angle {alpha_deg} degrees; "
@@ -96,6 +104,27 @@ def check_geometry(width: float, height: float, alpha_deg: float, outlet: float,
     if max_diameter is not None and outlet < max_diameter:
         warnings.warn(f"silo.outlet = {outlet} m is narrower than the largest particle "
                       f"({max_diameter} m): nothing will flow out", stacklevel=2)
+
+
+def first_outside(width, alpha_deg, outlet, positions, gate: bool = True):
+    """The first centre (index, wall name) that lies outside the silo's walls, or None: left of
+    x = 0 or right of x = W (beside a vertical wall), or below the hopper walls or the gate
+    (with ``gate`` False, below the outlet is open). Above the top is inside (a rain fill)."""
+    import numpy as np
+
+    p = np.asarray(positions, float).reshape(-1, 2)
+    x, y = p[:, 0], p[:, 1]
+    h = hopper_height(float(width), float(alpha_deg), float(outlet))
+    xl, xr = 0.5 * (width - outlet), 0.5 * (width + outlet)
+    floor = np.where(x < xl, h * (xl - x) / max(xl, 1e-300), np.where(x > xr, h * (x - xr) / max(width - xr, 1e-300), 0.0))
+    over_outlet = (x >= xl) & (x <= xr)
+    checks = [(x < 0, "left vertical"), (x > width, "right vertical"),
+              ((y < floor) & (x < xl) & (x >= 0), "left hopper"),
+              ((y < floor) & (x > xr) & (x <= width), "right hopper")]
+    if gate:
+        checks.append(((y < 0) & over_outlet, "gate"))
+    bad = [(int(np.flatnonzero(m)[0]), name) for m, name in checks if m.any()]
+    return min(bad) if bad else None
 
 
 def check_discharge_outlet(width: float, outlet: float, max_diameter: float) -> None:

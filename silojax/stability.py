@@ -1,4 +1,4 @@
-"""The stability guard (SPEC §2 "stiff case", §4): stable Δt of each integrator, before a run.
+"""The stability guard (docs/model.md): stable Δt of each integrator, before a run.
 
 Each contact is, to first order, a damped oscillator. For a mode of stiffness-per-mass
 K = k/m_eff (s⁻²) and damping-per-mass C = η/m_eff (s⁻¹) we apply the integrator's own
@@ -21,7 +21,7 @@ Modes considered, for every pair of particle species present and for each specie
   dynamical matrix of a periodic 12 × 12 lattice; ``tests/test_integrators.py`` repeats it.)
   The dashpots have the same pattern, so the guard multiplies K and C of normal modes by
   ``BED_FACTOR_NORMAL`` = 3 and of tangential modes by ``BED_FACTOR_TANGENTIAL`` = 4 for its
-  "bed" bound, which is the one it enforces. (Until issue 5 a single factor of 2.25 was used;
+  "bed" bound, which is the one it enforces. (Earlier a single factor of 2.25 was used;
   the stability map, ``experiments/stability.py``, found a 60-disc undamped bed unstable
   below that bound.)
 """
@@ -39,7 +39,7 @@ from .materials import describe
 BED_FACTOR_NORMAL = 3.0
 BED_FACTOR_TANGENTIAL = 4.0
 AUTO_SAFETY = 0.5          # dt = "auto" takes this fraction of the stable bound ...
-AUTO_STEPS_PER_CONTACT = 50  # ... and at most t_c / 50, to resolve each collision.
+AUTO_STEPS_PER_CONTACT = 50  # ... and at most (π/ω₀) / 50 (π/ω₀ ≤ t_c: the undamped half-period), to resolve each collision.
 
 
 class UnstableSetup(ValueError):
@@ -148,6 +148,12 @@ def contact_modes(pp, pw, masses: list[float], has_walls: bool, has_pairs: bool)
             modes.append(Mode(f"{kind} tangential, thesis law ({label})", 0.0, 0.0,
                               viscous_dt=3 * num["kt"] / m_eff, info={"kind": kind}))
     return modes
+
+
+def snap_dt(dt: float, interval: float) -> float:
+    """The largest Δt ≤ ``dt`` that divides ``interval`` into whole steps, s:
+    Δt' = interval / ⌈interval / Δt⌉ (so an output interval is a whole number of steps)."""
+    return interval / math.ceil(interval / dt - 1e-9)
 
 
 def stability_report(integrator: str, dt, pp, pw, masses, has_walls=True, has_pairs=True) -> dict:

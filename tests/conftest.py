@@ -15,8 +15,11 @@ import sys  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-import silojax  # noqa: E402,F401  (enables float64)
-from silojax import engine, materials
+import silojax  # noqa: E402
+from silojax import engine, materials  # noqa: E402
+
+# Explicitly, as every entry point does: float64 and synchronous CPU dispatch (silojax.configure).
+silojax.configure()
 
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"

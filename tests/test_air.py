@@ -1,4 +1,4 @@
-"""Air–particle flow on a moving mesh (issue 6): gmsh meshes, a published benchmark, a
+"""Air–particle flow on a moving mesh: gmsh meshes, a published benchmark, a
 drag law, the ALE step with remeshing, and gradients against finite differences."""
 import math
 

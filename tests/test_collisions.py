@@ -1,4 +1,4 @@
-"""Binary collisions against the linear spring–dashpot solution (SPEC §3).
+"""Binary collisions against the linear spring–dashpot solution (docs/model.md).
 
 δ(t) = (v₀/ω_d) e^{−ζω₀t} sin(ω_d t): restitution e = exp(−ζπ/√(1−ζ²)), contact time
 t_c = π/ω_d, maximum overlap at tan(ω_d t*) = ω_d/(ζω₀).
@@ -9,9 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import build
 
 from silojax import engine, materials
-from conftest import build
 
 R, RHO, T = 0.005, 1000.0, 7.5e-3
 KN = 1e4

@@ -1,4 +1,4 @@
-"""Differentiable and vmappable from the start (SPEC §7).
+"""Differentiable and vmappable from the start (docs/model.md).
 
 jax.grad of a wall-force observable through a rollout that rebuilds the neighbour list,
 against central finite differences; jax.vmap over params equals separate runs."""
@@ -8,9 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import build
 
 from silojax import materials, runner
-from conftest import build
 
 TH = math.radians(30)
 E = np.array([math.cos(TH), -math.sin(TH)])
@@ -51,7 +51,7 @@ def test_grad_matches_central_differences_through_rebuilds():
     assert all(bool(jnp.isfinite(gi)) for gi in g)
     for i in range(3):
         h = 1e-5 * float(x[i])
-        xp = list(x); xm = list(x)
+        xp, xm = list(x), list(x)
         xp[i] = x[i] + h
         xm[i] = x[i] - h
         fd = (float(f(*xp)) - float(f(*xm))) / (2 * h)

@@ -4,7 +4,6 @@ take one file each)."""
 import json
 
 import numpy as np
-
 from conftest import load_experiment
 
 

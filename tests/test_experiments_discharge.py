@@ -2,7 +2,6 @@
 numbers."""
 import numpy as np
 import pytest
-
 from conftest import load_experiment
 
 

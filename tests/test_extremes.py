@@ -1,4 +1,4 @@
-"""Extreme cases (issue 5): each gives either a clear error naming the field, its value and the
+"""Extreme cases: each gives either a clear error naming the field, its value and the
 allowed range, or a stable run with the right physics.
 
 Tiny scenes only (a few discs, all pairs, at most 40,000 cheap steps), few distinct particle
@@ -16,10 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import build
 
 from silojax import bed, engine, flow, inlet, io, materials, presets, runner, sensors, silo, stability
 from silojax.model import real_dtype
-from conftest import build
 
 R, RHO, T = 0.003, 1033.0, 7.5e-3
 M = RHO * math.pi * R**2 * T  # one 6 mm soybean, kg

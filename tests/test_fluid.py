@@ -1,4 +1,4 @@
-"""Taylor–Hood P2–P1 Stokes (silojax.fluid, issue 6 first part) against exact solutions."""
+"""Taylor–Hood P2–P1 Stokes (silojax.fluid) against exact solutions."""
 import math
 
 import jax
@@ -7,7 +7,7 @@ import pytest
 
 from silojax.fluid import taylor_hood as th
 
-L, H, MU, U = 0.2, 0.05, 1.965e-5, 0.1092  # air (SPEC §6), the thesis's inflow speed
+L, H, MU, U = 0.2, 0.05, 1.965e-5, 0.1092  # air (docs/model.md), the thesis's inflow speed
 
 
 def _poiseuille(mesh, outlet_free: bool, mu=MU):

@@ -1,16 +1,16 @@
-"""A disc on an inclined wall (SPEC §3): rolling without slipping, a = ⅔ g sin θ, when
+"""A disc on an inclined wall (docs/model.md): rolling without slipping, a = ⅔ g sin θ, when
 μ ≥ tan θ / 3; sliding, a = g (sin θ − μ cos θ), when not — for `cundall-strack`.
 The `thesis` law is a viscous force k_t Δt v_t: the disc then creeps at a slip speed
-v_s = m g sin θ / (3 k_t Δt) that depends on Δt (the dependence SPEC §3 flags)."""
+v_s = m g sin θ / (3 k_t Δt) that depends on Δt (the dependence docs/model.md flags)."""
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import build
 
 from silojax import engine, materials
-from conftest import build
 
 R, RHO, G = 0.005, 1000.0, 9.81
 M = RHO * math.pi * R**2 * 7.5e-3

@@ -1,4 +1,4 @@
-"""The inlet (SPEC §2, §5 filling): rate, no overlaps, throttling, mass accounting, and a
+"""The inlet (docs/model.md filling): rate, no overlaps, throttling, mass accounting, and a
 vmapped sweep over bottom angles and inlet rates equal to the runs done one by one."""
 import warnings
 

@@ -1,12 +1,12 @@
-"""Integrators and the stability guard (SPEC §4)."""
+"""Integrators and the stability guard (docs/model.md)."""
 import math
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import build
 
 from silojax import engine, materials, runner, stability
-from conftest import build
 
 R, RHO, KN = 0.005, 1000.0, 1e4
 M = RHO * math.pi * R**2 * 7.5e-3
@@ -97,7 +97,7 @@ def test_guard_bound_is_sharp(integrator):
         scene, params, st = build([[0.0, y0 - A]], R, pw=law, walls=[((-1, 0), (1, 0))],
                                   gravity=(0, -g), dt=f * bound, integrator=integrator,
                                   max_overlap=10.0)
-        end = runner.rollout(scene, params, st, 3000)
+        end = runner.rollout(scene, params, st, 3000, guard=False)  # 1.03× the bound: on purpose
         y = float(end.position[0, 1])
         results[f] = math.isfinite(y) and abs(y - y0) < 10 * A
     assert results[0.97] and not results[1.03], (bound, results)
@@ -140,14 +140,14 @@ def test_bed_factors_are_the_triangular_lattice_highest_mode(kt_ratio):
 
 
 def test_thesis_table_refused_with_velocity_verlet():
-    """Table 4.1 at Δt = 5.2711e-6 with velocity Verlet: the guard's diagnosis (SPEC §2)."""
+    """Table 4.1 at Δt = 5.2711e-6 with velocity Verlet: the guard's diagnosis (docs/model.md)."""
     pp, pw = materials.thesis_table_4_1()
     masses = [1033 * math.pi * r**2 * 7.5e-3 for r in (0.003, 0.00375)]
     rep = stability.stability_report("velocity-verlet", 5.2711e-6, pp, pw, masses)
     assert not rep["stable"]
     zetas = [m["zeta"] for m in rep["modes"] if "zeta" in m]
-    assert max(zetas) == pytest.approx(37.0, rel=0.02)   # SPEC: ζ ≈ 30–50
-    assert 5e-7 < rep["dt_stable"] < 1.5e-6                # SPEC: explicit needs ≈ 1–3 µs or less
+    assert max(zetas) == pytest.approx(37.0, rel=0.02)   # docs/model.md: ζ ≈ 30–50
+    assert 5e-7 < rep["dt_stable"] < 1.5e-6                # docs/model.md: explicit needs ≈ 1–3 µs or less
     with pytest.raises(stability.UnstableSetup) as ei:
         stability.check(rep)
     msg = str(ei.value)
@@ -192,7 +192,7 @@ def test_centred_scheme_refused_and_blows_up():
     for integ in ("centred", "velocity-verlet"):
         scene, params, st = build([[0.0, y0 - 1e-8]], R, pw=law, walls=[((-1, 0), (1, 0))],
                                   gravity=(0, -g), dt=0.01 / w, integrator=integ, max_overlap=10.0)
-        end = runner.rollout(scene, params, st, 2000)  # 20/ω s: the parasitic mode grows ~e^20
+        end = runner.rollout(scene, params, st, 2000, guard=False)  # 20/ω s: the parasitic mode grows ~e^20
         dev[integ] = abs(float(end.position[0, 1]) - y0)
     assert dev["velocity-verlet"] < 2e-8
     assert dev["centred"] > 100 * 1e-8

@@ -3,9 +3,9 @@ import h5py
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import build
 
 from silojax import io, materials, runner, scenes
-from conftest import build
 
 
 @pytest.fixture(scope="module")

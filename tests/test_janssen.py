@@ -1,4 +1,4 @@
-"""A vertical bin of 600 discs at rest against Janssen's law (SPEC §5 groundwork).
+"""A vertical bin of 600 discs at rest against Janssen's law (docs/model.md groundwork).
 
 Janssen (2D, bin width W, wall friction μ, stress ratio K):
     p_w(z) = (ρ_b g W / 2μ) (1 − exp(−2 μ K z / W)),  z = depth below the free surface.
@@ -98,7 +98,8 @@ def test_janssen_profile(settled_bin):
     ftz = 0.5 * (np.abs(ft[left][::-1]) + np.abs(ft[right]))[m][::-1]
     fnz = 0.5 * (fn[left][::-1] + fn[right])[m][::-1]
     mu_deep = ftz[deep].sum() / fnz[deep].sum()
-    print(f"mu_deep={mu_deep:.3f} plateau={np.mean(pz[deep]):.0f} Pa vs rho_b g W/(2 mu_deep)={rho_b * G * W / (2 * mu_deep):.0f} Pa")
+    print(f"mu_deep={mu_deep:.3f} plateau={np.mean(pz[deep]):.0f} Pa "
+          f"vs rho_b g W/(2 mu_deep)={rho_b * G * W / (2 * mu_deep):.0f} Pa")
     assert mu_deep <= MU_W * (1 + 1e-6)
     assert np.mean(pz[deep]) == pytest.approx(rho_b * G * W / (2 * mu_deep), rel=0.2)
     assert np.mean(pz[deep]) < 0.5 * K * rho_b * G * np.mean(z[deep])  # far below hydrostatic

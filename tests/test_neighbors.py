@@ -2,10 +2,10 @@
 rebuilds — a cell-list run with tiny capacity and skin matches an all-pairs run."""
 import jax.numpy as jnp
 import numpy as np
+from conftest import build
 
 from silojax import materials, runner, scenes
 from silojax.neighbors import all_pairs_idx, remap_history
-from conftest import build
 
 
 def falling_heap(neighbor, **kw):

@@ -1,12 +1,12 @@
-"""The numerical studies of issue 5 (experiments/stability.py, experiments/error_vs_runtime.py):
+"""The numerical studies (experiments/stability.py, experiments/error_vs_runtime.py):
 the identity the stability map rests on, and their quick runs end to end."""
 import json
 import math
 
 import numpy as np
+from conftest import load_experiment
 
 from silojax import runner
-from conftest import load_experiment
 
 
 def test_time_scaling_identity(integrator="velocity-verlet"):
@@ -20,7 +20,7 @@ def test_time_scaling_identity(integrator="velocity-verlet"):
         p, s = m.physical_state(scene, params, st, kv, kw, kn, zeta, dt)
         # (over 200 steps: later, a rounding-level difference flips a stick/slip or contact
         # decision somewhere, which any two runs that round differently share)
-        ends.append(runner.rollout(scene, p, s, 200))
+        ends.append(runner.rollout(scene, p, s, 200, guard=False))  # p stands for another Δt
     a, b = (np.asarray(e.position) for e in ends)
     assert np.max(np.abs(a - b)) < 1e-14
     moved = np.max(np.abs(a - np.asarray(st.position)))

@@ -141,8 +141,8 @@ def test_dt_auto_and_particles_file(tmp_path):
 
 def test_inlet_section(tmp_path):
     """[inlet] in a scene file: validated, queued after the listed particles, and it fills."""
-    from pathlib import Path
     import tomllib
+    from pathlib import Path
 
     src = Path(__file__).resolve().parents[1] / "silojax" / "scenes" / "silo-fill-small.toml"
     raw = tomllib.loads(src.read_text())

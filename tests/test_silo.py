@@ -1,4 +1,4 @@
-"""Silo geometry (SPEC §1): hopper lengths, exact tiling by sensor bins, traced in α."""
+"""Silo geometry (docs/model.md): hopper lengths, exact tiling by sensor bins, traced in α."""
 import math
 import warnings
 
@@ -21,7 +21,7 @@ def test_hopper_wall_length(alpha, D):
 
 
 def test_appendix_lengths():
-    """SPEC §1: 16.5644 cm at 15°/8 cm, 22.6274 cm at 45°/8 cm, 19.6299 cm at 30°/6 cm."""
+    """docs/model.md: 16.5644 cm at 15°/8 cm, 22.6274 cm at 45°/8 cm, 19.6299 cm at 30°/6 cm."""
     for alpha, D, cm in ((15, 0.08, 16.5644), (45, 0.08, 22.6274), (30, 0.06, 19.6299)):
         assert float(silo.hopper_wall_length(0.4, alpha, D)) * 100 == pytest.approx(cm, abs=1e-4)
 

@@ -1,4 +1,4 @@
-"""Mesh motion and remeshing support for the ALE formulation (SPEC §6, thesis 5.19–5.22).
+"""Mesh motion and remeshing support for the ALE formulation (thesis 5.19–5.22).
 
 The mesh velocity Ψ (m/s) solves Laplace's equation, ΔΨ = 0 component by component
 (thesis 5.19, weak form 5.25), with Ψ given on the boundary: the particle velocity on

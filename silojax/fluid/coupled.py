@@ -1,4 +1,4 @@
-"""The ALE air–particle step and its driver (thesis §5.2–5.3, SPEC §6; issue 6).
+"""The ALE air–particle step and its driver (thesis §5.2–5.3, docs/model.md).
 
 One step n → n+1 of length Δt, staggered (particles, mesh, then air):
 
@@ -20,7 +20,7 @@ One step n → n+1 of length Δt, staggered (particles, mesh, then air):
 4. F_v = ∮ σ·n ds on each particle, from the reaction at its boundary nodes (5.11).
 
 No volume force acts on the air (thesis §5.4), so p is the dynamic pressure; the particles'
-buoyancy is then an explicit option (``buoyancy``; off, as in SPEC §6: it is ρ_f/ρ_p = 0.1 %).
+buoyancy is then an explicit option (``buoyancy``; off, as in docs/model.md: it is ρ_f/ρ_p = 0.1 %).
 
 Before the air is solved, the moved mesh's worst element quality is checked: below
 ``q_remesh`` the step is not taken (``lax.cond``) and the driver ``run`` remeshes from the
@@ -35,8 +35,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -163,7 +163,7 @@ class Problem:
             return jnp.zeros((0, 2))
         return jnp.stack([th.boundary_force(residual, h) for h in self.domain.hole_nodes])
 
-    def replace(self, **kw) -> "Problem":
+    def replace(self, **kw) -> Problem:
         return dataclasses.replace(self, **kw)
 
 
@@ -368,7 +368,8 @@ def run(prob: Problem, params: AirParams, s: AirState, t_end: float, mesher: Cal
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=round(t_end - float(s.t), 6), unit="s", desc="air", bar_format="{l_bar}{bar}| {n:.4f}/{total} s [{elapsed}<{remaining}]")
+        bar = tqdm(total=round(t_end - float(s.t), 6), unit="s", desc="air",
+                   bar_format="{l_bar}{bar}| {n:.4f}/{total} s [{elapsed}<{remaining}]")
 
     def maybe_save(prob, s):
         nonlocal next_save
@@ -461,7 +462,7 @@ def _remove_exited(prob, s, mesher, exit_gap, outlet_tag, log):
     k = d.tags.index(outlet_tag)
     a, b = d.outline[k], d.outline[(k + 1) % len(d.outline)]
     X = np.asarray(s.X)
-    from ..contact import wall_distance
+    from ..geometry import wall_distance
     gap = wall_distance(X, a, b) - np.asarray(prob.radius)
     out = gap < exit_gap
     if not out.any():

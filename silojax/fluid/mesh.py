@@ -1,4 +1,4 @@
-"""Triangle meshes of the fluid domain, from gmsh (SPEC §6, thesis Fig. 5.1; issue 6).
+"""Triangle meshes of the fluid domain, from gmsh (thesis Fig. 5.1).
 
 A domain is a polygon (each edge tagged: ``inlet``, ``outlet``, a wall name) with circular
 holes for the particles. gmsh (pinned in pyproject) meshes it with linear triangles, sized
@@ -206,7 +206,7 @@ def silo_outline(width=0.4, height=1.2, alpha_deg=45.0, outlet=0.06):
     from .. import silo as silo_geom
 
     silo_geom.check_geometry(width, height, alpha_deg, outlet)
-    h = 0.5 * (width - outlet) * math.tan(math.radians(alpha_deg))
+    h = silo_geom.hopper_height(width, alpha_deg, outlet)
     xl, xr = 0.5 * (width - outlet), 0.5 * (width + outlet)
     pts = [(xl, 0.0), (xr, 0.0), (width, h), (width, height), (0.0, height), (0.0, h)]
     tags = ("outlet", "right hopper", "right", "inlet", "left", "left hopper")

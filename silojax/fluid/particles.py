@@ -1,4 +1,4 @@
-"""Rigid particles in the air (thesis §5.2.2, SPEC §6): Newton's law and the short-range
+"""Rigid particles in the air (thesis §5.2.2, docs/model.md): Newton's law and the short-range
 repulsion that keeps them off each other and off the walls.
 
 Everything is per unit depth (2D): a particle of radius R has mass m = ρ_p π R² (kg/m) and
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..contact import closest_point_xy
+from ..geometry import closest_point_xy
 
 
 def mass(radius, density):

@@ -1,4 +1,4 @@
-"""The air–particle scene of thesis chapter V as a file, and its run to HDF5 (issue 6).
+"""The air–particle scene of thesis chapter V as a file, and its run to HDF5.
 
 A scene is TOML (``silojax/scenes/air-silo.toml`` is the thesis's)::
 
@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import silo as silo_geom
 from . import coupled
 from . import mesh as fmesh
 
@@ -33,7 +34,7 @@ HOPPER_PATH = ("left hopper", "outlet", "right hopper")     # C → D of thesis 
 
 def _nine(width=0.4):
     """3 × 3 particles 5 cm apart around the silo's axis, 0.95–1.05 m up (the thesis does not
-    give their places; SPEC §6)."""
+    give their places; docs/model.md)."""
     return [[width / 2 + dx, y] for y in (0.95, 1.0, 1.05) for dx in (-0.05, 0.0, 0.05)]
 
 
@@ -107,7 +108,7 @@ class AirScene:
         nu = float(p.viscosity) / float(p.density)
         U = float(p.inflow)
         y0 = max((c[1] for c in self.centres), default=0.0)
-        h_hop = 0.5 * (self.width - self.outlet) * math.tan(math.radians(self.angle))
+        h_hop = silo_geom.hopper_height(self.width, self.angle, self.outlet)
         v_fall = math.sqrt(2 * float(p.gravity) * max(y0 - h_hop, 0.0))
         return {"silo Re = U W / nu": U * self.width / nu,
                 "outlet Re = U_out D / nu": U * self.width / self.outlet * self.outlet / nu,

@@ -1,4 +1,4 @@
-"""Sparse linear solves that JAX can differentiate and vmap (issue 6).
+"""Sparse linear solves that JAX can differentiate and vmap.
 
 The finite-element systems of ``taylor_hood`` and ``ale`` have a sparsity pattern fixed by
 the mesh (numpy, static) and values that depend on traced numbers (viscosity, density, node
@@ -37,7 +37,7 @@ class Pattern:
     _index: dict = field(repr=False, compare=False, default_factory=dict)
 
     @staticmethod
-    def from_coo(rows, cols, n: int) -> "Pattern":
+    def from_coo(rows, cols, n: int) -> Pattern:
         rows = np.concatenate([np.asarray(rows, np.int64).ravel(), np.arange(n)])
         cols = np.concatenate([np.asarray(cols, np.int64).ravel(), np.arange(n)])
         key = np.unique(rows * n + cols)
@@ -81,7 +81,7 @@ def dirichlet(pattern: Pattern, data, rhs, fixed: np.ndarray, values):
     return data.at[pattern.diag[fixed]].set(1.0), rhs
 
 
-_LU_CACHE: "OrderedDict[bytes, object]" = OrderedDict()
+_LU_CACHE: OrderedDict[bytes, object] = OrderedDict()
 _LU_CACHE_SIZE = 4
 
 

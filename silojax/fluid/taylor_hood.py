@@ -1,4 +1,4 @@
-"""Taylor–Hood P2–P1 finite elements for incompressible flow (SPEC §6; issue 6, first part).
+"""Taylor–Hood P2–P1 finite elements for incompressible flow (docs/model.md).
 
 Steady Stokes, Oseen (backward-Euler) steps and steady Navier–Stokes by Picard iterations;
 see ``solve_oseen``.
@@ -307,7 +307,7 @@ def steady_navier_stokes(mesh: Mesh, mu, rho, dirichlet_nodes, dirichlet_values,
               dirichlet_values=dirichlet_values, p_fix_node=p_fix_node)
     v, p, R = solve_momentum(mesh, mesh.nodes, **kw)
     change, k = np.inf, 0
-    for k in range(1, iterations + 1):
+    for k in range(1, iterations + 1):  # noqa: B007  (k, the iterations used, is returned)
         v_new, p, R = solve_momentum(mesh, mesh.nodes, w=v, **kw)
         change = float(jnp.max(jnp.abs(v_new - v)) / jnp.maximum(jnp.max(jnp.abs(v_new)), 1e-300))
         v = v_new

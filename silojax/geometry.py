@@ -1,0 +1,34 @@
+"""Segment geometry shared by the DEM (walls) and the air model (holes, walls): the
+closest point of a segment to a point, and the distance of points from segments.
+
+A wall is a segment a→b with rounded ends: its closest point to x is a + s (b − a) with
+s = clamp(((x − a)·(b − a)) / |b − a|², 0, 1), which covers the three cases (i)–(iii) of
+the thesis's §4.2.2 (a particle beside the wall, or beyond either end) in one expression.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def closest_point_xy(x, y, ax, ay, bx, by):
+    """Closest point (p_x, p_y) of segments a→b to points (x, y), and its parameter s in [0, 1].
+
+    Clamping s gives the rounded ends of the wall, i.e. the three cases (i)–(iii) of
+    thesis §4.2.2 in one expression. Arguments broadcast component-wise.
+    """
+    ex, ey = bx - ax, by - ay
+    L2 = ex * ex + ey * ey
+    s = jnp.clip(((x - ax) * ex + (y - ay) * ey) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    return ax + s * ex, ay + s * ey, s
+
+
+def wall_distance(p, a, b):
+    """Distance of points p [N, 2] from segments a→b ([W, 2] each, or one [2]): [N, W] or [N], m
+    (``closest_point_xy``, the walls' own contact geometry), in NumPy."""
+    p, a, b = np.asarray(p, float), np.asarray(a, float), np.asarray(b, float)
+    one = a.ndim == 1
+    a, b = np.atleast_2d(a), np.atleast_2d(b)
+    px, py, _ = closest_point_xy(p[:, 0:1], p[:, 1:2], a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
+    dist = np.hypot(p[:, 0:1] - np.asarray(px), p[:, 1:2] - np.asarray(py))
+    return dist[:, 0] if one else dist

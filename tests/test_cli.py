@@ -1,0 +1,130 @@
+"""The command line a user meets: exit codes and sentences instead of tracebacks, the
+overwrite guard, --resume, Ctrl-C, --version/--quiet, bundled names, CSV messages."""
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from test_scenefile import BASE, write
+
+from silojax import cli, model, runner, scenefile
+from silojax.scenefile import SceneError, load_scene
+
+
+def test_help_imports_no_jax():
+    code = ("import sys\nfrom silojax import cli\ntry:\n    cli.main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print('jax' in sys.modules, 'numpy' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.stdout.strip().splitlines()[-1] == "False False", r.stdout + r.stderr
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith("silojax ")
+
+
+def test_plot_of_a_missing_or_wrong_file_is_exit_2(tmp_path, capsys):
+    assert cli.main(["plot", str(tmp_path / "nothere.h5")]) == 2
+    assert "not found" in capsys.readouterr().err
+    p = write(tmp_path, BASE)
+    assert cli.main(["plot", str(p)]) == 2
+    assert "is not a results file" in capsys.readouterr().err
+
+
+def test_overwrite_guard_resume_and_quiet(tmp_path, capsys):
+    p, out = write(tmp_path, BASE), tmp_path / "o.h5"
+    assert cli.main(["run", str(p), "-o", str(out), "--resume", "-q"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert cli.main(["run", str(p), "-o", str(out), "-q"]) == 0
+    c = capsys.readouterr()
+    assert "dt =" not in c.err and "steps in" not in c.out and c.out.startswith("wrote")
+    assert cli.main(["run", str(p), "-o", str(out), "-q"]) == 2
+    e = capsys.readouterr().err
+    assert "already there" in e and "--resume" in e and "--overwrite" in e
+    assert cli.main(["run", str(p), "-o", str(out), "-q", "--overwrite"]) == 0
+    assert cli.main(["run", str(p), "-o", str(out), "-q", "--resume"]) == 0  # finished: nothing left to do
+    assert cli.main(["run", str(p), "-o", str(tmp_path / "v.h5"), "--no-progress", "-v"]) == 0
+    assert "normal" in capsys.readouterr().err  # the table of contact modes
+
+
+def test_ctrl_c_says_where_the_results_are(tmp_path, capsys, monkeypatch):
+    p, out = write(tmp_path, BASE), tmp_path / "o.h5"
+
+    def interrupted(self, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(scenefile.SceneSetup, "run", interrupted)
+    assert cli.main(["run", str(p), "-o", str(out), "-q"]) == 130
+    e = capsys.readouterr().err
+    assert "interrupted at t = " in e and "--resume" in e and "Traceback" not in e
+
+
+def test_bundled_scene_names_resolve(capsys):
+    assert cli.main(["info", "calibrate-bin"]) == 0
+    assert cli.main(["info", "no-such-scene"]) == 2
+    assert "bundled scenes: " in capsys.readouterr().err
+
+
+def test_csv_errors_name_line_column_and_value(tmp_path):
+    def load(csv_text):
+        (tmp_path / "p.csv").write_text(csv_text)
+        text = 'particles_file = "p.csv"\n' + BASE.split("[[particles]]")[0] + "[output]\nevery = 0.002\n"
+        return load_scene(write(tmp_path, text))
+
+    with pytest.raises(SceneError, match=r"line 3, column y: 'abc' is not a number"):
+        load("x,y,radius,density\n0.0,0.005,0.005,1000\n0.0,abc,0.005,1000\n")
+    with pytest.raises(SceneError, match=r"line 1: the header .* lacks column x"):
+        load("X,y,radius,density\n0.0,0.005,0.005,1000\n")
+
+
+def test_unknown_key_suggests_the_near_one(tmp_path):
+    with pytest.raises(SceneError, match=r"did you mean 'contact.friction'"):
+        load_scene(write(tmp_path, BASE.replace("friction = 0.3", "fricton = 0.3")))
+    with pytest.raises(SceneError, match=r'or "auto"'):
+        load_scene(write(tmp_path, BASE.replace("dt = 1e-5", "dt = 0")))
+
+
+def test_particle_outside_a_closed_silo_is_refused(tmp_path):
+    silo = BASE.split("[[walls]]")[0] + """
+[silo]
+width = 0.1
+height = 0.2
+angle = 30.0
+outlet = 0.02
+
+[[particles]]
+position = [0.15, 0.1]
+radius = 0.005
+density = 1000.0
+
+[output]
+every = 0.002
+"""
+    with pytest.raises(SceneError, match=r"particle 0 at \(0.15, 0.1\) m is outside the silo, beyond its right vertical"):
+        load_scene(write(tmp_path, silo))
+    load_scene(write(tmp_path, silo.replace("[0.15, 0.1]", "[0.05, 0.1]")))
+
+
+def test_last_sample_does_not_pass_t_end_at_an_awkward_dt(tmp_path):
+    """t_end = 0.02 s in samples of 0.01 s at Δt = 3e-6 s (3333.3 steps a sample): two samples,
+    the last within a step of t_end, not a third at 0.03 s."""
+    from conftest import build
+
+    scene, params, st = build([[0.0, 0.1]], 0.005, gravity=(0.0, -9.81), dt=3e-6)
+    res = runner.run(scene, params, st, 0.02, sample_every=0.01, progress=False, log=None)
+    t = np.asarray(res.samples["time"])
+    assert len(t) == 2 and abs(t[-1] - 0.02) <= 3e-6
+
+
+def test_float64_scene_in_32_bit_mode_is_refused():
+    from conftest import build
+
+    scene = build([[0.0, 0.1]], 0.005)[0]
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(model.PrecisionModeError, match=r"silojax.configure\(\)"):
+            model.real_dtype(scene)
+    finally:
+        jax.config.update("jax_enable_x64", True)

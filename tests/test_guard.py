@@ -1,0 +1,45 @@
+"""The stability guard and the overflow check at every entry point, not only runner.run."""
+import jax
+import jax.numpy as jnp
+import pytest
+from conftest import build
+
+from silojax import materials, runner, stability
+
+R = 5e-3
+
+
+def _scene(kn=1e4, dt=1e-5):
+    law = materials.make_law(kn, model="frictionless", damping_ratio=0.1)
+    return build([[0.0, R]], R, pw=law, walls=[((-1, 0), (1, 0))], gravity=(0, -9.81), dt=dt)
+
+
+def test_rollout_refuses_an_unstable_step():
+    scene, params, st = _scene()
+    bound = stability.stability_report(scene.integrator, scene.dt, params.pp, params.pw,
+                                       [float(st.mass[0])], has_pairs=False)["dt_stable"]
+    assert scene.dt < bound  # this one runs
+    runner.rollout(scene, params, st, 5)
+    stiff = params.replace(pw=params.pw.replace(kn=jnp.asarray(1e4 * (4 * bound / scene.dt) ** 2)))
+    with pytest.raises(stability.UnstableSetup, match="dt"):
+        runner.rollout(scene, stiff, st, 5)
+    runner.rollout(scene, stiff, st, 5, guard=False)  # asked for: it runs
+
+
+def test_batched_rollout_checks_every_member():
+    scene, params, st = _scene()
+    stiff = params.replace(pw=params.pw.replace(kn=jnp.asarray(1e12)))
+    with pytest.raises(stability.UnstableSetup, match="batch member 1 of 3"):
+        runner.batched_rollout(scene, runner.stack([params, stiff, params]), runner.stack([st] * 3), 5)
+    out = runner.batched_rollout(scene, runner.stack([params, params]), runner.stack([st] * 2), 5)
+    assert out.position.shape == (2, scene.n, 2) and out.angle.shape == (2, scene.n)
+
+
+def test_rollout_under_grad_is_not_checked_but_runs():
+    scene, params, st = _scene()
+
+    def height(kn):
+        return runner.rollout(scene, params.replace(pw=params.pw.replace(kn=kn)), st, 50).position[0, 1]
+
+    g = jax.grad(height)(params.pw.kn)
+    assert jnp.isfinite(g) and g != 0  # a stiffer floor holds the disc higher

@@ -1,0 +1,39 @@
+"""The README's code runs as written: its Python block (checked on the numbers it prints)
+and its TOML blocks (valid files of the kind they say)."""
+import re
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def blocks(lang: str) -> list[str]:
+    return re.findall(rf"```{lang}\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_readme_python_api_block(tmp_path, monkeypatch, capsys):
+    (code,) = blocks("python")
+    monkeypatch.chdir(tmp_path)
+    ns: dict = {}
+    exec(compile(code, "README.md", "exec"), ns)
+    # the floor carries the bed, and the wall friction changes what it carries
+    assert float(ns["force"]) > 0 and np.isfinite(float(ns["dforce"])) and float(ns["dforce"]) != 0
+    # a batch keeps its batch axis in the accessors
+    pair = ns["pair"]
+    assert pair.position.shape == (2, 300, 2) and pair.velocity.shape == (2, 300, 2)
+    floor = np.asarray(ns["sensors"].wall_force(ns["scene"], pair, 1))
+    assert floor.shape == (2, 4) and (floor[:, 0] > 0).all()
+    # six silos took discs in, the faster inlet more at every angle
+    took = np.asarray(ns["sweep"].inlet.inserted).reshape(3, 2)
+    assert (took > 0).all() and (took[:, 1] > took[:, 0]).all()
+    assert (tmp_path / "bin.h5").exists() and (tmp_path / "fill.h5").exists()
+    assert "floor" in capsys.readouterr().out
+
+
+def test_readme_toml_blocks_are_valid():
+    found = blocks("toml")
+    assert found
+    for text in found:
+        tomllib.loads(text)
