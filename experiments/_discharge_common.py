@@ -92,17 +92,6 @@ def run_info(path: Path) -> dict:
     return json.loads(p.read_text()) if p.exists() else {}
 
 
-def hopper_pressure(d: dict, t1: float) -> float:
-    """Mean normal pressure on the two hopper walls (C→D less the gate) over 0 < t ≤ t1, Pa."""
-    from silojax.sensors import cd_bins
-
-    idx = cd_bins(d)
-    gate = set(np.flatnonzero(d["walls/bin_wall"] == 2))
-    hop = [i for i in idx if i not in gate]
-    sel = (d["time"] > 0) & (d["time"] <= t1)
-    return float(d["walls/pressure"][sel][:, hop].mean())
-
-
 def v_depth(d: dict, fraction: float = 0.3, band: float = bed.BAND):
     """How V-shaped the bands' interfaces are when ``fraction`` of the mass has left: for the
     band that started at mid-height of the bed, the mean height of its discs near the walls

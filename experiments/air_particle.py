@@ -30,19 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 from silojax.fluid import scene as fscene  # noqa: E402
 
 
-def load_snapshots(path):
-    import h5py
-    snaps = []
-    with h5py.File(path, "r") as f:
-        for name in sorted(f["snapshots"]):
-            g = f["snapshots"][name]
-            snaps.append({k: g[k][()] for k in g} | {"t": float(g.attrs["t"]), "n_vertices": int(g.attrs["n_vertices"])})
-        trace = {k: f["trace"][k][()] for k in f["trace"]} if "trace" in f else None
-        summary = json.loads(f.attrs["summary"]) if "summary" in f.attrs else {}
-        sc = json.loads(f.attrs["scene"])
-    return snaps, trace, summary, sc
-
-
 def before_exits(snaps):
     """The snapshots before the first particle left (a removal is an impulsive change of the
     domain, whose pressure pulse would swamp the curves; those instants are in the HDF5)."""
@@ -262,7 +249,7 @@ def main(argv=None):
                 print(f"  d[{r['output']}]/d[{r['wrt']}] = {r['grad']:.6g} (central difference "
                       f"{r['central difference']:.6g}, relative error {r['relative error']:.1e})")
         (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
-    snaps, trace, _, sc = load_snapshots(h5)
+    snaps, trace, _, sc = fscene.read_run(h5)
     plot_mesh(snaps, sc, out / "fig5_1_mesh.png")
     plot_velocity(snaps, sc, out / "fig5_2_velocity.png")
     plot_hopper(snaps, out / "fig5_3_hopper_pressure.png")

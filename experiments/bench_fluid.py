@@ -32,7 +32,7 @@ def best(f, *a, repeat=3):
     jax.block_until_ready(f(*a))
     ts = []
     for _ in range(repeat):
-        sparse._LU_CACHE.clear()
+        sparse.clear_cache()
         t0 = time.perf_counter()
         jax.block_until_ready(f(*a))
         ts.append(time.perf_counter() - t0)

@@ -58,7 +58,7 @@ def analyse(outdir: Path, at: float) -> dict:
                  run=C.run_info(f))
         if "particles/position" in d and len(d["time"]) > 2:
             t0, t1 = flow.fields_window(d, sr)
-            z = flow.classify_zones(flow.grid_fields(d, t0, t1, cell=plot._cell(d)))
+            z = flow.classify_zones(flow.grid_fields(d, t0, t1, cell=plot.field_cell(d)))
             c["zones"] = {"plug_speed_m_s": z["plug_speed"], "fractions": z["fractions"], "window_s": [t0, t1]}
         cases.append(c)
     varied = sorted([c for c in cases if c["mode"] == "varied" and c["outlet"] == _main_outlet(cases)],
@@ -78,7 +78,7 @@ def _main_outlet(cases):
 
 
 def fig4_15(outdir: Path, runs: list, at: float):
-    plt, _, _ = plot._mpl()
+    plt, _, _ = plot.pyplot()
     walls = (runs[0]["walls/a"], runs[0]["walls/b"])
     span = np.ptp(np.concatenate(walls), axis=0)
     fig, axs = plt.subplots(1, len(runs), figsize=(3 * len(runs), 3.0 * span[1] / span[0] + 1.2), squeeze=False)
@@ -89,10 +89,10 @@ def fig4_15(outdir: Path, runs: list, at: float):
         w = (d["walls/a"], d["walls/b"])
         plot.draw_layers(ax, d["particles/position"][i], d["particles/radius"][i], d["particles/active"][i],
                          d["particles/layer"][i], w)
-        plot._silo_limits(ax, w)
+        plot.silo_limits(ax, w)
         ax.set_title(f"α = {d['scene']['silo']['angle']:g}°, t = {d['time'][i]:.3g} s", fontsize=9)
     fig.suptitle(f"discharge patterns when {at:.0%} of the bed has left (cf. thesis Fig 4.15)")
-    plot._save(fig, outdir / "fig4_15.png")
+    plot.save(fig, outdir / "fig4_15.png")
 
 
 def findings(cases, varied) -> list:

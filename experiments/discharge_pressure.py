@@ -26,7 +26,7 @@ from pathlib import Path
 import _discharge_common as C  # noqa: E402
 import numpy as np
 
-from silojax import plot  # noqa: E402
+from silojax import plot, sensors  # noqa: E402
 from silojax.io import read_results  # noqa: E402
 
 THESIS_MEAN_HOPPER_KPA = {30.0: 3.3, 60.0: 2.5}  # Fig 4.20, first 90 s, varied mass-flow
@@ -43,16 +43,16 @@ def analyse(outdir: Path, angles, outlet: float) -> dict:
     for (mode, a), (f, d) in sorted(runs.items(), key=lambda x: (x[0][0], x[0][1])):
         t1 = min(HORIZON[mode], float(d["time"][-1]))
         cases.append({"mode": mode, "angle": a, "outlet": outlet, "file": f.name, "t_end": float(d["time"][-1]),
-                      "averaged_over_s": [0.0, t1], "mean_hopper_pressure_Pa": C.hopper_pressure(d, t1),
+                      "averaged_over_s": [0.0, t1], "mean_hopper_pressure_Pa": sensors.mean_pressure(d, t1=t1),
                       "thesis_mean_hopper_kPa": THESIS_MEAN_HOPPER_KPA.get(a) if mode == "varied" else None,
                       "removed": int(d["outlet/removed"][-1]), "run": C.run_info(f)})
-    plt, _, _ = plot._mpl()
+    plt, _, _ = plot.pyplot()
     varied = [(f"α = {a:g}°", runs[("varied", a)][1]) for a in angles if ("varied", a) in runs]
     if varied:
         fig, ax = plt.subplots(figsize=(7, 4.3))
         plot.cd_pressure(ax, varied, 0.0, HORIZON["varied"], styles=(":", "-.", "--", "-"))
         ax.set_title("varied mass-flow, first 90 s or the whole run (cf. Fig 4.20)")
-        plot._save(fig, outdir / "fig4_20.png")
+        plot.save(fig, outdir / "fig4_20.png")
     both = [a for a in angles if ("varied", a) in runs and ("constant", a) in runs]
     if both:
         fig, axs = plt.subplots(1, len(both), figsize=(6 * len(both), 4.3), squeeze=False)
@@ -60,7 +60,7 @@ def analyse(outdir: Path, angles, outlet: float) -> dict:
             plot.cd_pressure(ax, [("varied", runs[("varied", a)][1]), ("constant", runs[("constant", a)][1])],
                              0.0, HORIZON["constant"], styles=("--", "-"))
             ax.set_title(f"α = {a:g}°, first 100 s or the whole run (cf. Fig 4.27)", fontsize=9)
-        plot._save(fig, outdir / "fig4_27.png")
+        plot.save(fig, outdir / "fig4_27.png")
         a = both[0]
         fig, axs = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
         for ax, mode in zip(axs, ("varied", "constant")):
@@ -69,7 +69,7 @@ def analyse(outdir: Path, angles, outlet: float) -> dict:
 
             plot.segment_pressure(ax, d, [k for k in plot.THESIS_SEGMENTS if k <= len(cd_bins(d))])
             ax.set_title(f"{mode} mass-flow, α = {a:g}° (cf. Fig {'4.19' if mode == 'varied' else '4.26'})")
-        plot._save(fig, outdir / "fig4_19_26.png")
+        plot.save(fig, outdir / "fig4_19_26.png")
     s = {"cases": cases, "findings": findings(cases)}
     (outdir / "pressure_summary.json").write_text(json.dumps(s, indent=1, default=float))
     write_markdown(outdir / "pressure_summary.md", s)

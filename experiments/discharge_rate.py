@@ -71,7 +71,7 @@ def analyse(outdir: Path, angle: float) -> dict:
 
 
 def figure(outdir: Path, fit: dict):
-    plt, _, _ = plot._mpl()
+    plt, _, _ = plot.pyplot()
     D, W = np.asarray(fit["outlets_m"]), np.asarray(fit["rates_kg_s"])
     Dd = np.linspace(max(fit["k"] * fit["diameter"], 0) + 1e-6, D.max() * 1.1, 200)
     Wd = fit["C"] * fit["bulk_density"] * np.sqrt(flow.G) * (Dd - fit["k"] * fit["diameter"]) ** 1.5 * fit["thickness"]
@@ -88,7 +88,7 @@ def figure(outdir: Path, fit: dict):
     axs[1].set_title(f"linearised: R² = {fit['r2_linearised']:.4f}; rms error of W {fit['rel_rms_error']:.1%}",
                      fontsize=9)
     fig.suptitle(f"2D Beverloo fit, ρ_b = {fit['bulk_density']:.0f} kg/m³, d = {fit['diameter'] * 1e3:.2f} mm")
-    plot._save(fig, outdir / "beverloo.png")
+    plot.save(fig, outdir / "beverloo.png")
 
 
 def write_markdown(path: Path, s: dict):

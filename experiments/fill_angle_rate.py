@@ -82,7 +82,7 @@ def analyse(outdir: Path) -> dict:
         plot.plot_results(f, outdir / "figures")
     if not runs:
         raise SystemExit(f"no results in {outdir}")
-    plt, _, _ = plot._mpl()
+    plt, _, _ = plot.pyplot()
     figs = []
     summary = {"cases": []}
     for (variant, a, q), d in sorted(runs.items()):
@@ -119,7 +119,7 @@ def analyse(outdir: Path) -> dict:
             sel = [(f"α = {a:g}°", runs[(variant, a, q)]) for a in sorted({k[1] for k in runs if k[0] == variant and k[2] == q})]
             plot.cd_pressure(ax, sel)
             ax.set_title(f"Q = {q:g} ml/s ({variant}), average over the run")
-        figs.append(plot._save(fig, outdir / f"fig4_9_{variant}.png"))
+        figs.append(plot.save(fig, outdir / f"fig4_9_{variant}.png"))
     # verbatim against fast
     for (variant, a, q), d in runs.items():
         if variant == "verbatim" and ("fast", a, q) in runs:
@@ -130,7 +130,7 @@ def analyse(outdir: Path) -> dict:
             t_late = 0.75 * t_end
             plot.cd_pressure(axs[1], [("verbatim", d), ("fast", runs[("fast", a, q)])], t_late, t_end)
             axs[1].set_title(f"t in ({t_late:.3g}, {t_end:.3g}] s")
-            figs.append(plot._save(fig, outdir / f"variants_a{a:g}_q{q:g}.png"))
+            figs.append(plot.save(fig, outdir / f"variants_a{a:g}_q{q:g}.png"))
             sv, pv = cd_profile(d, t_late, t_end)
             sf, pf = cd_profile(runs[("fast", a, q)], t_late, t_end)
             parts = lambda p: {k: float(p[sl].mean()) for k, sl in _wall_slices(d).items()}  # noqa: E731

@@ -112,7 +112,7 @@ def save(path, scene, st, meta: dict) -> Path:
     from . import runner
 
     path = Path(path)
-    leaves = runner._leaves(st)
+    leaves = runner.state_leaves(st)
     full = dict(runner.checkpoint_meta(scene, st, 0), bed=meta)
     act = np.asarray(st.active)
     extra = {"bed/position": np.asarray(st.position), "bed/radius": np.asarray(st.radius),

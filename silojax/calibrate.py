@@ -880,7 +880,7 @@ def result_dict(res: FitResult, check: list | None = None) -> dict:
 
 
 # --------------------------------------------------------------------------- config
-# key: kind of value, checked by ``_check_config``
+# key: kind of value, checked by ``check_config``
 CONFIG_KEYS = {
     "scene": "str", "preset": "str", "options": "table", "target": "str", "observable": "str",
     "window": "pair", "parameters": "strlist", "tie": "ties", "initial": "table", "bounds": "table",
@@ -890,7 +890,7 @@ CONFIG_KEYS = {
 }
 
 
-def _check_config(c: dict) -> None:
+def check_config(c: dict) -> None:
     for k, v in c.items():
         if k not in CONFIG_KEYS:
             raise CalibrationError(f"calibrate.{k}: unknown key{_suggest(k, CONFIG_KEYS)}; "
@@ -1013,7 +1013,7 @@ def load_config(path) -> dict:
     if extra:
         raise CalibrationError(f"{path}: unknown top-level {extra}; a calibration file holds one [calibrate] table")
     c = raw["calibrate"]
-    _check_config(c)
+    check_config(c)
     if "target" not in c:
         raise CalibrationError("calibrate.target is missing: a silojax results file (.h5) or a CSV time,bin,pressure")
     if "parameters" not in c:

@@ -24,6 +24,9 @@ def _load(path, args=None):
         if wrong:
             raise SceneError(f"preset {path} takes no {', '.join('--' + k.replace('_', '-') for k in wrong)}; "
                              f"its options: {', '.join('--' + k.replace('_', '-') for k in sorted(allowed))}")
+        if getattr(args, "set", None):
+            raise SceneError(f"--set is for scene files; preset {path} takes options: "
+                             f"{', '.join('--' + k.replace('_', '-') for k in sorted(allowed))}")
         if "every" in given:
             given["sample_every"] = given.pop("every")
         try:
@@ -32,7 +35,8 @@ def _load(path, args=None):
             raise SceneError(f"preset {path}: {e}") from None
     if given:
         raise SceneError(f"options {', '.join('--' + k.replace('_', '-') for k in given)} belong to presets "
-                         f"({', '.join(presets.PRESETS)}); '{path}' is a scene file — set them in it")
+                         f"({', '.join(presets.PRESETS)}); '{path}' is a scene file — set them in it, "
+                         "or with --set SECTION.KEY=VALUE")
     if not Path(path).exists():
         from .scenefile import BUNDLED, bundled
 
@@ -42,7 +46,7 @@ def _load(path, args=None):
             raise SceneError(f"'{path}' is neither a scene file nor a preset; presets: {', '.join(presets.PRESETS)}; "
                              f"bundled scenes: {', '.join(names)}")
         path = str(found)
-    return load_scene(path)
+    return load_scene(path, getattr(args, "set", None) or ())
 
 
 def cmd_presets(args) -> int:
@@ -222,7 +226,7 @@ def cmd_calibrate(args) -> int:
     c = cal.load_config(cfg_path)
     if args.steps is not None:
         c["steps"] = args.steps
-        cal._check_config(c)
+        cal.check_config(c)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -270,6 +274,9 @@ def _preset_args(p):
     g.add_argument("--every", type=float, help="output interval, s")
     g.add_argument("--dtype", help="float64 | float32")
     g.add_argument("--seed", type=int, help="random seed (size mix, inlet positions)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a key of a scene file, checked like the file (repeatable), "
+                        "e.g. --set scene.t_end=0.2 --set contact.kn=2e4")
 
 
 def _version() -> str:

@@ -51,20 +51,33 @@ def tangential_force(model: str, xi, vt, fn, kt, eta_t, mu, dt):
       depends on Δt (docs/model.md flags this); ξ stays 0.
     frictionless: F_t = 0.
     """
-    if model == "frictionless":
-        return jnp.zeros_like(vt), jnp.zeros_like(xi)
+    if model not in TANGENTIAL:
+        raise ValueError(f"unknown tangential model {model!r}: allowed {tuple(TANGENTIAL)}")
+    return TANGENTIAL[model](xi, vt, fn, kt, eta_t, mu, dt)
+
+
+def _frictionless(xi, vt, fn, kt, eta_t, mu, dt):
+    return jnp.zeros_like(vt), jnp.zeros_like(xi)
+
+
+def _thesis(xi, vt, fn, kt, eta_t, mu, dt):
     cap = mu * jnp.abs(fn)
-    if model == "thesis":
-        ft = jnp.clip(-kt * vt * dt, -cap, cap)
-        return ft, jnp.zeros_like(xi)
-    if model != "cundall-strack":
-        raise ValueError(f"unknown tangential model {model!r}")
+    ft = jnp.clip(-kt * vt * dt, -cap, cap)
+    return ft, jnp.zeros_like(xi)
+
+
+def _cundall_strack(xi, vt, fn, kt, eta_t, mu, dt):
+    cap = mu * jnp.abs(fn)
     xi = xi + vt * dt
     trial = -kt * xi - eta_t * vt
     ft = jnp.clip(trial, -cap, cap)
     inv_kt = jnp.where(kt > 0, 1.0 / jnp.where(kt > 0, kt, 1.0), 0.0)  # a scalar: no per-contact divide
     xi = jnp.where(ft != trial, -(ft + eta_t * vt) * inv_kt, xi)
     return ft, xi
+
+
+# one function per law, chosen at trace time by the (static) model name
+TANGENTIAL = {"cundall-strack": _cundall_strack, "thesis": _thesis, "frictionless": _frictionless}
 
 
 def frame_xy(dx, dy):

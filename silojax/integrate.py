@@ -66,28 +66,43 @@ def raise_if_unknown(name):
         raise ValueError(f"scene.integrator = {name!r}: allowed {INTEGRATORS}")
 
 
+def _velocity_verlet(s: IntegratorState, dyn, carry, dt):
+    im = dyn.inv_mass
+    u_half = s.u + (0.5 * dt) * s.f * im
+    q = s.q + dt * u_half
+    f, carry, aux = dyn.force(q, u_half, carry)
+    u = u_half + (0.5 * dt) * f * im
+    return IntegratorState(q, u, f, s.q, s.u), carry, aux
+
+
+def _leapfrog(s: IntegratorState, dyn, carry, dt):
+    f, carry, aux = dyn.force(s.q, s.u, carry)
+    u = s.u + dt * f * dyn.inv_mass
+    q = s.q + dt * u
+    return IntegratorState(q, u, f, s.q, s.u), carry, aux
+
+
+def _centred(s: IntegratorState, dyn, carry, dt):
+    f, carry, aux = dyn.force(s.q, s.u, carry)
+    u = s.u_prev + (2.0 * dt) * f * dyn.inv_mass
+    q = s.q_prev + (2.0 * dt) * u
+    return IntegratorState(q, u, f, s.q, s.u), carry, aux
+
+
+def _implicit_dashpot(s: IntegratorState, dyn, carry, dt):
+    f, carry, aux = dyn.force(s.q, s.u, carry)
+    u = dyn.solve(aux, dyn.mass * s.u + dt * f, dt)
+    q = s.q + dt * u
+    return IntegratorState(q, u, f, s.q, s.u), carry, aux
+
+
+# one function per scheme, chosen at trace time by the scene's (static) name
+SCHEMES = {"velocity-verlet": _velocity_verlet, "leapfrog": _leapfrog, "centred": _centred,
+           "implicit-dashpot": _implicit_dashpot}
+assert tuple(SCHEMES) == INTEGRATORS
+
+
 def step(name: str, s: IntegratorState, dyn, carry, dt):
     """One step of scheme ``name``; returns (state, carry, aux)."""
-    im = dyn.inv_mass
-    if name == "velocity-verlet":
-        u_half = s.u + (0.5 * dt) * s.f * im
-        q = s.q + dt * u_half
-        f, carry, aux = dyn.force(q, u_half, carry)
-        u = u_half + (0.5 * dt) * f * im
-        return IntegratorState(q, u, f, s.q, s.u), carry, aux
-    if name == "leapfrog":
-        f, carry, aux = dyn.force(s.q, s.u, carry)
-        u = s.u + dt * f * im
-        q = s.q + dt * u
-        return IntegratorState(q, u, f, s.q, s.u), carry, aux
-    if name == "centred":
-        f, carry, aux = dyn.force(s.q, s.u, carry)
-        u = s.u_prev + (2.0 * dt) * f * im
-        q = s.q_prev + (2.0 * dt) * u
-        return IntegratorState(q, u, f, s.q, s.u), carry, aux
-    if name == "implicit-dashpot":
-        f, carry, aux = dyn.force(s.q, s.u, carry)
-        u = dyn.solve(aux, dyn.mass * s.u + dt * f, dt)
-        q = s.q + dt * u
-        return IntegratorState(q, u, f, s.q, s.u), carry, aux
     raise_if_unknown(name)
+    return SCHEMES[name](s, dyn, carry, dt)

@@ -23,9 +23,10 @@ import math
 import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass, static_field
+from .contact import TANGENTIAL
 
 DAMPING_KINDS = ("damping", "damping_ratio", "restitution")
-TANGENTIAL_MODELS = ("cundall-strack", "thesis", "frictionless")
+TANGENTIAL_MODELS = tuple(TANGENTIAL)  # the laws contact.tangential_force knows
 
 
 @pytree_dataclass

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _mpl():
+def pyplot():
+    """(pyplot, PatchCollection, Circle) with the non-interactive Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -20,7 +21,7 @@ def _mpl():
 
 
 def draw_particles(ax, pos, rad, active, colour, walls=None, cmap="tab10"):
-    plt, PatchCollection, Circle = _mpl()
+    plt, PatchCollection, Circle = pyplot()
     sel = np.asarray(active, bool)
     pc = PatchCollection([Circle(p, r) for p, r in zip(pos[sel], rad[sel])], cmap=cmap, lw=0)
     pc.set_array(np.asarray(colour)[sel].astype(float))
@@ -34,7 +35,8 @@ def draw_particles(ax, pos, rad, active, colour, walls=None, cmap="tab10"):
     return pc
 
 
-def _save(fig, path: Path) -> Path:
+def save(fig, path: Path) -> Path:
+    """Write ``fig`` to ``path`` (PNG, 120 dpi, tight layout), close it, return the path."""
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
@@ -96,7 +98,7 @@ def _is_silo(d) -> bool:
 
 def plot_fill(d, outdir: Path, stem: str) -> list[Path]:
     """The filling figures (thesis Figs 4.7–4.10) of one silo run."""
-    plt, _, _ = _mpl()
+    plt, _, _ = pyplot()
     t = d["time"]
     walls = (d["walls/a"], d["walls/b"])
     written = []
@@ -109,7 +111,7 @@ def plot_fill(d, outdir: Path, stem: str) -> list[Path]:
         q = d["scene"].get("inlet", {}).get("rate_ml_s")
         fig.suptitle(f"filling pattern{f' at Q = {q:g} ml/s' if q is not None else ''} "
                      "(blue: 6 mm, red: 7.5 mm)")
-        written.append(_save(fig, outdir / f"{stem}_fill_pattern.png"))
+        written.append(save(fig, outdir / f"{stem}_fill_pattern.png"))
     from .sensors import cd_bins, cd_profile
 
     fig, axs = plt.subplots(1, 3, figsize=(16, 4.3))
@@ -132,7 +134,7 @@ def plot_fill(d, outdir: Path, stem: str) -> list[Path]:
         ax2.plot(t, d["counts/active"], "C1-", label="particles in the silo")
         ax2.set_ylabel("particles in the silo", color="C1")
         ax.set_title("bed height and particle count")
-    written.append(_save(fig, outdir / f"{stem}_fill_pressure.png"))
+    written.append(save(fig, outdir / f"{stem}_fill_pressure.png"))
     return written
 
 
@@ -154,7 +156,7 @@ def compare_cd(paths, out: Path) -> Path:
     """Average pressure along C→D of several silo runs in one figure (as Fig 4.9)."""
     from .io import read_results
 
-    plt, _, _ = _mpl()
+    plt, _, _ = pyplot()
     runs = []
     for p in paths:
         d = read_results(p)
@@ -162,7 +164,7 @@ def compare_cd(paths, out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7, 4.3))
     cd_pressure(ax, runs)
     ax.set_title("average over each run")
-    return _save(fig, out)
+    return save(fig, out)
 
 
 # ------------------------------------------------------------------- discharge
@@ -181,7 +183,7 @@ def layer_colours(layer):
 def draw_layers(ax, pos, rad, active, layer, walls=None, highlight=None):
     """Particles in their band colours (grey/green; re-entered orange); ``highlight``: disc
     indices drawn red (an arch)."""
-    plt, PatchCollection, Circle = _mpl()
+    plt, PatchCollection, Circle = pyplot()
     sel = np.flatnonzero(np.asarray(active, bool))
     col = layer_colours(np.asarray(layer)[sel])
     if highlight:
@@ -196,7 +198,8 @@ def draw_layers(ax, pos, rad, active, layer, walls=None, highlight=None):
     ax.autoscale_view()
 
 
-def _silo_limits(ax, walls, top=None):
+def silo_limits(ax, walls, top=None):
+    """Axis limits around the walls ``(a, b)`` (m), up to ``top`` when given."""
     lo = np.minimum(walls[0].min(0), walls[1].min(0))
     hi = np.maximum(walls[0].max(0), walls[1].max(0))
     ax.set_xlim(lo[0] - 0.01, hi[0] + 0.01)
@@ -214,7 +217,7 @@ def discharge_pattern(ax_row, d, times, walls):
         draw_layers(ax, d["particles/position"][i], d["particles/radius"][i], d["particles/active"][i],
                     d["particles/layer"][i], walls)
         ax.set_title(f"t = {t[i]:.3g} s, {int(d['counts/active'][i])} in the silo", fontsize=9)
-        _silo_limits(ax, walls)
+        silo_limits(ax, walls)
         ax.set_xlabel("x (m)")
     ax_row[0].set_ylabel("y (m)")
 
@@ -228,7 +231,7 @@ def field_axes(axs, d, fields, zones, walls):
     x, y, u, v = fields["x"], fields["y"], fields["u"], fields["v"]
     sp = np.hypot(u, v)
     ax = axs[0]
-    plt, _, _ = _mpl()
+    plt, _, _ = pyplot()
     # Speeds span three decades (outlet jet to plug to dead zone): arrows of one length
     # show the direction, their colour (log scale) the speed.
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -258,7 +261,7 @@ def field_axes(axs, d, fields, zones, walls):
         for a, b in zip(*walls):
             ax.plot([a[0], b[0]], [a[1], b[1]], "k-", lw=1.5)
         ax.set_aspect("equal")
-        _silo_limits(ax, walls, float(np.nanmax(np.where(np.isfinite(u), y, np.nan))) + 0.03)
+        silo_limits(ax, walls, float(np.nanmax(np.where(np.isfinite(u), y, np.nan))) + 0.03)
         ax.set_xlabel("x (m)")
 
 
@@ -268,7 +271,7 @@ def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
     from . import flow
     from .sensors import cd_bins
 
-    plt, _, _ = _mpl()
+    plt, _, _ = pyplot()
     t = d["time"]
     walls = (d["walls/a"], d["walls/b"])
     mode = d["scene"].get("mode", "")
@@ -279,7 +282,7 @@ def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
         discharge_pattern(axs[0], d, discharge_times(float(t[-1])), walls)
         fig.suptitle(f"{mode} mass-flow discharge, {_label(d)} (grey/green bands at t = 0"
                      + ("; orange: re-entered" if mode == "constant" else "") + ")")
-        written.append(_save(fig, outdir / f"{stem}_pattern.png"))
+        written.append(save(fig, outdir / f"{stem}_pattern.png"))
     fig, axs = plt.subplots(1, 3, figsize=(16, 4.3))
     s = flow.discharge_series(d)
     ax = axs[0]
@@ -302,14 +305,14 @@ def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
     horizon = 90.0 if mode != "constant" else 100.0
     cd_pressure(axs[2], [(f"0–{min(horizon, float(t[-1])):.3g} s", d)], 0.0, horizon)
     axs[2].set_title("average along C→D (Figs 4.20, 4.27)")
-    written.append(_save(fig, outdir / f"{stem}_pressure.png"))
+    written.append(save(fig, outdir / f"{stem}_pressure.png"))
     if "particles/position" in d and len(t) > 2:
-        f = flow.grid_fields(d, *flow.fields_window(d, sr), cell=_cell(d))
+        f = flow.grid_fields(d, *flow.fields_window(d, sr), cell=field_cell(d))
         z = flow.classify_zones(f)
         span = np.ptp(np.concatenate(walls), axis=0)
         fig, axs = plt.subplots(1, 3, figsize=(15, 2.6 * span[1] / span[0] + 1.0))
         field_axes(axs, d, f, z, walls)
-        written.append(_save(fig, outdir / f"{stem}_fields.png"))
+        written.append(save(fig, outdir / f"{stem}_fields.png"))
     if "outlet/last_exit" in d and "particles/position" in d:
         rep = flow.arch_report(d)
         if rep["arched"] and rep["remaining"]:
@@ -325,11 +328,11 @@ def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
             ax.set_ylim(-0.02, 4 * D)
             ax.set_title(f"arch of {len(rep['chain'])} discs; flow stopped at t = {rep['t_arch']:.3g} s",
                          fontsize=9)
-            written.append(_save(fig, outdir / f"{stem}_arch.png"))
+            written.append(save(fig, outdir / f"{stem}_arch.png"))
     return written
 
 
-def _cell(d) -> float:
+def field_cell(d) -> float:
     """Grid cell of the fields: about 3 mean diameters, at least 8 cells across."""
     W = d["scene"]["silo"]["width"]
     r = float(np.mean(d["particles/radius"][0]))
@@ -339,7 +342,7 @@ def _cell(d) -> float:
 def plot_results(path, outdir=None) -> list[Path]:
     from .io import read_results
 
-    plt, _, _ = _mpl()
+    plt, _, _ = pyplot()
     d = read_results(path)
     outdir = Path(outdir) if outdir else Path(path).parent
     outdir.mkdir(parents=True, exist_ok=True)
@@ -357,7 +360,7 @@ def plot_results(path, outdir=None) -> list[Path]:
             ax.set_xlabel("x (m)")
         axs[0, 0].set_ylabel("y (m)")
         fig.suptitle("particles coloured by species")
-        written.append(_save(fig, outdir / f"{stem}_snapshots.png"))
+        written.append(save(fig, outdir / f"{stem}_snapshots.png"))
     if "walls/pressure" in d and len(t):
         P = d["walls/pressure"]
         half = slice(len(t) // 2, None)
@@ -376,7 +379,7 @@ def plot_results(path, outdir=None) -> list[Path]:
             axs[1].plot(t, P[:, b], lw=0.7)
         axs[1].set_xlabel("t (s)")
         axs[1].set_ylabel("pressure on each bin (Pa)")
-        written.append(_save(fig, outdir / f"{stem}_wall_pressure.png"))
+        written.append(save(fig, outdir / f"{stem}_wall_pressure.png"))
     if _is_discharge(d) and "walls/pressure" in d and len(t):
         written += plot_discharge(d, outdir, stem)
     elif _is_silo(d) and "walls/pressure" in d and len(t):
@@ -388,14 +391,14 @@ def plot_results(path, outdir=None) -> list[Path]:
         ax.set_xlabel("t (s)")
         ax.set_ylabel("energy (J)")
         ax.legend()
-        written.append(_save(fig, outdir / f"{stem}_energy.png"))
+        written.append(save(fig, outdir / f"{stem}_energy.png"))
     return written
 
 
 def calibration_figure(result: dict, out) -> Path:
     """Loss and parameters against iteration, and the target, initial and fitted curves of
     a calibration (``silojax.calibrate.result_dict``)."""
-    plt, _, _ = _mpl()
+    plt, _, _ = pyplot()
     fig, axs = plt.subplots(1, 3, figsize=(15, 4.2))
     it = np.arange(len(result["loss"]))
     axs[0].semilogy(it, np.maximum(result["loss"], 1e-300), "k.-")
@@ -430,4 +433,4 @@ def calibration_figure(result: dict, out) -> Path:
             ax.legend(fontsize=7, ncol=tgt.shape[1])
     if tgt.ndim == 1:
         ax.legend(fontsize=8)
-    return _save(fig, Path(out))
+    return save(fig, Path(out))

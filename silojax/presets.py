@@ -20,6 +20,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -101,6 +102,23 @@ def time_step(variant, dt, integrator, pp, pw, radii, thickness, sample_every, n
     return integrator, dt_used, rep
 
 
+class SiloBase(NamedTuple):
+    """What both silo presets derive from their inputs (``_silo_common``)."""
+
+    radius: np.ndarray  # [n] m, the size mix in slot order
+    species: np.ndarray  # [n] int
+    notes: list  # sentences for the user (e.g. why the implicit dashpot)
+    pp: object  # ContactLaw, particle–particle
+    pw: object  # ContactLaw, particle–wall
+    integrator: str
+    dt: float  # s, snapped to divide sample_every
+    report: dict  # the stability guard's report at dt
+    wall_a: np.ndarray  # [5, 2] m
+    wall_b: np.ndarray  # [5, 2] m
+    bins: tuple  # sensor bins per wall
+    sample_every: float  # s
+
+
 def _silo_common(angle, outlet, width, height, n, t_end, sample_every, variant, radii, fractions,
                  seed, headroom, laws, dt, integrator, thickness, wall_segments):
     """What the silo presets share: checked inputs, the size mix, contact laws, integrator
@@ -126,7 +144,7 @@ def _silo_common(angle, outlet, width, height, n, t_end, sample_every, variant, 
     a, b = silo.silo_walls(width, height, angle, outlet)
     a, b = np.asarray(a, float), np.asarray(b, float)
     bins = silo.wall_bins(*wall_segments)  # (vertical, hopper, gate)
-    return R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins, sample_every
+    return SiloBase(R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins, sample_every)
 
 
 def silo_fill(

@@ -308,7 +308,8 @@ def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool 
 
 
 # --------------------------------------------------------------------------- checkpoints
-def _leaves(st: State) -> dict:
+def state_leaves(st: State) -> dict:
+    """Every leaf of ``st`` as a NumPy array, keyed by its pytree path (checkpoints, beds)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(st)
     return {jax.tree_util.keystr(p): np.asarray(v) for p, v in flat}
 
@@ -323,7 +324,7 @@ def checkpoint_meta(scene: Scene, st: State, n_samples: int) -> dict:
 
 
 def save_checkpoint(path, scene: Scene, st: State, n_samples: int = 0):
-    io.save_checkpoint(path, _leaves(st), checkpoint_meta(scene, st, n_samples))
+    io.save_checkpoint(path, state_leaves(st), checkpoint_meta(scene, st, n_samples))
 
 
 def load_checkpoint(path, template: State) -> tuple[State, dict]:

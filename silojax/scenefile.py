@@ -489,7 +489,29 @@ def read_toml(path, what: str = "scene file") -> dict:
         raise SceneError(f"{path}: not valid TOML: {e}") from None
 
 
-def load_scene(path) -> SceneSetup:
-    """Read, validate and set up a TOML scene file."""
+def override(raw: dict, assignments) -> dict:
+    """``raw`` (a scene dict) with ``section.key=value`` assignments applied, the value read
+    as a TOML value (``0.2``, ``"auto"``, ``[0.0, -9.81]``, ``true``; a bare word is a
+    string). Checked afterwards like the file itself (``parse``)."""
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    for a in assignments:
+        key, sep, text = a.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or not section or not name or "." in name:
+            raise SceneError(f"--set {a!r}: expected SECTION.KEY=VALUE, e.g. scene.t_end=0.2 or contact.kn=2e4")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()
+        table = raw.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise SceneError(f"--set {a!r}: '{section}' is not a table of the scene file")
+        table[name] = value
+    return raw
+
+
+def load_scene(path, overrides=()) -> SceneSetup:
+    """Read, validate and set up a TOML scene file; ``overrides``: ``section.key=value``
+    strings applied first (``override``)."""
     path = Path(path)
-    return setup(parse(read_toml(path), base=path.parent))
+    return setup(parse(override(read_toml(path), overrides), base=path.parent))

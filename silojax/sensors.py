@@ -78,6 +78,31 @@ def _cd_walls(d: dict):
     raise ValueError("results file has no silo hopper walls ('left hopper', 'gate', 'right hopper')")
 
 
+def walls_named(d: dict, names) -> list[int]:
+    """Indices of the walls called ``names`` in a results file (``silojax.silo`` order for a
+    five-wall silo file without names); ValueError naming what is there otherwise."""
+    have = [w.get("name", "") for w in d["scene"].get("walls", [])]
+    if not any(have) and len(d["walls/bins"]) == 5:
+        from .silo import WALL_NAMES
+
+        have = list(WALL_NAMES)
+    missing = [n for n in names if n not in have]
+    if missing:
+        raise ValueError(f"results file has no wall named {', '.join(map(repr, missing))}; its walls: {have}")
+    return [have.index(n) for n in names]
+
+
+def mean_pressure(d: dict, walls=("left hopper", "right hopper"), t0: float = 0.0, t1: float = np.inf) -> float:
+    """Mean normal pressure (Pa) over the sensor bins of the named ``walls`` and the samples
+    with t0 < t ≤ t1 of a results file (default: the two hopper walls)."""
+    sel = (d["time"] > t0) & (d["time"] <= t1)
+    if not sel.any():
+        raise ValueError(f"no samples with {t0} < t <= {t1} s")
+    bw = d["walls/bin_wall"]
+    idx = np.concatenate([np.flatnonzero(bw == w) for w in walls_named(d, walls)])
+    return float(d["walls/pressure"][sel][:, idx].mean())
+
+
 def cd_bins(d: dict) -> np.ndarray:
     """Indices of the sensor bins along C→D, in path order."""
     bw = d["walls/bin_wall"]

@@ -27,6 +27,7 @@ Modes considered, for every pair of particle species present and for each specie
 """
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -83,19 +84,34 @@ def spectral_radius(integrator: str, K: float, C: float, dt: float, c_of_dt=None
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
-def stable_dt(integrator: str, K: float, C: float = 0.0, c_of_dt=None, normal: bool = True) -> float:
-    """Largest Δt (s) with spectral radius ≤ 1 (0 if none; the centred scheme with C > 0)."""
+def stable_dt(integrator: str, K: float, C: float = 0.0, c_of_dt=None, normal: bool = True,
+              viscous: float | None = None) -> float:
+    """Largest Δt (s) with spectral radius ≤ 1 (0 if none; the centred scheme with C > 0).
+
+    ``viscous`` = v gives C = v Δt (the thesis's tangential law), like ``c_of_dt``; with it
+    or without either the answer is remembered (the guard asks for the same modes often)."""
+    if c_of_dt is None:
+        return _stable_dt(integrator, float(K), float(C), normal, None if viscous is None else float(viscous))
+    return _scan_dt(integrator, K, C, c_of_dt, normal)
+
+
+@functools.lru_cache(maxsize=4096)
+def _stable_dt(integrator, K, C, normal, viscous):
+    c_of_dt = None if viscous is None else (lambda h: viscous * h)
+    return _scan_dt(integrator, K, C, c_of_dt, normal)
+
+
+def _scan_dt(integrator, K, C, c_of_dt, normal):
     if K <= 0 and C == 0 and c_of_dt is None:
         return math.inf
     omega = math.sqrt(K) if K > 0 else (C if C > 0 else 1.0)
     tol = 1e-10
     grid = np.geomspace(1e-8, 1e4, 480) / omega
-    ok = [spectral_radius(integrator, K, C, h, c_of_dt, normal) <= 1 + tol for h in grid]
-    if not ok[0]:
+    i = next((k for k, h in enumerate(grid) if spectral_radius(integrator, K, C, h, c_of_dt, normal) > 1 + tol), None)
+    if i == 0:
         return 0.0
-    if all(ok):
+    if i is None:
         return math.inf
-    i = ok.index(False)
     lo, hi = grid[i - 1], grid[i]
     for _ in range(60):
         mid = math.sqrt(lo * hi)
@@ -167,7 +183,7 @@ def stability_report(integrator: str, dt, pp, pw, masses, has_walls=True, has_pa
         for label, lam in (("pair", 1.0), ("bed", bed)):
             if mode.viscous_dt:
                 v = mode.viscous_dt * lam
-                out[label] = stable_dt(integrator, 0.0, 0.0, c_of_dt=lambda h, v=v: v * h, normal=False)
+                out[label] = stable_dt(integrator, 0.0, 0.0, normal=False, viscous=v)
             else:
                 out[label] = stable_dt(integrator, mode.K * lam, mode.C * lam, normal=normal)
         rows.append({"mode": mode.name, "dt_pair": out["pair"], "dt_bed": out["bed"], **mode.info})

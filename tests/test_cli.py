@@ -128,3 +128,16 @@ def test_float64_scene_in_32_bit_mode_is_refused():
             model.real_dtype(scene)
     finally:
         jax.config.update("jax_enable_x64", True)
+
+
+def test_set_overrides_a_scene_key_checked_like_the_file(tmp_path, capsys):
+    import h5py
+
+    p, out = write(tmp_path, BASE), tmp_path / "o.h5"
+    assert cli.main(["run", str(p), "-o", str(out), "-q", "--set", "scene.t_end=0.004"]) == 0
+    with h5py.File(out) as f:
+        assert f["time"].shape == (2,)
+    assert cli.main(["info", str(p), "--set", "contact.kn=-1"]) == 2
+    assert "contact.kn = -1 is out of range" in capsys.readouterr().err
+    assert cli.main(["info", str(p), "--set", "kn=5"]) == 2
+    assert "SECTION.KEY=VALUE" in capsys.readouterr().err

@@ -258,3 +258,20 @@ def run_scene(scene: AirScene, out, *, progress: bool = False, quiet: bool = Fal
     if stopped is not None:
         raise stopped
     return summary, log
+
+
+def read_run(path):
+    """What ``run_scene`` wrote: (snapshots, trace, summary, scene dict). Each snapshot is a
+    dict of its datasets plus ``t`` (s) and ``n_vertices``; ``trace`` is None and ``summary``
+    {} for a run that stopped before writing them."""
+    import h5py
+
+    snaps = []
+    with h5py.File(path, "r") as f:
+        for name in sorted(f["snapshots"]):
+            g = f["snapshots"][name]
+            snaps.append({k: g[k][()] for k in g} | {"t": float(g.attrs["t"]), "n_vertices": int(g.attrs["n_vertices"])})
+        trace = {k: f["trace"][k][()] for k in f["trace"]} if "trace" in f else None
+        summary = json.loads(f.attrs["summary"]) if "summary" in f.attrs else {}
+        sc = json.loads(f.attrs["scene"])
+    return snaps, trace, summary, sc

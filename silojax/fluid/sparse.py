@@ -85,6 +85,11 @@ _LU_CACHE: OrderedDict[bytes, object] = OrderedDict()
 _LU_CACHE_SIZE = 4
 
 
+def clear_cache() -> None:
+    """Forget the cached LU factorisations (a benchmark timing cold solves calls it)."""
+    _LU_CACHE.clear()
+
+
 def _factor(pattern: Pattern, data: np.ndarray):
     """SuperLU factors of the matrix, cached by its values (the forward solve and the
     adjoint solve of the same step share one factorisation)."""
