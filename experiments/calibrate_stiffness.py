@@ -185,9 +185,9 @@ def identifiability(make, window, start, factors):
 
 
 def identifiability_figure(out: Path, ident):
-    from silojax.plot import _mpl
+    from silojax.plot import pyplot
 
-    plt, _, _ = _mpl()
+    plt, _, _ = pyplot()
     f = np.asarray(ident["factors"])
     L = np.log10(np.maximum(np.asarray(ident["loss"]), 1e-12))
     fig, ax = plt.subplots(figsize=(5.8, 4.8))
@@ -328,9 +328,9 @@ def air_twin(n_steps: int, starts=(0.7, 1.4), steps: int = 20):
 
 # --------------------------------------------------------------------------- report
 def figures(out: Path, hon, land, factors, tw):
-    from silojax.plot import _mpl
+    from silojax.plot import pyplot
 
-    plt, _, _ = _mpl()
+    plt, _, _ = pyplot()
     seeds = sorted({r["seeds"] for r in hon})
     hs = sorted({r["h"] for r in hon}, reverse=True)
     fig, axs = plt.subplots(1, len(seeds), figsize=(6.5 * len(seeds), 4.5), squeeze=False)
@@ -457,7 +457,7 @@ def main(argv=None):
         cases = {"release 30 ms": ((touch, touch + 0.03), None, (1,)),
                  "settled 3 ms": ((settle, settle + 0.003), settle, (1,)),
                  "settled 30 ms": ((settle, settle + 0.03), settle, (1, 2))}
-        steps, factors = (1e-2, 1e-5), np.geomspace(1 / 3, 3, 5)
+        steps, factors = (1e-2, 1e-5), np.geomspace(1 / 3, 3, 3)
         lengths, twin_starts, fit_steps = (1000, 10000), (3.0,), 30
         # at 0.3 s, 20 discs are still raining in and a 20 ms window already holds too many
         # contact events for its gradient (measured: 100 % off, a fit 44 % off); by 0.5 s
