@@ -29,17 +29,12 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from . import io
+from . import io, silo
 from .geometry import wall_distance
 
 LATTICE_GAP = 1.03  # lattice pitch / largest diameter
 BAND = 0.05  # m, height of one colour band (about 7 diameters)
 V_SETTLE = 5e-3  # m/s, rms speed of a settled bed
-
-
-def hopper_floor(x, width, angle, outlet):
-    """Height of the hopper wall under x (0 over the outlet), m."""
-    return np.maximum(0.0, np.abs(np.asarray(x) - 0.5 * width) - 0.5 * outlet) * math.tan(math.radians(angle))
 
 
 def lattice_in_silo(radius, width, height, angle, outlet, wall_a, wall_b, top=None):
@@ -58,7 +53,7 @@ def lattice_in_silo(radius, width, height, angle, outlet, wall_a, wall_b, top=No
         xs = np.arange(rmax * LATTICE_GAP + (pitch / 2 if k % 2 else 0.0), width - rmax, pitch)
         pts.append(np.stack([xs, np.full_like(xs, y)], 1))
     p = np.concatenate(pts)
-    ok = p[:, 1] > hopper_floor(p[:, 0], width, angle, outlet)
+    ok = p[:, 1] > silo.hopper_floor(p[:, 0], width, angle, outlet)
     ok &= np.all(wall_distance(p, wall_a, wall_b) > rmax * LATTICE_GAP, 1)
     ok &= (p[:, 0] > rmax) & (p[:, 0] < width - rmax)
     p = p[ok]

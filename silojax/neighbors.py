@@ -87,7 +87,8 @@ def allocate(nfn, position, extra_slots: int = 0, min_cell_capacity: int = 0):
 
 
 def overflowed(nbrs) -> bool:
-    return bool(nbrs.did_buffer_overflow)
+    """Whether the list (or any member of a batch of lists) overflowed."""
+    return bool(np.any(np.asarray(nbrs.did_buffer_overflow)))
 
 
 def overflow_kind(nbrs) -> tuple[bool, bool]:

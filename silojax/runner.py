@@ -220,7 +220,7 @@ def _check_once(scene: Scene, params: Params, state: State) -> None:
 def check_overflow(st: State, where: str) -> State:
     """Raise when a neighbour list overflowed during a rollout (contacts were dropped);
     ``run`` grows the list and re-runs instead. Not checked under a trace."""
-    if st.nbrs is not None and _concrete(st.nbrs) and bool(np.any(np.asarray(st.nbrs.did_buffer_overflow))):
+    if st.nbrs is not None and _concrete(st.nbrs) and neighbors.overflowed(st.nbrs):
         raise RuntimeError(f"{where}: the neighbour list overflowed, so contacts were dropped; "
                            "allocate more slots (init_state(..., neighbor_slots=...)) or use runner.run, "
                            "which grows the list and re-runs")

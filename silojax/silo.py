@@ -106,6 +106,13 @@ def check_geometry(width: float, height: float, alpha_deg: float, outlet: float,
                       f"({max_diameter} m): nothing will flow out", stacklevel=2)
 
 
+def hopper_floor(x, width, angle, outlet):
+    """Height of the hopper walls (or the gate, 0) under x, m, in NumPy."""
+    import numpy as np
+
+    return np.maximum(0.0, np.abs(np.asarray(x) - 0.5 * width) - 0.5 * outlet) * math.tan(math.radians(angle))
+
+
 def first_outside(width, alpha_deg, outlet, positions, gate: bool = True):
     """The first centre (index, wall name) that lies outside the silo's walls, or None: left of
     x = 0 or right of x = W (beside a vertical wall), or below the hopper walls or the gate
@@ -114,9 +121,8 @@ def first_outside(width, alpha_deg, outlet, positions, gate: bool = True):
 
     p = np.asarray(positions, float).reshape(-1, 2)
     x, y = p[:, 0], p[:, 1]
-    h = hopper_height(float(width), float(alpha_deg), float(outlet))
     xl, xr = 0.5 * (width - outlet), 0.5 * (width + outlet)
-    floor = np.where(x < xl, h * (xl - x) / max(xl, 1e-300), np.where(x > xr, h * (x - xr) / max(width - xr, 1e-300), 0.0))
+    floor = hopper_floor(x, width, alpha_deg, outlet)
     over_outlet = (x >= xl) & (x <= xr)
     checks = [(x < 0, "left vertical"), (x > width, "right vertical"),
               ((y < floor) & (x < xl) & (x >= 0), "left hopper"),
