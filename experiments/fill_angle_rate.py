@@ -5,9 +5,10 @@
     python experiments/fill_angle_rate.py --angles 45 --rates 172 --n 1000 --t-end 3 \\
         --variants verbatim fast --tag compare               # what the softened variant changes
 
-Each case is one run of the ``thesis-fill`` preset written to
-``results/fill/<tag>/<variant>_a<angle>_q<rate>.h5`` with a checkpoint beside it
-(``--resume`` continues killed runs). Then every results file in the folder is analysed:
+The cases of each variant run as one batch of the ``thesis-fill`` preset (``silojax.sweep``:
+one compile, one vmapped run, as ``silojax sweep thesis-fill --angle .. --rate ..``), written
+to ``results/fill/<tag>/<variant>_a<angle>_q<rate>.h5`` with the batch's checkpoint beside
+them (``--resume`` continues a killed sweep). Then every results file in the folder is analysed:
 
 - per run: the filling pattern at four times and the pressure figures (``silojax plot``);
 - ``fig4_9_<variant>.png``: average normal pressure along C→D, one panel per rate, one
@@ -24,14 +25,13 @@ exercises everything in about a minute; its numbers are not the thesis's.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from silojax import plot, presets  # noqa: E402
+from silojax import plot, presets, sweep  # noqa: E402
 from silojax.io import read_results  # noqa: E402
 from silojax.scenes import SOYBEAN_DENSITY  # noqa: E402
 from silojax.sensors import cd_bins, cd_profile  # noqa: E402
@@ -39,25 +39,37 @@ from silojax.sensors import cd_bins, cd_profile  # noqa: E402
 QUICK = dict(outlet=0.02, width=0.1, height=0.15, band_height=0.03)
 
 
-def run_case(outdir: Path, variant: str, angle: float, rate: float, args, geometry: dict) -> dict:
-    path = outdir / f"{variant}_a{angle:g}_q{rate:g}.h5"
-    ck = path.with_suffix(".checkpoint.npz")
-    s = presets.thesis_fill(angle, rate, variant, n=args.n, t_end=args.t_end,
-                            sample_every=args.every, seed=args.seed, **geometry)
-    for note in s.notes:
-        print("note:", note)
+def run_variant(outdir: Path, variant: str, angles, rates, args, geometry: dict, only=None) -> list:
+    """Every (angle, rate) case of one variant as one batch (``silojax.sweep``: one compile,
+    one vmapped run), written to ``outdir/<variant>_a<angle>_q<rate>.h5``; ``only``: the
+    (angle, rate) pairs to run."""
+    axes = {"angle": [float(a) for a in angles], "rate": [float(q) for q in rates]}
+    values = [v for v in sweep.cases(axes) if only is None or (v["angle"], v["rate"]) in only]
+    names = tuple(f"{variant}_a{v['angle']:g}_q{v['rate']:g}" for v in values)
+    ck = outdir / f"{variant}.sweep.checkpoint.npz"
     resume = args.resume and ck.exists()
-    if path.exists() and not resume and not args.force:
-        print(f"{path} exists: analysed as it is (--force to re-run, --resume to continue)")
-        return {}
+    if all((outdir / f"{n}.h5").exists() for n in names) and not resume and not args.force:
+        print(f"{variant}: results exist, analysed as they are (--force to re-run, --resume to continue)")
+        return []
+    fixed = dict(variant=variant, n=args.n, t_end=args.t_end, sample_every=args.every, seed=args.seed, **geometry)
+    setups = [presets.thesis_fill(v["angle"], v["rate"], **fixed) for v in values]
+    for note in setups[0].notes:
+        print("note:", note)
+    b = sweep.batch(setups, values)._replace(names=names)
     t0 = time.perf_counter()
-    res = s.run(out=path, checkpoint=ck, resume=resume, progress=not args.no_progress)
+    res = sweep.run(b, outdir, checkpoint=ck, resume=resume, progress=not args.no_progress)
     wall = time.perf_counter() - t0
-    info = {"file": path.name, "wall_time_s": wall, "steps": res.steps, "dt": s.scene.dt,
-            "integrator": s.scene.integrator, "particle_steps_per_s": res.particle_steps_per_second}
-    (path.with_suffix(".run.json")).write_text(json.dumps(info, indent=1))
-    print(f"{path}: {res.steps} steps in {wall:.1f} s ({res.particle_steps_per_second:.3g} particle-steps/s)")
-    return info
+    infos = []
+    for c in res.cases:
+        info = {"file": Path(c.path).name, "batch": list(names), "batch_wall_time_s": wall,
+                "wall_time_s": wall / len(names), "steps": res.steps, "dt": b.scene.dt,
+                "integrator": b.scene.integrator, "status": c.status, "reason": c.reason,
+                "batch_particle_steps_per_s": res.particle_steps_per_second}
+        Path(c.path).with_suffix(".run.json").write_text(json.dumps(info, indent=1))
+        infos.append(info)
+    print(f"{variant}: {len(names)} cases, {res.steps} steps in {wall:.1f} s "
+          f"({res.particle_steps_per_second:.3g} particle-steps/s over the batch)")
+    return infos
 
 
 def balance(d: dict) -> dict:
@@ -258,10 +270,10 @@ def main(argv=None):
     outdir = Path(args.results) / (args.tag or ("quick" if args.quick else "full"))
     outdir.mkdir(parents=True, exist_ok=True)
     if not args.analyse_only:
-        for variant, a, q in itertools.product(args.variants, args.angles, args.rates):
-            if args.quick and variant == "verbatim" and (a, q) != (45.0, args.rates[-1]):
-                continue  # one verbatim case in quick mode: the comparison, not the sweep
-            run_case(outdir, variant, a, q, args, geometry)
+        for variant in args.variants:
+            # one verbatim case in quick mode: the comparison, not the sweep
+            only = [(45.0, args.rates[-1])] if args.quick and variant == "verbatim" else None
+            run_variant(outdir, variant, args.angles, args.rates, args, geometry, only)
     s = analyse(outdir)
     print(f"results, figures and summary in {outdir}/ (summary.md, summary.json, figures/, fig4_9_*.png)")
     return s

@@ -801,31 +801,11 @@ def problem_from_setups(setups, groups, *, initial=None, bounds=None, observable
                                    f"(one per {('bin' if obs.kind != 'walls' else 'wall')}: {list(obs.labels)})")
         w = np.broadcast_to(w, tgt.shape).copy()
     ens = len(setups) if len(setups) > 1 else 0
-    state = runner.stack(common_neighbor_lists([s.state for s in setups], scene.n)) if ens else s0.state
+    state = runner.stack(runner.common_neighbor_lists([s.state for s in setups], scene.n)) if ens else s0.state
     return Problem(scene=scene, params=s0.params, state=state, groups=groups, theta0=th0, lower=lo, upper=hi,
                    steps_per_sample=sps, n_samples=n_samples, sample_times=times,
                    area=static["walls/bin_length"] * scene.thickness, observable=obs, target=tgt, weights=w,
                    ensemble=ens, checkpoint=checkpoint, report=rep, ratios=tuple(ratios))
-
-
-def common_neighbor_lists(states, n: int) -> list:
-    """States whose jax-md neighbour lists share one slot count and cell capacity (static
-    metadata of the list), so that they stack into one batch: extra slots are empty (index
-    n) with zero springs, which changes no force."""
-    if states[0].nbrs is None:
-        return states
-    K = max(int(s.nbrs.max_occupancy) for s in states)
-    C = max(int(s.nbrs.cell_list_capacity or 0) for s in states) or None
-    out = []
-    for s in states:
-        pad = K - s.nbr_idx.shape[1]
-        idx = jnp.pad(s.nbr_idx, ((0, 0), (0, pad)), constant_values=n)
-        hist = jnp.pad(s.hist_pp, ((0, 0), (0, pad)))
-        # every allocate makes new cell-list closures over the same box and cell size
-        nb = dataclasses.replace(s.nbrs, idx=idx, max_occupancy=K, cell_list_capacity=C,
-                                 cell_list_fn=states[0].nbrs.cell_list_fn)
-        out.append(s.replace(nbrs=nb, nbr_idx=idx, hist_pp=hist))
-    return out
 
 
 class _NeedDt(Exception):

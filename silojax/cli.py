@@ -1,4 +1,4 @@
-"""Command line: ``silojax run | calibrate | air | info | plot | presets`` (no module imports this one).
+"""Command line: ``silojax run | sweep | calibrate | air | info | plot | presets`` (no module imports this one).
 
 ``silojax run`` takes a TOML scene file or a preset name (``silojax presets`` lists them),
 e.g. ``silojax run thesis-fill --angle 45 --rate 32 -o fill.h5``.
@@ -262,18 +262,108 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
-def _preset_args(p):
-    g = p.add_argument_group("preset options (see `silojax presets`)")
-    g.add_argument("--angle", type=float, help="bottom angle from the horizontal, degrees")
-    g.add_argument("--rate", type=float, help="inlet rate Q, ml/s of solid")
-    g.add_argument("--mode", help="discharge: varied | constant mass-flow")
-    g.add_argument("--variant", help="contact variant: verbatim | fast")
-    g.add_argument("--outlet", type=float, help="outlet width D, m")
-    g.add_argument("-n", "--n", type=int, help="number of particles")
-    g.add_argument("--t-end", dest="t_end", type=float, help="end time, s")
-    g.add_argument("--every", type=float, help="output interval, s")
-    g.add_argument("--dtype", help="float64 | float32")
-    g.add_argument("--seed", type=int, help="random seed (size mix, inlet positions)")
+def cmd_sweep(args) -> int:
+    """Many cases of one scene in one compiled, vmapped run: DIR/<case>.h5, summary.csv/.md,
+    compare_cd.png and pressure.png."""
+    import shutil
+
+    from . import presets
+    from . import sweep as sw
+    from .scenefile import SceneError
+
+    out = Path(args.output)
+    say = (lambda *a: None) if args.quiet else (lambda m: print(m, file=sys.stderr))  # noqa: E731
+    given = {k: getattr(args, k) for k in PRESET_OPTIONS if getattr(args, k, None) is not None}
+    if args.scene in presets.PRESETS:
+        allowed = set(presets.PRESETS[args.scene]["options"]) | set(COMMON_OPTIONS)
+        wrong = [k for k in given if k not in allowed]
+        if wrong:
+            raise SceneError(f"preset {args.scene} takes no {', '.join('--' + k.replace('_', '-') for k in wrong)}; "
+                             f"its options: {', '.join('--' + k.replace('_', '-') for k in sorted(allowed))}")
+        if args.set:
+            raise SceneError(f"--set is for scene files; preset {args.scene} takes options")
+        rename = {"every": "sample_every"}
+        axes = {rename.get(k, k): v for k, v in given.items() if len(v) > 1}
+        fixed = {rename.get(k, k): v[0] for k, v in given.items() if len(v) == 1}
+        if not axes:
+            raise SceneError(f"give at least one option of {args.scene} more than one value, e.g. --angle 15 45 60")
+        setups, values = sw.preset_cases(args.scene, axes, fixed, args.zip)
+    else:
+        if given:
+            raise SceneError(f"options {', '.join('--' + k.replace('_', '-') for k in given)} belong to presets; "
+                             f"a scene file sweeps the keys of its [sweep] table")
+        path = Path(args.scene)
+        if not path.exists():
+            from .scenefile import bundled
+
+            found = bundled(args.scene)
+            if found is None:
+                raise SceneError(f"'{args.scene}' is neither a scene file nor a preset ({', '.join(presets.PRESETS)})")
+            path = found
+        if args.zip:
+            raise SceneError("--zip is for preset options; a scene file sets zip = true in its [sweep] table")
+        setups, values = sw.scene_file_cases(path, args.set or ())
+    until = None
+    if hasattr(setups[0], "make_bed"):  # a discharge: each case's settled bed (made one by one, cached)
+        for s, v in zip(setups, values):
+            say(f"case {sw.case_name(v)}:")
+            s.state = s.make_bed(progress=not (args.no_progress or args.quiet), log=say)
+        until = [s.until() for s in setups]
+    b = sw.batch(setups, values)
+    ck = out / sw.CHECKPOINT
+    if args.resume:
+        if not ck.exists():
+            raise SceneError(f"--resume: no sweep checkpoint at {ck}; run without --resume to start from t = 0")
+    elif out.exists() and any(out.iterdir()):
+        if not args.overwrite:
+            raise SceneError(f"{out} is not empty (an earlier sweep, perhaps a stopped one): continue it with "
+                             "--resume, or start again with --overwrite")
+        shutil.rmtree(out)
+    r = setups[0].report
+    say(f"{len(values)} cases of {b.scene.n} particles in one batch; dt = {r['dt']:.4g} s "
+        f"(stable up to {r['dt_stable']:.4g} s for case {b.names[0]}; every case is checked)")
+    try:
+        res = sw.run(b, out, chunk_steps=getattr(setups[0], "options", {}).get("chunk_steps", 2000),
+                     progress=not (args.no_progress or args.quiet), until=until, resume=args.resume, log=say)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; the cases' results so far are in {out}; continue with: "
+              f"silojax sweep {' '.join(sys.argv[2:]) if sys.argv[1:2] == ['sweep'] else args.scene + ' ...'} --resume",
+              file=sys.stderr)
+        return 130
+    rows = [sw.case_row(c) for c in res.cases]
+    csv_path, md_path = sw.write_summary(out, rows)
+    paths = [c.path for c in res.cases]
+    figures = []
+    from .plot import compare_cd, sweep_pressure
+
+    try:
+        figures.append(compare_cd(paths, out / "compare_cd.png"))
+    except ValueError as e:  # not a silo, or a case without samples
+        say(f"note: no compare_cd.png ({e})")
+    figures.append(sweep_pressure(paths, out / "pressure.png", labels=list(b.names)))
+    failed = [c for c in res.cases if c.status == "failed"]
+    for c in res.cases:
+        print(f"{c.name}: {c.status}" + (f" ({c.reason})" if c.reason else ""))
+    print(f"wrote {len(paths)} case files, {csv_path}, {md_path}, " + ", ".join(map(str, figures)))
+    if not args.quiet:
+        print(f"{res.steps} steps of {len(paths)} cases in {res.wall_time:.1f} s: "
+              f"{res.particle_steps_per_second:.3g} particle-steps/s")
+    return 3 if failed else 0
+
+
+def _preset_args(p, many: bool = False):
+    g = p.add_argument_group("preset options (see `silojax presets`)" + ("; several values sweep them" if many else ""))
+    kw = {"nargs": "+"} if many else {}
+    g.add_argument("--angle", type=float, help="bottom angle from the horizontal, degrees", **kw)
+    g.add_argument("--rate", type=float, help="inlet rate Q, ml/s of solid", **kw)
+    g.add_argument("--mode", help="discharge: varied | constant mass-flow", **kw)
+    g.add_argument("--variant", help="contact variant: verbatim | fast", **kw)
+    g.add_argument("--outlet", type=float, help="outlet width D, m", **kw)
+    g.add_argument("-n", "--n", type=int, help="number of particles", **kw)
+    g.add_argument("--t-end", dest="t_end", type=float, help="end time, s", **kw)
+    g.add_argument("--every", type=float, help="output interval, s", **kw)
+    g.add_argument("--dtype", help="float64 | float32", **kw)
+    g.add_argument("--seed", type=int, help="random seed (size mix, inlet positions)", **kw)
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a key of a scene file, checked like the file (repeatable), "
                         "e.g. --set scene.t_end=0.2 --set contact.kn=2e4")
@@ -303,6 +393,17 @@ def main(argv=None) -> int:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, report or notes: errors and the last line")
     p.add_argument("-v", "--verbose", action="store_true", help="print the stability table of every contact mode")
     p.set_defaults(fn=cmd_run)
+    p = sub.add_parser("sweep", help="many cases of a preset or scene file in one compiled, vmapped run")
+    p.add_argument("scene", help="preset name (options with several values are swept), or a scene TOML "
+                                 "with a [sweep] table")
+    _preset_args(p, many=True)
+    p.add_argument("--zip", action="store_true", help="pair the options' i-th values instead of every combination")
+    p.add_argument("-o", "--output", required=True, help="output folder: <case>.h5, summary.csv/.md, figures")
+    p.add_argument("--resume", action="store_true", help="continue a stopped sweep from its checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier sweep in the folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or notes")
+    p.set_defaults(fn=cmd_sweep)
     p = sub.add_parser("calibrate", help="fit contact parameters to a target wall-pressure curve by gradients")
     p.add_argument("config", help="TOML file with a [calibrate] table (see README, Calibration)")
     p.add_argument("-o", "--output", required=True, help="output folder: result.json, calibration.png")
@@ -336,6 +437,10 @@ def main(argv=None) -> int:
     # (silojax.configure); the DEM's compiled chunks run as fast either way.
     silojax.configure()
     errors = (SceneError, UnstableSetup, ResultsError)
+    if args.cmd == "sweep":
+        from .sweep import SweepError
+
+        errors += (SweepError,)
     if args.cmd == "calibrate":
         from .calibrate import CalibrationError
 

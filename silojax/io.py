@@ -161,6 +161,13 @@ class ResultWriter:
         write_xdmf(self.path)
 
 
+def set_attrs(path, **attrs) -> None:
+    """Set attributes on a finished results file (a sweep's case status and reason)."""
+    with h5py.File(path, "a") as f:
+        for k, v in attrs.items():
+            f.attrs[k] = v
+
+
 def _series(f) -> dict:
     """The per-sample datasets of an open results file (leading axis = time)."""
     T = f["time"].shape[0]

@@ -167,6 +167,35 @@ def compare_cd(paths, out: Path) -> Path:
     return save(fig, out)
 
 
+def sweep_pressure(paths, out: Path, labels=None) -> Path:
+    """Mean normal pressure on the hopper walls and on the gate against time, one line per
+    run (a sweep's cases), in two panels."""
+    from .io import read_results
+    from .sensors import walls_named
+
+    plt, _, _ = pyplot()
+    fig, axs = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
+    for k, p in enumerate(paths):
+        d = read_results(p)
+        if "walls/pressure" not in d or "time" not in d:
+            continue
+        label = labels[k] if labels else (_label(d) or Path(p).stem)
+        bw = d["walls/bin_wall"]
+        for ax, walls in zip(axs, (("left hopper", "right hopper"), ("gate",))):
+            try:
+                idx = np.concatenate([np.flatnonzero(bw == w) for w in walls_named(d, walls)])
+            except ValueError:
+                continue
+            ax.plot(d["time"], d["walls/pressure"][:, idx].mean(1) / 1e3, lw=1.2, label=label)
+    for ax, title in zip(axs, ("hopper walls (mean of both)", "gate")):
+        ax.set_title(title)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("mean normal pressure (kPa)")
+        if ax.lines:
+            ax.legend(fontsize=8)
+    return save(fig, out)
+
+
 # ------------------------------------------------------------------- discharge
 THESIS_DISCHARGE_TIMES = (0.0, 20.0, 60.0, 100.0)  # Figs 4.11–4.14, 4.21–4.23
 LAYER_COLOURS = {0: (0.62, 0.62, 0.62), 1: (0.20, 0.62, 0.25), -1: (0.95, 0.55, 0.10)}  # grey, green, re-entered

@@ -240,12 +240,17 @@ def rollout(scene: Scene, params: Params, st: State, n_steps: int, *, guard: boo
 
 
 def batched_step(scene: Scene, params_axis=0):
-    """step(params, state_batch) -> state_batch for states stacked on a leading axis; params
-    batched too (``params_axis=0``) or shared (``None``).
+    """step(params, state_batch, hold=None) -> state_batch for states stacked on a leading
+    axis; params batched too (``params_axis=0``) or shared (``None``).
 
     The rebuild is decided once for the whole batch (rebuild every member when any needs
     it), so it stays a real ``lax.cond``: vmapping jax-md's own update would turn its cond
     into a select and rebuild every member every step (the "vmap trap").
+
+    ``hold`` [B] bool marks members that stay as they are (a sweep's stopped cases): they
+    take no part in the batch's decisions. With ``hold`` given, a member whose in-run check
+    fails in this step is held too, at its state before the step (its last good state),
+    with the failure recorded in its ``fail_*`` fields.
     """
     fns = engine.make_step(scene)
     vneeds, vrebuild = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild)
@@ -253,14 +258,23 @@ def batched_step(scene: Scene, params_axis=0):
     vdue, vinsert = jax.vmap(fns.inlet_due), jax.vmap(fns.insert, in_axes=(params_axis, 0))
     vodue, voutlet = jax.vmap(fns.outlet_due), jax.vmap(fns.outlet, in_axes=(params_axis, 0))
 
-    def step(pb, sb):
-        sb = jax.lax.cond(jnp.any(vneeds(sb)), vrebuild, lambda s: s, sb)
+    def step(pb, sb, hold=None):
+        before = sb
+        live = (lambda x: x) if hold is None else (lambda x: x & ~(hold | (before.fail_code != 0)))
+        sb = jax.lax.cond(jnp.any(live(vneeds(sb))), vrebuild, lambda s: s, sb)
         sb = vadvance(pb, sb)
         if scene.has_inlet:  # members share the step count, so they share the decision
-            sb = jax.lax.cond(jnp.any(vdue(sb)), lambda s: vinsert(pb, s), lambda s: s, sb)
+            sb = jax.lax.cond(jnp.any(live(vdue(sb))), lambda s: vinsert(pb, s), lambda s: s, sb)
         if scene.has_outlet:
-            sb = jax.lax.cond(jnp.any(vodue(sb)), lambda s: voutlet(pb, s), lambda s: s, sb)
-        return sb
+            sb = jax.lax.cond(jnp.any(live(vodue(sb))), lambda s: voutlet(pb, s), lambda s: s, sb)
+        if hold is None:
+            return sb
+        held = hold | (before.fail_code != 0)
+        stay = held | (sb.fail_code != 0)
+        keep = jax.tree.map(lambda a, b: jnp.where(stay.reshape(stay.shape + (1,) * (a.ndim - 1)), a, b), before, sb)
+        pick = lambda a, b: jnp.where(held, a, b)  # noqa: E731
+        return keep.replace(fail_code=pick(before.fail_code, sb.fail_code), fail_step=pick(before.fail_step, sb.fail_step),
+                            fail_particle=pick(before.fail_particle, sb.fail_particle))
 
     return step
 
@@ -289,6 +303,26 @@ def stack(trees):
 
 
 # --------------------------------------------------------------------------- neighbours
+def common_neighbor_lists(states, n: int) -> list:
+    """States whose jax-md neighbour lists share one slot count and cell capacity (static
+    metadata of the list), so that they stack into one batch: extra slots are empty (index
+    n) with zero springs, which changes no force."""
+    if states[0].nbrs is None:
+        return states
+    K = max(int(s.nbrs.max_occupancy) for s in states)
+    C = max(int(s.nbrs.cell_list_capacity or 0) for s in states) or None
+    out = []
+    for s in states:
+        pad = K - s.nbr_idx.shape[1]
+        idx = jnp.pad(s.nbr_idx, ((0, 0), (0, pad)), constant_values=n)
+        hist = jnp.pad(s.hist_pp, ((0, 0), (0, pad)))
+        # every allocate makes new cell-list closures over the same box and cell size
+        nb = dataclasses.replace(s.nbrs, idx=idx, max_occupancy=K, cell_list_capacity=C,
+                                 cell_list_fn=states[0].nbrs.cell_list_fn)
+        out.append(s.replace(nbrs=nb, nbr_idx=idx, hist_pp=hist))
+    return out
+
+
 def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool = False) -> State:
     """Re-allocate the cell list at ``st``'s positions with more neighbour slots (``slots``)
     and/or a larger cell capacity (``cells``), carrying the springs to the new slots."""

@@ -78,14 +78,21 @@ def _cd_walls(d: dict):
     raise ValueError("results file has no silo hopper walls ('left hopper', 'gate', 'right hopper')")
 
 
-def walls_named(d: dict, names) -> list[int]:
-    """Indices of the walls called ``names`` in a results file (``silojax.silo`` order for a
-    five-wall silo file without names); ValueError naming what is there otherwise."""
+def wall_names(d: dict) -> list[str]:
+    """The names of a results file's walls ("" where unnamed; ``silojax.silo``'s names for a
+    five-wall silo file without names)."""
     have = [w.get("name", "") for w in d["scene"].get("walls", [])]
-    if not any(have) and len(d["walls/bins"]) == 5:
+    if not any(have) and len(d.get("walls/bins", ())) == 5:
         from .silo import WALL_NAMES
 
         have = list(WALL_NAMES)
+    return have + [""] * (len(d.get("walls/bins", ())) - len(have))
+
+
+def walls_named(d: dict, names) -> list[int]:
+    """Indices of the walls called ``names`` in a results file (``silojax.silo`` order for a
+    five-wall silo file without names); ValueError naming what is there otherwise."""
+    have = wall_names(d)
     missing = [n for n in names if n not in have]
     if missing:
         raise ValueError(f"results file has no wall named {', '.join(map(repr, missing))}; its walls: {have}")

@@ -21,8 +21,12 @@ def test_fill_angle_rate_quick(tmp_path):
     for c in s["cases"]:
         assert c["inserted"] == 40 and c["refused_ml"] == 0
         assert c["mean_hopper_pressure_Pa"] > 0 and c["mean_gate_pressure_Pa"] > 0
-        # the bed is near rest by the end: the walls carry its weight to a few per cent
-        assert abs(c["balance_final"]["relative_error"]) < 0.05, c
+    # where the bed is at rest by the end, the walls carry its weight; at 20 ml/s the last
+    # discs land ~0.25 s before the end and one may still roll (its force is then not static)
+    rest = [c for c in s["cases"] if c["balance_final"]["kinetic_energy_J"] < 1e-9]
+    assert len(rest) >= 3, [c["balance_final"] for c in s["cases"]]
+    for c in rest:
+        assert abs(c["balance_final"]["relative_error"]) < 1e-3, c
     assert {f["finding"] for f in s["findings"]} >= {"higher Q -> higher base pressure",
                                                       "larger angle -> higher base pressure"}
     assert np.isfinite(summary["variant_effect"][0]["relative_difference_of_means"])

@@ -1,0 +1,474 @@
+"""Batched sweeps: many cases of one scene in one compiled, vmapped run (``silojax sweep``).
+
+A sweep is a list of cases, each a set of values for the sweep's axes: preset options (the
+bottom angle α, the inlet rate Q) or scene-file keys (``contact.kn``, ``silo.angle``). The
+cases must build the same static ``Scene`` (particle count, walls and sensor bins,
+integrator, Δt, cell-list box): then one compile serves every case, and what differs
+(wall end points, contact laws, inlet rate) is a traced array with a leading case axis.
+
+The run is ``runner.run``'s loop over a batch: chunks of ``lax.scan`` over samples of a
+vmapped step, whose neighbour rebuild, insertion and removal are decided once for the whole
+batch (``runner.batched_step``), so each case follows its own single run to round-off.
+Between chunks, in Python:
+
+- a case whose in-run check fails (NaN, overlap, energy blow-up, leaving the box) is held
+  at its last good state, in the step itself, and takes no further part in the batch's
+  decisions; so is a case that ``until`` stops (an emptied silo, an arch) or whose inlet
+  blocked with ``inlet_blocked = "stop"``. The other cases go on. The reason goes into the
+  summary and into the case's results file (``sweep_status``, ``sweep_reason`` attributes);
+- a neighbour list that overflowed in any case is grown for all (they share one shape) and
+  the chunk re-run from its start;
+- every case appends its samples to ``DIR/<case>.h5`` (the layout of ``silojax run``), and
+  the batch is checkpointed (``DIR/sweep.checkpoint.npz``), so ``resume`` continues a
+  killed sweep with at most the chunk in flight lost.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import json
+import math
+import re
+import time as _time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import flow, inlet, io, neighbors, runner, sensors, stability
+from .model import FAIL_CODES, Params, Scene, State
+
+CHECKPOINT = "sweep.checkpoint.npz"
+
+
+class SweepError(ValueError):
+    """A sweep that cannot be built as one batch (the message names the field and values)."""
+
+
+# --------------------------------------------------------------------------- cases
+def cases(axes: dict, zip_: bool = False) -> list[dict]:
+    """The cases of a sweep: every combination of the axes' values (``zip_``: the i-th value
+    of each axis together, for lists of one length). ``axes``: name -> non-empty list."""
+    if not axes:
+        raise SweepError("a sweep needs at least one axis with a list of values")
+    for k, v in axes.items():
+        if not isinstance(v, (list, tuple)) or not v:
+            raise SweepError(f"sweep axis '{k}' = {v!r}: expected a non-empty list of values")
+    names = list(axes)
+    if zip_:
+        lengths = {k: len(v) for k, v in axes.items()}
+        if len(set(lengths.values())) != 1:
+            raise SweepError(f"zip = true needs lists of one length; got {lengths}")
+        combos = list(zip(*axes.values()))
+    else:
+        combos = list(itertools.product(*axes.values()))
+    out = [dict(zip(names, c)) for c in combos]
+    if len({case_name(c) for c in out}) != len(out):
+        raise SweepError("the sweep repeats a case (the same values twice in one list)")
+    return out
+
+
+def case_name(values: dict) -> str:
+    """A file-name-safe label: ``angle=45_rate=32``, ``contact.kn=20000``."""
+    def fmt(v):
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    name = "_".join(f"{k.split('.')[-1] if k.count('.') == 1 and k.startswith(('silo.', 'inlet.')) else k}={fmt(v)}"
+                    for k, v in values.items())
+    return re.sub(r"[^A-Za-z0-9._=+-]", "-", name)
+
+
+# --------------------------------------------------------------------------- the batch
+class Batch(NamedTuple):
+    """The cases of a sweep as one batch: params and states stacked on a leading case axis."""
+
+    scene: Scene
+    params: Params
+    state: State
+    t_end: float
+    sample_every: float
+    names: tuple
+    values: tuple  # the sweep's values of each case (dicts)
+    configs: tuple  # each case's scene record (JSON-able), as ``silojax run`` writes it
+
+
+def member(tree, i: int):
+    """Case ``i`` of a stacked pytree."""
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _differs(a, b) -> list[str]:
+    return [f.name for f in dataclasses.fields(a) if getattr(a, f.name) != getattr(b, f.name)]
+
+
+def batch(setups: list, values: list[dict], *, until=None) -> Batch:
+    """Stack the setups (``presets``/``scenefile`` results, one per case) into a Batch;
+    SweepError when they do not share one static scene, end time or output interval."""
+    if len(setups) != len(values) or not setups:
+        raise SweepError("one setup per case is needed")
+    s0 = setups[0]
+    names = tuple(case_name(v) for v in values)
+    for s, v in zip(setups[1:], values[1:]):
+        diff = _differs(s0.scene, s.scene)
+        if diff:
+            hint = {"dt": "set the time step explicitly (scene.dt, or --set scene.dt=...) to one that is "
+                          "stable for every case",
+                    "box": "give the scene a fixed domain that holds every case",
+                    "origin": "give the scene a fixed domain that holds every case",
+                    "cutoff": "use one size mix in every case",
+                    "n": "use one particle count in every case"}
+            detail = "; ".join(f"{f}: {getattr(s0.scene, f)!r} vs {getattr(s.scene, f)!r}"
+                               + (f" ({hint[f]})" if f in hint else "") for f in diff)
+            raise SweepError(f"cases {names[0]} and {case_name(v)} build different static scenes, so they "
+                             f"cannot share one compiled run: {detail}")
+        for what in ("t_end", "sample_every"):
+            if not math.isclose(getattr(s, what), getattr(s0, what), rel_tol=1e-12):
+                raise SweepError(f"cases {names[0]} and {case_name(v)} differ in {what} "
+                                 f"({getattr(s0, what)!r} vs {getattr(s, what)!r}): a sweep shares one")
+    steps = {int(s.state.step) for s in setups}
+    if len(steps) != 1:
+        raise SweepError(f"the cases start at different steps {sorted(steps)}: a sweep starts them together")
+    states = runner.common_neighbor_lists([s.state for s in setups], s0.scene.n)
+    return Batch(s0.scene, runner.stack([s.params for s in setups]), runner.stack(states), float(s0.t_end),
+                 float(s0.sample_every), names, tuple(values), tuple(_config(s) for s in setups))
+
+
+def _config(s) -> dict:
+    cfg = dict(getattr(s, "config", {}) or {})
+    if getattr(s, "bed_config", None):
+        cfg["bed"] = dict(s.bed_config, path=str(s.bed_path), settle=s.bed_report)
+    return cfg
+
+
+# --------------------------------------------------------------------------- compiled chunk
+@functools.lru_cache(maxsize=16)
+def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True):
+    """jit(params_batch, state_batch, hold [B] bool) -> (state_batch, samples [n_samples, B, ...])."""
+    step = runner.batched_step(scene)
+    record = jax.vmap(lambda p, s: runner.sample_record(scene, p, s, particles))
+    clear = jax.vmap(sensors.cleared)
+
+    def one_sample(pb, sb, hold):
+        sb = clear(sb)
+        sb = jax.lax.fori_loop(0, steps_per_sample, lambda i, s: step(pb, s, hold), sb)
+        return sb, record(pb, sb)
+
+    def chunk(pb, sb, hold):
+        return jax.lax.scan(lambda s, _: one_sample(pb, s, hold), sb, None, length=n_samples)
+
+    return jax.jit(chunk)
+
+
+# --------------------------------------------------------------------------- run
+@dataclass
+class CaseResult:
+    name: str
+    values: dict
+    path: str
+    status: str = "running"  # done | failed | stopped
+    reason: str = ""
+    time: float = 0.0  # s, where the case's results end
+    notes: list = field(default_factory=list)
+
+
+@dataclass
+class SweepResult:
+    cases: list
+    state: State  # the batch at the end (a held case: its last good state)
+    wall_time: float = 0.0
+    steps: int = 0
+    particle_steps: float = 0.0
+    reallocations: int = 0
+
+    @property
+    def particle_steps_per_second(self) -> float:
+        return self.particle_steps / self.wall_time if self.wall_time > 0 else float("nan")
+
+
+def _fail_reason(st: State, dt: float) -> str:
+    code, step, who = int(st.fail_code), int(st.fail_step), int(st.fail_particle)
+    return (f"{FAIL_CODES[code]} [check {code}] at t = {step * dt:.6g} s (step {step}), particle {who}; "
+            f"held at its last good state (step {step - 1})")
+
+
+def _grow(scene: Scene, sb: State, overflowed: State, size: int) -> State:
+    """``sb`` with every case's neighbour list grown in what overflowed in any case of
+    ``overflowed`` (the chunk's end): more slots, or a larger cell capacity."""
+    over = np.asarray(overflowed.nbrs.did_buffer_overflow).reshape(size).astype(bool)
+    codes = np.asarray(overflowed.nbrs.error.code).reshape(size)
+    from jax_md.partition import PartitionErrorCode as PEC
+
+    slots = bool(np.any(codes[over] & PEC.NEIGHBOR_LIST_OVERFLOW))
+    cells = bool(np.any(codes[over] & PEC.CELL_LIST_OVERFLOW))
+    grown = [runner.grow_neighbor_list(scene, member(sb, i), slots=slots or not cells, cells=cells)
+             for i in range(size)]
+    return runner.stack(runner.common_neighbor_lists(grown, scene.n))
+
+
+def _save(path: Path, b: Batch, sb: State, res: list, written: list) -> None:
+    meta = {"scene": json.loads(json.dumps(dataclasses.asdict(b.scene))), "names": list(b.names),
+            "cases": [{"status": r.status, "reason": r.reason, "time": r.time, "notes": r.notes} for r in res],
+            "n_samples_written": written, "time": float(np.max(np.asarray(sb.time)))}
+    if sb.nbrs is not None:
+        meta["nbrs"] = {"max_occupancy": int(sb.nbrs.max_occupancy),
+                        "cell_list_capacity": sb.nbrs.cell_list_capacity}
+    io.save_checkpoint(path, runner.state_leaves(sb), meta)
+
+
+def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, progress: bool = True,
+        until=None, resume: bool = False, checkpoint=None, guard: bool = True, log=print) -> SweepResult:
+    """Run every case of ``b`` to ``b.t_end`` and write ``out_dir/<case>.h5`` for each.
+
+    ``until`` (state of one case -> reason or None, or a list of one per case) is asked of
+    every running case after each chunk; a reason stops that case. ``resume`` continues from
+    ``out_dir/sweep.checkpoint.npz``. The guard refuses the whole sweep before it starts
+    when any case's Δt is above its stable bound (the message names the case).
+    """
+    scene, pb, sb = b.scene, b.params, b.state
+    size = len(b.names)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if guard:
+        try:
+            runner.check_stable(scene, pb, sb, batched=True)
+        except stability.UnstableSetup as e:
+            i = int(re.search(r"batch member (\d+)", str(e)).group(1))
+            raise stability.UnstableSetup(str(e).replace(f"batch member {i} of {size}", f"case {b.names[i]}")) from None
+    dt = scene.dt
+    sps = max(1, int(round(b.sample_every / dt)))
+    res = [CaseResult(n, v, str(out_dir / f"{n}.h5")) for n, v in zip(b.names, b.values)]
+    written = [0] * size
+    ck = Path(checkpoint) if checkpoint is not None else out_dir / CHECKPOINT
+    if resume:
+        if not ck.exists():
+            raise FileNotFoundError(f"resume: no sweep checkpoint at {ck}")
+        sb, meta = runner.load_checkpoint(ck, sb)
+        if meta["names"] != list(b.names):
+            raise SweepError(f"{ck} belongs to another sweep (cases {meta['names']})")
+        for r, c in zip(res, meta["cases"]):
+            r.status, r.reason, r.time, r.notes = c["status"], c["reason"], c["time"], c["notes"]
+        written = list(meta["n_samples_written"])
+    hold = np.array([r.status != "running" for r in res])
+    statics = [runner.wall_static(scene, member(pb, i)) for i in range(size)]
+    writers = [io.ResultWriter(r.path, json.dumps(dict(c, sweep={"case": r.name, "values": r.values})),
+                               statics[i], keep_samples=written[i] if resume else None)
+               for i, (r, c) in enumerate(zip(res, b.configs))]
+    t0_step = int(np.max(np.asarray(sb.step)[~hold])) if (~hold).any() else 0
+    n_samples = runner.samples_to(int(round(b.t_end / dt)) - t0_step, sps)
+    per_chunk = max(1, chunk_steps // sps)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=float(b.t_end), initial=t0_step * dt, unit="s", desc=f"{size} cases",
+                   bar_format="{l_bar}{bar}| {n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]")
+        if log is print:
+            log = tqdm.write
+    out = SweepResult(res, sb)
+    done = 0
+    try:
+        while done < n_samples and not hold.all():
+            ns = min(per_chunk, n_samples - done)
+            start = sb
+            for _ in range(runner.MAX_REGROW + 1):
+                t0 = _time.perf_counter()
+                new, rec = chunk_function(scene, sps, ns, particles)(pb, start, jnp.asarray(hold))
+                jax.block_until_ready(new)
+                out.wall_time += _time.perf_counter() - t0
+                if new.nbrs is None or not neighbors.overflowed(new.nbrs):
+                    break
+                start = _grow(scene, start, new, size)
+                out.reallocations += 1
+                if log:
+                    log(f"neighbour list overflowed: slots -> {start.nbr_idx.shape[-1]}, cell capacity -> "
+                        f"{start.nbrs.cell_list_capacity} (every case), chunk re-run from its start")
+            else:
+                raise RuntimeError("the neighbour list kept overflowing after "
+                                   f"{runner.MAX_REGROW} re-allocations (particles piled up or out of the box)")
+            rec = {k: np.asarray(v) for k, v in rec.items()}
+            step0 = int(np.max(np.asarray(start.step)[~hold]))
+            grid = step0 + sps * np.arange(1, ns + 1)
+            for i, r in enumerate(res):
+                if hold[i]:
+                    continue
+                keep = rec["counts/step"][:, i] == grid  # a held case's samples stop at its last full one
+                part = runner.add_stresses({k: v[keep, i] for k, v in rec.items()}, statics[i], scene.thickness)
+                if keep.any():
+                    writers[i].append(part)
+                    written[i] += int(keep.sum())
+                    r.time = float(part["time"][-1])
+                m = member(new, i)
+                if int(m.fail_code):
+                    r.status, r.reason = "failed", _fail_reason(m, dt)
+                elif scene.has_inlet and float(m.inlet.refused_volume) > float(member(start, i).inlet.refused_volume):
+                    msg = (f"inlet throttled by t = {float(m.time):.4g} s: "
+                           f"{float(m.inlet.refused_volume) / inlet.ML:.4g} ml not inserted (band crowded)")
+                    if scene.inlet_blocked == "stop":
+                        r.status, r.reason = "stopped", msg
+                    elif not r.notes or not r.notes[-1].startswith("inlet throttled"):
+                        r.notes.append(msg)
+                    else:
+                        r.notes[-1] = msg
+                stop = until[i] if isinstance(until, (list, tuple)) else until
+                if r.status == "running" and stop is not None:
+                    why = stop(m)
+                    if why:
+                        r.status, r.reason = "stopped", why
+                if r.status != "running" and log:
+                    log(f"case {r.name}: {r.status}: {r.reason}")
+            live = ~hold
+            out.particle_steps += float(np.sum(np.asarray(new.active)[live])) * ns * sps
+            out.steps += ns * sps
+            hold = np.array([r.status != "running" for r in res])
+            sb = new
+            done += ns
+            _save(ck, b, sb, res, written)
+            if bar is not None:
+                bar.update(float(grid[-1] * dt) - bar.n)
+                counts = {s: sum(r.status == s for r in res) for s in ("running", "failed", "stopped")}
+                bar.set_postfix_str(f"{counts['running']} running, {counts['failed']} failed, "
+                                    f"{counts['stopped']} stopped, {out.steps / max(out.wall_time, 1e-9):.3g} steps/s")
+    finally:
+        if bar is not None:
+            bar.close()
+        for w in writers:
+            w.finalize()
+    for r in res:
+        if r.status == "running":
+            r.status = "done"
+        io.set_attrs(r.path, sweep_status=r.status, sweep_reason=r.reason)
+    _save(ck, b, sb, res, written)
+    out.state = sb
+    return out
+
+
+# --------------------------------------------------------------------------- summary
+SUMMARY_FIELDS = ("status", "t_end_s", "particles", "p_cd_mean_Pa", "steady_rate_kg_s", "arched", "t_arch_s",
+                  "reason")  # and p_<wall>_Pa for every wall, after the case's values
+
+
+def case_row(r: CaseResult) -> dict:
+    """One summary row: the case's values, its status, and at its last output interval
+    (wall forces are averaged over each interval) the mean normal pressure on each wall
+    (``p_<wall name>_Pa``) and, for a silo, along C→D; for a discharge, its steady rate (``flow.steady_rate``,
+    empty when it never discharged 10–60 % of its bed) and whether it ended on an arch
+    (``flow.arch_report``)."""
+    row = dict(r.values, status=r.status, reason="; ".join(([r.reason] if r.reason else []) + r.notes))
+    try:
+        d = io.read_results(r.path)
+    except (io.ResultsError, OSError) as e:
+        row["reason"] = (row["reason"] + "; " if row["reason"] else "") + f"results unreadable: {e}"
+        return row
+    if "time" not in d or not len(d["time"]):
+        return row
+    t = d["time"]
+    row["t_end_s"] = float(t[-1])
+    row["particles"] = int(d["counts/active"][-1])
+    last = (float(t[-2]) if len(t) > 1 else -np.inf, float(t[-1]))  # the last sample only
+    if "walls/pressure" in d:
+        for w, name in enumerate(sensors.wall_names(d)):
+            name = name or f"wall {w}"
+            row[f"p_{re.sub(r'[^A-Za-z0-9]+', '_', name)}_Pa"] = float(
+                d["walls/pressure"][-1][d["walls/bin_wall"] == w].mean())
+        try:
+            row["p_cd_mean_Pa"] = float(np.mean(sensors.cd_profile(d, *last)[1]))
+        except ValueError:  # not a silo
+            pass
+    if "outlet/removed_mass" in d:
+        rate = flow.steady_rate_or_none(d)
+        row["steady_rate_kg_s"] = rate["rate_kg_s"] if rate else ""
+        if "particles/position" in d:
+            arch = flow.arch_report(d)
+            row["arched"] = arch["arched"]
+            if arch["arched"]:
+                row["t_arch_s"] = arch["t_arch"]
+    return row
+
+
+def write_summary(out_dir, rows: list[dict]) -> tuple[Path, Path]:
+    """``summary.csv`` and ``summary.md``: one row per case, its values first."""
+    import csv
+
+    out_dir = Path(out_dir)
+    keys = [k for k in rows[0] if k not in SUMMARY_FIELDS and not k.startswith("p_")] if rows else []
+    walls = list(dict.fromkeys(k for r in rows for k in r if k.startswith("p_") and k != "p_cd_mean_Pa"))
+    order = [f for f in SUMMARY_FIELDS if f != "reason"] + walls + ["reason"]
+    cols = keys + [f for f in order if any(f in r for r in rows)]
+    with open(out_dir / "summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in cols})
+
+    def cell(v):
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(cell(r.get(k, "")) for k in cols) + " |" for r in rows]
+    (out_dir / "summary.md").write_text("\n".join(lines) + "\n")
+    return out_dir / "summary.csv", out_dir / "summary.md"
+
+
+# --------------------------------------------------------------------------- building cases
+def preset_cases(name: str, axes: dict, fixed: dict, zip_: bool = False) -> tuple[list, list]:
+    """(setups, values) for a preset swept over ``axes`` (option -> values), with the
+    options in ``fixed`` the same for every case. ValueError from the preset names the
+    option and case."""
+    from . import presets
+
+    values = cases(axes, zip_)
+    setups = []
+    for v in values:
+        try:
+            setups.append(presets.PRESETS[name]["build"](**fixed, **v))
+        except ValueError as e:
+            raise SweepError(f"case {case_name(v)}: {e}") from None
+    return setups, values
+
+
+def read_sweep_table(raw: dict) -> tuple[dict, bool]:
+    """The ``[sweep]`` table of a scene file: ``"section.key" = [values]`` for each axis and
+    an optional ``zip = true``; SweepError naming the key otherwise."""
+    table = raw.get("sweep")
+    if not isinstance(table, dict) or not table:
+        raise SweepError('the scene file has no [sweep] table; add one, e.g. [sweep] "contact.kn" = [2e4, 3e4]')
+    table = dict(table)
+    zip_ = table.pop("zip", False)
+    if not isinstance(zip_, bool):
+        raise SweepError(f"sweep.zip = {zip_!r}: allowed true or false")
+    axes = {}
+    for key, v in table.items():
+        section, dot, name = key.partition(".")
+        if not dot or not section or not name or "." in name:
+            raise SweepError(f'sweep key {key!r}: expected "SECTION.KEY" (quoted), e.g. "contact.kn" or "silo.angle"')
+        if isinstance(v, dict) and section == key:
+            raise SweepError(f'sweep key {key!r}: write dotted keys in quotes, e.g. "{key}.kn" = [..]')
+        if not isinstance(v, list) or not v:
+            raise SweepError(f"sweep key {key!r} = {v!r}: expected a non-empty list of values")
+        axes[key] = v
+    return axes, zip_
+
+
+def scene_file_cases(path, overrides=()) -> tuple[list, list]:
+    """(setups, values) for a scene file with a ``[sweep]`` table: each case is the file
+    with that case's values set (as ``--set`` would), checked like the file itself."""
+    from . import scenefile
+
+    path = Path(path)
+    raw = scenefile.read_toml(path)
+    axes, zip_ = read_sweep_table(raw)
+    base = {k: v for k, v in raw.items() if k != "sweep"}
+    values = cases(axes, zip_)
+    setups = []
+    for v in values:
+        assigned = [f"{k}={json.dumps(x)}" for k, x in v.items()]
+        try:
+            setups.append(scenefile.setup(scenefile.parse(scenefile.override(base, list(overrides) + assigned),
+                                                          base=path.parent)))
+        except scenefile.SceneError as e:
+            raise SweepError(f"case {case_name(v)}: {e}") from None
+    return setups, values

@@ -1,0 +1,210 @@
+"""Batched sweeps (silojax.sweep, ``silojax sweep``): each case of one compiled, vmapped run
+equals its own single run; a failing case is held and the others go on; bad sweeps are
+refused with the field and values."""
+import dataclasses
+
+import h5py
+import numpy as np
+import pytest
+
+from silojax import cli, io, scenefile
+from silojax import sweep as sw
+
+BIN = """
+[scene]
+t_end = 0.05
+dt = 2e-5
+gravity = [0.0, -9.81]
+[contact]
+model = "cundall-strack"
+kn = 2.8e4
+kt = 2.5e4
+friction = 0.33
+restitution = 0.5
+[neighbors]
+strategy = "cell-list"
+[[walls]]
+name = "left"
+start = [0.0, 0.2]
+end = [0.0, 0.0]
+segments = 4
+[[walls]]
+name = "floor"
+start = [0.0, 0.0]
+end = [0.05, 0.0]
+segments = 4
+[[walls]]
+name = "right"
+start = [0.05, 0.0]
+end = [0.05, 0.2]
+segments = 4
+[[particle_blocks]]
+lower = [0.0, 0.004]
+upper = [0.05, 0.12]
+radius = 0.003
+density = 1033.0
+count = 30
+seed = 1
+[output]
+every = 0.005
+"""
+
+
+def scene_file(tmp_path, sweep='"contact.kn" = [2e4, 4e4]\n"contact.friction" = [0.2, 0.5]\nzip = true', body=BIN):
+    p = tmp_path / "bin.toml"
+    p.write_text(body + ("\n[sweep]\n" + sweep if sweep is not None else ""))
+    return p
+
+
+def test_cases_product_and_zip():
+    assert sw.cases({"a": [1, 2], "b": [3, 4, 5]}) == [{"a": a, "b": b} for a in (1, 2) for b in (3, 4, 5)]
+    assert sw.cases({"a": [1, 2], "b": [3, 4]}, zip_=True) == [{"a": 1, "b": 3}, {"a": 2, "b": 4}]
+    with pytest.raises(sw.SweepError, match="one length"):
+        sw.cases({"a": [1, 2], "b": [3]}, zip_=True)
+    with pytest.raises(sw.SweepError, match="repeats a case"):
+        sw.cases({"a": [1, 1]})
+    with pytest.raises(sw.SweepError, match="non-empty list"):
+        sw.cases({"a": []})
+    assert sw.case_name({"silo.angle": 45.0, "inlet.rate": 32.0, "contact.kn": 2e4}) == \
+        "angle=45_rate=32_contact.kn=20000"
+
+
+def test_each_case_equals_its_single_run(tmp_path):
+    """Two cases (k_n, μ zipped) with a cell list whose batch-wide rebuild is taken: every
+    sample of each case's file equals `silojax run` of that case to 1e-10 (float64)."""
+    path = scene_file(tmp_path)
+    setups, values = sw.scene_file_cases(path)
+    b = sw.batch(setups, values)
+    assert b.scene.neighbor == "cell-list"
+    res = sw.run(b, tmp_path / "sweep", progress=False, log=None)
+    assert [c.status for c in res.cases] == ["done", "done"]
+    finals = []
+    for c, v in zip(res.cases, values):
+        single = scenefile.load_scene(_plain(path), [f"{k}={x}" for k, x in v.items()]).run(
+            out=tmp_path / f"{c.name}-single.h5", progress=False, log=None)
+        got, want = io.read_results(c.path), io.read_results(single.path)
+        assert got["time"].shape == want["time"].shape and len(got["time"]) == 10
+        assert int(got["counts/rebuilds"][-1]) > 0  # the rebuild decision was taken in the run
+        for key in ("particles/position", "particles/velocity", "walls/pressure", "energy/kinetic_translational"):
+            np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-10 * max(1.0, np.abs(want[key]).max()),
+                                       err_msg=f"{c.name} {key}")
+        assert got["scene"]["sweep"]["values"] == v
+        with h5py.File(c.path) as f:
+            assert f.attrs["sweep_status"] == "done"
+        finals.append(got["particles/position"][-1])
+    # the cases really differ (the batch carried each case's own k_n and μ)
+    assert np.abs(finals[0] - finals[1]).max() > 1e-6
+
+
+def _plain(path):
+    """The scene file without its [sweep] table (a plain `silojax run` input)."""
+    text = path.read_text().split("\n[sweep]")[0]
+    p = path.with_name("plain.toml")
+    p.write_text(text)
+    return p
+
+
+def test_a_failing_case_is_held_and_the_others_go_on(tmp_path):
+    """One case's disc is top disc is shot out of the domain at 10 m/s: that case stops with its reason
+    (in the summary and its file), held at its last good state; the other case's results
+    equal a batch without it."""
+
+    path = scene_file(tmp_path)
+    setups, values = sw.scene_file_cases(path)
+    st = setups[1].state
+    top = int(np.argmax(np.asarray(st.position[:, 1])))
+    setups[1] = dataclasses.replace(setups[1], state=st.replace(integ=st.integ.replace(u=st.integ.u.at[top, 1].set(10.0))))
+    res = sw.run(sw.batch(setups, values), tmp_path / "sweep", progress=False, log=None, guard=False)
+    good, failed = res.cases
+    assert good.status == "done" and failed.status == "failed"
+    assert "left the domain" in failed.reason or "blow-up" in failed.reason
+    dg, df = io.read_results(good.path), io.read_results(failed.path)
+    assert len(dg["time"]) == 10 and 0 < len(df["time"]) < 10
+    assert np.isfinite(df["particles/position"]).all()
+    with h5py.File(failed.path) as f:
+        assert f.attrs["sweep_status"] == "failed" and f"particle {top}" in f.attrs["sweep_reason"]
+    # held: its state did not move after the failure, and the step it failed at is recorded
+    held = sw.member(res.state, 1)
+    assert int(held.fail_code) != 0 and int(held.step) == int(held.fail_step) - 1
+    alone = sw.run(sw.batch(setups[:1], values[:1]), tmp_path / "alone", progress=False, log=None)
+    np.testing.assert_allclose(dg["particles/position"], io.read_results(alone.cases[0].path)["particles/position"],
+                               rtol=0, atol=1e-10)
+    rows = [sw.case_row(c) for c in res.cases]
+    csv, md = sw.write_summary(tmp_path / "sweep", rows)
+    text = csv.read_text()
+    assert "failed" in text and "p_floor_Pa" in text
+    assert np.isfinite(rows[0]["p_floor_Pa"]) and rows[0]["p_floor_Pa"] > 0
+
+
+def test_sweep_table_errors(tmp_path):
+    with pytest.raises(sw.SweepError, match=r"no \[sweep\] table"):
+        sw.scene_file_cases(scene_file(tmp_path, sweep=None))
+    with pytest.raises(sw.SweepError, match="SECTION.KEY"):
+        sw.scene_file_cases(scene_file(tmp_path, sweep='"kn" = [1, 2]'))
+    with pytest.raises(sw.SweepError, match="non-empty list"):
+        sw.scene_file_cases(scene_file(tmp_path, sweep='"contact.kn" = 2e4'))
+    with pytest.raises(sw.SweepError, match="zip"):
+        sw.scene_file_cases(scene_file(tmp_path, sweep='"contact.kn" = [2e4]\nzip = "yes"'))
+    # a case's value is checked like the file: the field, the value and the range
+    with pytest.raises(sw.SweepError, match=r"case contact.kn=-1.*kn"):
+        sw.scene_file_cases(scene_file(tmp_path, sweep='"contact.kn" = [2e4, -1.0]'))
+    # with dt = "auto" a stiffness sweep changes dt, a static field: refused, with the remedy
+    body = BIN.replace("dt = 2e-5", 'dt = "auto"')
+    setups, values = sw.scene_file_cases(scene_file(tmp_path, sweep='"contact.kn" = [2e4, 4e4]', body=body))
+    with pytest.raises(sw.SweepError, match=r"different static scenes.*dt: .*set the time step explicitly"):
+        sw.batch(setups, values)
+
+
+def test_sweep_refuses_an_unstable_case_before_it_starts(tmp_path):
+    from silojax import stability
+
+    setups, values = sw.scene_file_cases(scene_file(tmp_path, sweep='"contact.kn" = [2e4, 4e7]'))
+    with pytest.raises(stability.UnstableSetup, match="case contact.kn=4e"):
+        sw.run(sw.batch(setups, values), tmp_path / "s", progress=False, log=None)
+
+
+def test_cli_sweep(tmp_path, capsys):
+    path = scene_file(tmp_path)
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(path), "-o", str(out), "-q"]) == 0
+    rows = (out / "summary.csv").read_text().splitlines()
+    assert rows[0].startswith("contact.kn,contact.friction,status") and len(rows) == 3
+    assert (out / "pressure.png").stat().st_size > 0
+    assert sorted(p.name for p in out.glob("*.h5")) == ["contact.kn=20000_contact.friction=0.2.h5",
+                                                         "contact.kn=40000_contact.friction=0.5.h5"]
+    # the folder is not overwritten by accident; --resume of a finished sweep adds nothing
+    assert cli.main(["sweep", str(path), "-o", str(out), "-q"]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert cli.main(["sweep", str(path), "-o", str(out), "-q", "--resume"]) == 0
+    assert len(io.read_results(out / "contact.kn=20000_contact.friction=0.2.h5")["time"]) == 10
+    # presets: a sweep needs an option with several values; options are checked per case
+    assert cli.main(["sweep", "thesis-fill", "--angle", "45", "-o", str(tmp_path / "p")]) == 2
+    assert "more than one value" in capsys.readouterr().err
+    assert cli.main(["sweep", "thesis-fill", "--angle", "45", "95", "-n", "10", "-o", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err
+    assert "case angle=95" in err and "angle" in err
+    assert cli.main(["sweep", str(path), "--angle", "30", "45", "-o", str(tmp_path / "q")]) == 2
+    assert "[sweep] table" in capsys.readouterr().err
+
+
+def test_resume_continues_a_killed_sweep(tmp_path):
+    """A sweep killed in its second chunk and resumed ends with the files of an
+    uninterrupted one: the chunk in flight is run again, nothing else."""
+    path = scene_file(tmp_path)
+    setups, values = sw.scene_file_cases(path)
+    whole = sw.run(sw.batch(setups, values), tmp_path / "whole", progress=False, log=None, chunk_steps=500)
+    calls = []
+
+    def kill(st):  # asked of each case after each chunk: the second chunk dies
+        calls.append(1)
+        if len(calls) > len(values):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sw.run(sw.batch(setups, values), tmp_path / "cut", progress=False, log=None, chunk_steps=500, until=kill)
+    resumed = sw.run(sw.batch(setups, values), tmp_path / "cut", progress=False, log=None, chunk_steps=500,
+                     resume=True)
+    for a, b in zip(whole.cases, resumed.cases):
+        da, db = io.read_results(a.path), io.read_results(b.path)
+        np.testing.assert_allclose(db["time"], da["time"], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(db["particles/position"], da["particles/position"], rtol=0, atol=1e-10)
