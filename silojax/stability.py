@@ -65,23 +65,25 @@ class _OneDOF:
         return rhs / (1.0 + dt * (self.C if self.implicit else 0.0))
 
 
-def spectral_radius(integrator: str, K: float, C: float, dt: float, c_of_dt=None,
-                    normal: bool = True) -> float:
-    """Spectral radius of one step of ``integrator`` on q'' = −K q − C q'.
+def spectral_radius(integrator: str, K: float, C: float, dt, c_of_dt=None, normal: bool = True):
+    """Spectral radius of one step of ``integrator`` on q'' = −K q − C q' (a float, or an
+    array for an array of ``dt``: the step's arithmetic and the eigenvalues are vectorised
+    over Δt, which the guard's scan over hundreds of Δt needs to be quick).
 
     ``normal``: a normal mode, whose dashpot the implicit scheme takes implicitly."""
+    h = np.asarray(dt, float)
     if c_of_dt is not None:
-        C = c_of_dt(dt)
+        C = c_of_dt(h)
     dyn = _OneDOF(K, C, integrate.implicit_damping(integrator) and normal)
     cols = []
     for k in range(5):
-        e = [0.0] * 5
-        e[k] = 1.0
-        s = integrate.IntegratorState(*e)
-        s2, _, _ = integrate.step(integrator, s, dyn, None, dt)
-        cols.append([s2.q, s2.u, s2.f, s2.q_prev, s2.u_prev])
-    A = np.array(cols, dtype=float).T
-    return float(np.max(np.abs(np.linalg.eigvals(A))))
+        e = [np.zeros_like(h) for _ in range(5)]
+        e[k] = np.ones_like(h)
+        s2, _, _ = integrate.step(integrator, integrate.IntegratorState(*e), dyn, None, h)
+        cols.append(np.stack(np.broadcast_arrays(s2.q, s2.u, s2.f, s2.q_prev, s2.u_prev), -1))
+    A = np.stack(cols, -1)  # [..., 5, 5]: column k is the step applied to unit vector k
+    r = np.max(np.abs(np.linalg.eigvals(A)), -1)
+    return float(r) if r.ndim == 0 else r
 
 
 def stable_dt(integrator: str, K: float, C: float = 0.0, c_of_dt=None, normal: bool = True,
@@ -102,23 +104,28 @@ def _stable_dt(integrator, K, C, normal, viscous):
 
 
 def _scan_dt(integrator, K, C, c_of_dt, normal):
+    """The first unstable Δt on a geometric grid over 12 decades around 1/ω, then the
+    interval before it refined (4 rounds of 64 points: to ~1e-9 relative); returns the last
+    stable Δt found."""
     if K <= 0 and C == 0 and c_of_dt is None:
         return math.inf
     omega = math.sqrt(K) if K > 0 else (C if C > 0 else 1.0)
     tol = 1e-10
     grid = np.geomspace(1e-8, 1e4, 480) / omega
-    i = next((k for k, h in enumerate(grid) if spectral_radius(integrator, K, C, h, c_of_dt, normal) > 1 + tol), None)
-    if i == 0:
-        return 0.0
-    if i is None:
+    bad = np.flatnonzero(spectral_radius(integrator, K, C, grid, c_of_dt, normal) > 1 + tol)
+    if not bad.size:
         return math.inf
-    lo, hi = grid[i - 1], grid[i]
-    for _ in range(60):
-        mid = math.sqrt(lo * hi)
-        if spectral_radius(integrator, K, C, mid, c_of_dt, normal) <= 1 + tol:
-            lo = mid
+    if bad[0] == 0:
+        return 0.0
+    lo, hi = grid[bad[0] - 1], grid[bad[0]]
+    for _ in range(4):
+        fine = np.geomspace(lo, hi, 66)[1:-1]
+        bad = np.flatnonzero(spectral_radius(integrator, K, C, fine, c_of_dt, normal) > 1 + tol)
+        if bad.size:
+            hi = fine[bad[0]]
+            lo = fine[bad[0] - 1] if bad[0] > 0 else lo
         else:
-            hi = mid
+            lo = fine[-1]
     return float(lo)
 
 

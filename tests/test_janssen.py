@@ -16,6 +16,7 @@ from scipy.optimize import curve_fit
 from silojax import engine, materials, runner, scenes
 
 W, N, G, MU_W, NB = 0.05, 600, 9.81, 0.35, 40
+DT = 6.5e-6  # s: a collision lasts ~2e-4 s (k_w = 5.66e4 N/m, m = 2.2e-4 kg), 30 steps
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def settled_bin():
     wb = np.array([[0, -0.02], [W + 0.01, 0], [W, H]])  # which can then be lowered
     pp = materials.make_law(2.8322e4, 2.5740e4, 0.33, restitution=0.5)
     pw = materials.make_law(5.6645e4, 4.5314e4, MU_W, restitution=0.5)
-    scene, park = engine.make_scene(N, 3.9e-6, radius=R, positions=pos, wall_a=wa, wall_b=wb,
+    scene, park = engine.make_scene(N, DT, radius=R, positions=pos, wall_a=wa, wall_b=wb,
                                     wall_bins=(NB, 1, NB), neighbor="cell-list")
     params = engine.make_params(scene, pp, pw, (0, -G), wa, wb)
     st = engine.init_state(scene, params, pos, radius=R, density=scenes.SOYBEAN_DENSITY, species=sp, park=park)
