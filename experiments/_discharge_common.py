@@ -1,15 +1,17 @@
-"""What the discharge experiments share: running one case of the ``thesis-discharge`` preset
-into ``<results>/<tag>/<mode>_a<angle>_D<outlet>.h5`` (a checkpoint beside it, the bed cached in
-``<results>/beds``), the quick geometry, and the command-line options."""
+"""What the discharge experiments share: running cases of the ``thesis-discharge`` preset as
+one batch (``silojax.sweep``) into ``<results>/<tag>/<mode>_a<angle>_D<outlet>.h5`` (the
+batch's checkpoint beside them, the beds cached in ``<results>/beds``), the quick geometry,
+and the command-line options."""
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from silojax import bed, presets  # noqa: E402
+from silojax import bed, presets, sweep  # noqa: E402
 
 # A 0.1 m wide silo with 150 discs of the Table 4.1 mix: every quick case (any angle, outlet
 # or mode) is one compiled scene, since those are traced numbers.
@@ -60,31 +62,51 @@ def build(args, geometry, mode, angle, outlet, **kw):
                                     bed_cache=Path(args.results) / "beds", **geometry, **kw)
 
 
-def run_case(outdir: Path, args, geometry: dict, mode: str, angle: float, outlet: float, until=None, **kw) -> dict:
-    """Run one case unless its results exist (``--force`` re-runs, ``--resume`` continues)."""
-    path = outdir / f"{case_name(mode, angle, outlet)}.h5"
-    ck = path.with_suffix(".checkpoint.npz")
+def run_cases(outdir: Path, args, geometry: dict, cases, until=None, **kw) -> list:
+    """Run the (mode, angle, outlet) ``cases`` as one batch (``silojax.sweep``: one compiled,
+    vmapped run, each case stopped by its own rule and held while the others go on) into
+    ``<mode>_a<angle>_D<outlet>.h5``; the beds are made (or loaded from the cache) one by
+    one first. Cases whose results exist are skipped (``--force`` re-runs them, ``--resume``
+    continues a killed batch)."""
+    names = [case_name(*c) for c in cases]
+    ck = outdir / ("sweep_" + hashlib.sha1("+".join(names).encode()).hexdigest()[:10] + ".checkpoint.npz")
     resume = args.resume and ck.exists()
-    if path.exists() and not resume and not args.force:
-        print(f"{path} exists: analysed as it is (--force to re-run, --resume to continue)")
-        return {}
-    s = build(args, geometry, mode, angle, outlet, **kw)
-    for note in s.notes:
+    todo = [(c, n) for c, n in zip(cases, names) if resume or args.force or not (outdir / f"{n}.h5").exists()]
+    for n in set(names) - {m for _, m in todo}:
+        print(f"{outdir / n}.h5 exists: analysed as it is (--force to re-run, --resume to continue)")
+    if not todo:
+        return []
+    if len(todo) < len(cases):  # the batch (and its checkpoint) are of the cases that run
+        cases, names = [c for c, _ in todo], [n for _, n in todo]
+        ck = outdir / ("sweep_" + hashlib.sha1("+".join(names).encode()).hexdigest()[:10] + ".checkpoint.npz")
+    setups = [build(args, geometry, *c, **kw) for c in cases]
+    for note in setups[0].notes:
         print("note:", note)
     t0 = time.perf_counter()
-    s.make_bed(progress=not args.no_progress)
-    t_bed = time.perf_counter() - t0
-    extra = {} if until is None else {"until": until(s)}
-    res = s.run(out=path, checkpoint=ck, resume=resume, progress=not args.no_progress, **extra)
-    wall = time.perf_counter() - t0 - t_bed
-    info = {"file": path.name, "wall_time_s": wall, "bed_wall_time_s": t_bed, "steps": res.steps,
-            "dt": s.scene.dt, "integrator": s.scene.integrator, "stopped": res.stopped,
-            "particle_steps_per_s": res.particle_steps_per_second, "bed": s.bed_report,
-            "bed_path": s.bed_path, "t_end_reached": float(res.state.time)}
-    path.with_suffix(".run.json").write_text(json.dumps(info, indent=1))
-    print(f"{path}: {res.steps} steps in {wall:.1f} s ({res.particle_steps_per_second:.3g} particle-steps/s)"
-          + (f"; {res.stopped}" if res.stopped else ""))
-    return info
+    beds = []
+    for s in setups:
+        t = time.perf_counter()
+        s.state = s.make_bed(progress=not args.no_progress)
+        beds.append(time.perf_counter() - t)
+    t_beds = time.perf_counter() - t0
+    values = [{"mode": m, "angle": a, "outlet": D} for m, a, D in cases]
+    b = sweep.batch(setups, values)._replace(names=tuple(names))
+    stops = [until(s) if until is not None else s.until() for s in setups]
+    res = sweep.run(b, outdir, checkpoint=ck, resume=resume, progress=not args.no_progress, until=stops,
+                    record_start=True)
+    wall = time.perf_counter() - t0 - t_beds
+    infos = []
+    for c, s, t_bed in zip(res.cases, setups, beds):
+        info = {"file": Path(c.path).name, "batch": names, "batch_wall_time_s": wall, "wall_time_s": wall / len(names),
+                "bed_wall_time_s": t_bed, "steps": res.steps, "dt": s.scene.dt, "integrator": s.scene.integrator,
+                "status": c.status, "stopped": c.reason or None, "bed": s.bed_report, "bed_path": s.bed_path,
+                "t_end_reached": c.time, "batch_particle_steps_per_s": res.particle_steps_per_second}
+        Path(c.path).with_suffix(".run.json").write_text(json.dumps(info, indent=1))
+        infos.append(info)
+        print(f"{c.path}: {c.status}" + (f"; {c.reason}" if c.reason else ""))
+    print(f"{len(names)} cases, {res.steps} steps in {wall:.1f} s "
+          f"({res.particle_steps_per_second:.3g} particle-steps/s over the batch)")
+    return infos
 
 
 def run_info(path: Path) -> dict:

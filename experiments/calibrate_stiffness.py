@@ -400,7 +400,7 @@ def markdown(summary) -> str:
               f"{c['gradient_no_checkpoint_s']:.3g} s ({c['ratio_no_checkpoint']:.2f}×) without.", "", "## Twin fits", "",
               "| k_n | start (× k*) | pair k_n | wall k_n | error pair | error wall | iterations | wall time (s) |",
               "|---|---|---|---|---|---|---|---|"]
-    for r in summary["twins"]:
+    for r in summary.get("twins", []):
         lines.append(f"| {r['groups']} | {'/'.join(f'{s:g}' for s in r['start'])} | {r['fitted']['contact.kn']:.5g} | "
                      f"{r['fitted']['wall_contact.kn']:.5g} | {100 * r['error']['contact.kn']:+.2f} % | "
                      f"{100 * r['error']['wall_contact.kn']:+.2f} % | {r['iterations']} | {r['wall_time_s']:.1f} |")
@@ -440,8 +440,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a 40-disc bin, few windows (about a minute)")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--parts", default="bin,ident,fill,air",
-                    help="comma list of bin (sections 1-4 on the bin), ident (the loss over pair and wall k_n), "
+    ap.add_argument("--parts", default="bin,twins,ident,fill,air",
+                    help="comma list of bin (sections 1-3 on the bin: honesty, landscape, memory and cost), "
+                         "twins (section 4: twin fits on the bin), ident (the loss over pair and wall k_n), "
                          "fill (a filling silo), discharge (full-size silo, few discs), air (the ALE step); "
                          "parts not run keep their results from an earlier summary.json")
     a = ap.parse_args(argv)
@@ -496,11 +497,13 @@ def main(argv=None):
             cst = cost(problem(make, TIED, win_fit, settle))
             print(f"  forward {cst['forward_s']:.3g} s, gradient {cst['gradient_s']:.3g} s ({cst['ratio']:.2f}×), "
                   f"without checkpoint {cst['gradient_no_checkpoint_s']:.3g} s ({cst['ratio_no_checkpoint']:.2f}×)")
-        print("twin fits on the settled bin")
-        starts = list(twin_starts) + ([(0.3, 3.0), (3.0, 0.3)] if not a.quick else [])
-        tw = twins(make, win_fit, settle, starts, fit_steps, 0.1)
         summary.update(dt=problem(make, TIED, win_fit, settle).scene.dt, honesty=hon,
-                       landscape={"factors": list(map(float, factors)), "loss": land}, memory=mem, cost=cst, twins=tw)
+                       landscape={"factors": list(map(float, factors)), "loss": land}, memory=mem, cost=cst)
+    if "twins" in parts:
+        print("twin fits on the settled bin")
+        make = cal.scene_factory(scene(count, width, every, t_end), Path("."), source="calibration bin")
+        starts = list(twin_starts) + ([(0.3, 3.0), (3.0, 0.3)] if not a.quick else [])
+        summary["twins"] = twins(make, (settle, settle + 0.01), settle, starts, fit_steps, 0.1)
     if "ident" in parts:
         print("identifiability of pair and wall k_n")
         make = cal.scene_factory(scene(count, width, every, t_end), Path("."), source="calibration bin")
@@ -526,7 +529,7 @@ def main(argv=None):
     if "honesty" in summary:
         (out / "summary.md").write_text(markdown(summary))
         figures(out, summary["honesty"], summary["landscape"]["loss"], summary["landscape"]["factors"],
-                summary["twins"])
+                summary.get("twins", []))
     print(f"wrote {out}/summary.json, summary.md, honesty.png, landscape.png, twin.png "
           f"({summary['wall_time_s']:.0f} s)")
     return summary

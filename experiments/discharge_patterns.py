@@ -152,12 +152,10 @@ def main(argv=None):
     if args.quick:
         args.angles, args.constant_angles, args.outlet, args.arch_outlet = [30.0, 60.0], [30.0], 0.03, 0.01
     if not args.analyse_only:
-        for a in args.angles:
-            C.run_case(outdir, args, geometry, "varied", a, args.outlet)
-        if not args.no_arch:
-            C.run_case(outdir, args, geometry, "varied", 15.0, args.arch_outlet)
-        for a in args.constant_angles:
-            C.run_case(outdir, args, geometry, "constant", a, args.outlet)
+        cases = [("varied", a, args.outlet) for a in args.angles]
+        cases += [] if args.no_arch else [("varied", 15.0, args.arch_outlet)]
+        cases += [("constant", a, args.outlet) for a in args.constant_angles]
+        C.run_cases(outdir, args, geometry, cases)
     s = analyse(outdir, args.at)
     print(f"results, figures and summary in {outdir}/ (summary.md, summary.json, figures/, fig4_15.png)")
     return s

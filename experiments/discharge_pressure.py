@@ -120,9 +120,8 @@ def main(argv=None):
     if args.quick:
         args.angles, args.outlet = [30.0, 60.0], 0.03
     if not args.analyse_only:
-        for a in args.angles:
-            for mode in ("varied", "constant"):
-                C.run_case(outdir, args, geometry, mode, a, args.outlet)
+        C.run_cases(outdir, args, geometry, [(mode, a, args.outlet) for a in args.angles
+                                             for mode in ("varied", "constant")])
     s = analyse(outdir, args.angles, args.outlet)
     print(f"results, figures and summary in {outdir}/ (pressure_summary.md, pressure_summary.json, fig4_*.png)")
     return s

@@ -123,8 +123,8 @@ def main(argv=None):
     if args.quick:  # at 30° the first bed is discharge_patterns' quick one (cached)
         args.angle, args.outlets = 30.0, [0.03, 0.04, 0.05]
     if not args.analyse_only:
-        for D in args.outlets:
-            C.run_case(outdir, args, geometry, "varied", args.angle, D, until=until_fraction(args.stop_at))
+        C.run_cases(outdir, args, geometry, [("varied", args.angle, D) for D in args.outlets],
+                    until=until_fraction(args.stop_at))
     s = analyse(outdir, args.angle)
     print(f"results, figures and summary in {outdir}/ (rate_summary.md, rate_summary.json, beverloo.png)")
     return s

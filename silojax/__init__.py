@@ -27,7 +27,7 @@ _LAZY = {
 }
 
 
-def configure(*, x64: bool = True, async_dispatch: bool | None = False) -> None:
+def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devices: int | None = None) -> None:
     """Set JAX's process-wide options for silojax; call before any array exists.
 
     ``x64``: 64-bit floats (``jax_enable_x64``), which scenes use unless they ask for
@@ -37,11 +37,22 @@ def configure(*, x64: bool = True, async_dispatch: bool | None = False) -> None:
     deadlock, seen on one core), so the default turns it off. The DEM's long compiled
     chunks run at the same speed either way (README, Performance). ``None`` leaves JAX's
     setting alone. The dispatch mode is fixed once JAX has made its CPU client: changing it
-    later raises RuntimeError rather than being silently ignored.
+    later raises RuntimeError rather than being silently ignored. ``cpu_devices``: how many
+    CPU devices JAX makes (``jax_num_cpu_devices``), over which a sweep can split its cases
+    (``silojax sweep --devices N``); also fixed once JAX has started.
     """
     import jax
 
     jax.config.update("jax_enable_x64", bool(x64))
+    if cpu_devices is not None:
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            if len(jax.devices("cpu")) != int(cpu_devices):
+                raise RuntimeError(f"silojax.configure(cpu_devices={cpu_devices}) must come before JAX makes its "
+                                   f"first array (it has {len(jax.devices('cpu'))} CPU devices)")
+        else:
+            jax.config.update("jax_num_cpu_devices", int(cpu_devices))
     if async_dispatch is None:
         return
     from jax._src import xla_bridge  # (no public way to ask whether the CPU client exists)

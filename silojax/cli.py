@@ -324,7 +324,8 @@ def cmd_sweep(args) -> int:
         f"(stable up to {r['dt_stable']:.4g} s for case {b.names[0]}; every case is checked)")
     try:
         res = sw.run(b, out, chunk_steps=getattr(setups[0], "options", {}).get("chunk_steps", 2000),
-                     progress=not (args.no_progress or args.quiet), until=until, resume=args.resume, log=say)
+                     progress=not (args.no_progress or args.quiet), until=until, resume=args.resume,
+                     devices=args.devices or 1, record_start=until is not None, log=say)
     except KeyboardInterrupt:
         print(f"\ninterrupted; the cases' results so far are in {out}; continue with: "
               f"silojax sweep {' '.join(sys.argv[2:]) if sys.argv[1:2] == ['sweep'] else args.scene + ' ...'} --resume",
@@ -398,6 +399,8 @@ def main(argv=None) -> int:
                                  "with a [sweep] table")
     _preset_args(p, many=True)
     p.add_argument("--zip", action="store_true", help="pair the options' i-th values instead of every combination")
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the cases over N CPU devices (jax.sharding; default 1: one vmapped batch)")
     p.add_argument("-o", "--output", required=True, help="output folder: <case>.h5, summary.csv/.md, figures")
     p.add_argument("--resume", action="store_true", help="continue a stopped sweep from its checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier sweep in the folder")
@@ -435,7 +438,11 @@ def main(argv=None) -> int:
 
     # float64, and synchronous CPU dispatch for the air model's host-callback solves
     # (silojax.configure); the DEM's compiled chunks run as fast either way.
-    silojax.configure()
+    devices = getattr(args, "devices", None)
+    if devices is not None and devices < 1:
+        print(f"error: --devices {devices}: allowed integers >= 1", file=sys.stderr)
+        return 2
+    silojax.configure(cpu_devices=devices if devices and devices > 1 else None)
     errors = (SceneError, UnstableSetup, ResultsError)
     if args.cmd == "sweep":
         from .sweep import SweepError

@@ -209,8 +209,8 @@ def _grow(scene: Scene, sb: State, overflowed: State, size: int) -> State:
     return runner.stack(runner.common_neighbor_lists(grown, scene.n))
 
 
-def _save(path: Path, b: Batch, sb: State, res: list, written: list) -> None:
-    meta = {"scene": json.loads(json.dumps(dataclasses.asdict(b.scene))), "names": list(b.names),
+def _save(path: Path, b: Batch, sb: State, res: list, written: list, pad: int) -> None:
+    meta = {"scene": json.loads(json.dumps(dataclasses.asdict(b.scene))), "names": list(b.names), "padding": pad,
             "cases": [{"status": r.status, "reason": r.reason, "time": r.time, "notes": r.notes} for r in res],
             "n_samples_written": written, "time": float(np.max(np.asarray(sb.time)))}
     if sb.nbrs is not None:
@@ -219,12 +219,39 @@ def _save(path: Path, b: Batch, sb: State, res: list, written: list) -> None:
     io.save_checkpoint(path, runner.state_leaves(sb), meta)
 
 
+def shard(b: Batch, devices: int):
+    """(params, states, padding, place): the batch padded with held copies of case 0 to a
+    multiple of ``devices`` and a function that puts a stacked pytree on the devices, its
+    case axis split over them (``NamedSharding`` over a one-axis mesh ``case``)."""
+    size = len(b.names)
+    have = jax.devices()
+    if devices > len(have):
+        raise SweepError(f"devices = {devices}: JAX sees {len(have)} ({have[0].platform}); on CPU, "
+                         "silojax.configure(cpu_devices=N) (silojax sweep --devices N) before JAX starts")
+    pad = (-size) % devices
+    pb, sb = b.params, b.state
+    if pad:
+        extend = lambda t: jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad, 0)]), t)  # noqa: E731
+        pb, sb = extend(pb), extend(sb)
+    if devices == 1:
+        return pb, sb, pad, lambda t: t
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    mesh = jax.sharding.Mesh(np.asarray(have[:devices]), ("case",))
+    where = NamedSharding(mesh, PartitionSpec("case"))
+    return pb, sb, pad, lambda t: jax.device_put(t, where)
+
+
 def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, progress: bool = True,
-        until=None, resume: bool = False, checkpoint=None, guard: bool = True, log=print) -> SweepResult:
+        until=None, resume: bool = False, checkpoint=None, devices: int = 1, record_start: bool = False,
+        guard: bool = True, log=print) -> SweepResult:
     """Run every case of ``b`` to ``b.t_end`` and write ``out_dir/<case>.h5`` for each.
 
     ``until`` (state of one case -> reason or None, or a list of one per case) is asked of
-    every running case after each chunk; a reason stops that case. ``resume`` continues from
+    every running case after each chunk; a reason stops that case. ``devices`` > 1 splits
+    the case axis over that many devices (``shard``; padding cases are held throughout).
+    ``record_start``: the start state is each case's first sample (as a discharge's
+    ``silojax run`` writes it). ``resume`` continues from
     ``out_dir/sweep.checkpoint.npz``. The guard refuses the whole sweep before it starts
     when any case's Δt is above its stable bound (the message names the case).
     """
@@ -241,14 +268,21 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
     dt = scene.dt
     sps = max(1, int(round(b.sample_every / dt)))
     res = [CaseResult(n, v, str(out_dir / f"{n}.h5")) for n, v in zip(b.names, b.values)]
+    pb, sb, pad, place = shard(b, devices)
+    if pad and log:
+        log(f"{size} cases over {devices} devices: {pad} padding case(s), {pad / (size + pad):.0%} of the work wasted")
     written = [0] * size
     ck = Path(checkpoint) if checkpoint is not None else out_dir / CHECKPOINT
     if resume:
         if not ck.exists():
             raise FileNotFoundError(f"resume: no sweep checkpoint at {ck}")
-        sb, meta = runner.load_checkpoint(ck, sb)
+        meta = io.load_checkpoint(ck)[1]
         if meta["names"] != list(b.names):
             raise SweepError(f"{ck} belongs to another sweep (cases {meta['names']})")
+        if meta.get("padding", 0) != pad:
+            raise SweepError(f"{ck} was written with {meta.get('padding', 0)} padding case(s), this run pads "
+                             f"{pad}: resume with the --devices it was started with")
+        sb, meta = runner.load_checkpoint(ck, sb)
         for r, c in zip(res, meta["cases"]):
             r.status, r.reason, r.time, r.notes = c["status"], c["reason"], c["time"], c["notes"]
         written = list(meta["n_samples_written"])
@@ -257,7 +291,7 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
     writers = [io.ResultWriter(r.path, json.dumps(dict(c, sweep={"case": r.name, "values": r.values})),
                                statics[i], keep_samples=written[i] if resume else None)
                for i, (r, c) in enumerate(zip(res, b.configs))]
-    t0_step = int(np.max(np.asarray(sb.step)[~hold])) if (~hold).any() else 0
+    t0_step = int(np.max(np.asarray(sb.step)[:size][~hold])) if (~hold).any() else 0
     n_samples = runner.samples_to(int(round(b.t_end / dt)) - t0_step, sps)
     per_chunk = max(1, chunk_steps // sps)
     bar = None
@@ -269,6 +303,14 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
         if log is print:
             log = tqdm.write
     out = SweepResult(res, sb)
+    if record_start and not resume:
+        rec0 = jax.jit(jax.vmap(lambda p, st: runner.sample_record(scene, p, st, particles)))(pb, sb)
+        for i in range(size):
+            part = runner.add_stresses({k: np.asarray(v)[i][None] for k, v in rec0.items()}, statics[i],
+                                       scene.thickness)
+            writers[i].append(part)
+            written[i] += 1
+    pb, sb = place(pb), place(sb)
     done = 0
     try:
         while done < n_samples and not hold.all():
@@ -276,12 +318,13 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
             start = sb
             for _ in range(runner.MAX_REGROW + 1):
                 t0 = _time.perf_counter()
-                new, rec = chunk_function(scene, sps, ns, particles)(pb, start, jnp.asarray(hold))
+                held = place(jnp.asarray(np.concatenate([hold, np.ones(pad, bool)])))
+                new, rec = chunk_function(scene, sps, ns, particles)(pb, start, held)
                 jax.block_until_ready(new)
                 out.wall_time += _time.perf_counter() - t0
                 if new.nbrs is None or not neighbors.overflowed(new.nbrs):
                     break
-                start = _grow(scene, start, new, size)
+                start = place(_grow(scene, start, new, size + pad))
                 out.reallocations += 1
                 if log:
                     log(f"neighbour list overflowed: slots -> {start.nbr_idx.shape[-1]}, cell capacity -> "
@@ -290,7 +333,7 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
                 raise RuntimeError("the neighbour list kept overflowing after "
                                    f"{runner.MAX_REGROW} re-allocations (particles piled up or out of the box)")
             rec = {k: np.asarray(v) for k, v in rec.items()}
-            step0 = int(np.max(np.asarray(start.step)[~hold]))
+            step0 = int(np.max(np.asarray(start.step)[:size][~hold]))
             grid = step0 + sps * np.arange(1, ns + 1)
             for i, r in enumerate(res):
                 if hold[i]:
@@ -320,13 +363,14 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
                         r.status, r.reason = "stopped", why
                 if r.status != "running" and log:
                     log(f"case {r.name}: {r.status}: {r.reason}")
-            live = ~hold
-            out.particle_steps += float(np.sum(np.asarray(new.active)[live])) * ns * sps
+            live = ~hold  # as runner.run counts: steps × the mean of the chunk's end counts
+            act = 0.5 * (np.asarray(start.active)[:size].sum(-1) + np.asarray(new.active)[:size].sum(-1))
+            out.particle_steps += float(np.sum(act[live])) * ns * sps
             out.steps += ns * sps
             hold = np.array([r.status != "running" for r in res])
             sb = new
             done += ns
-            _save(ck, b, sb, res, written)
+            _save(ck, b, sb, res, written, pad)
             if bar is not None:
                 bar.update(float(grid[-1] * dt) - bar.n)
                 counts = {s: sum(r.status == s for r in res) for s in ("running", "failed", "stopped")}
@@ -341,8 +385,8 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
         if r.status == "running":
             r.status = "done"
         io.set_attrs(r.path, sweep_status=r.status, sweep_reason=r.reason)
-    _save(ck, b, sb, res, written)
-    out.state = sb
+    _save(ck, b, sb, res, written, pad)
+    out.state = jax.tree.map(lambda x: x[:size], sb) if pad else sb
     return out
 
 

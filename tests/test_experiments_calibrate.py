@@ -33,5 +33,6 @@ def test_calibrate_stiffness_quick(tmp_path):
     (n1, _), (n2, _) = sorted(mem)[0], sorted(mem)[-1]
     assert mem[(n2, True)] < 2 * mem[(n1, True)]
     assert mem[(n2, False)] > 5 * mem[(n1, False)] and mem[(n2, False)] > 20 * mem[(n2, True)]
-    for r in s["twins"]:
-        assert all(abs(e) < 0.05 for e in r["error"].values()), r
+    # the twin fits (--parts twins) are not run here: test_calibrate recovers k_n from 3x
+    # too stiff the same way (test_twin_recovers_tied_stiffness_from_three_times_too_stiff)
+    assert "twins" not in s

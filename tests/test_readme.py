@@ -26,9 +26,10 @@ def test_readme_python_api_block(tmp_path, monkeypatch, capsys):
     floor = np.asarray(ns["sensors"].wall_force(ns["scene"], pair, 1))
     assert floor.shape == (2, 4) and (floor[:, 0] > 0).all()
     # six silos took discs in, the faster inlet more at every angle
-    took = np.asarray(ns["sweep"].inlet.inserted).reshape(3, 2)
+    took = np.asarray(ns["fills"].state.inlet.inserted).reshape(3, 2)
     assert (took > 0).all() and (took[:, 1] > took[:, 0]).all()
-    assert (tmp_path / "bin.h5").exists() and (tmp_path / "fill.h5").exists()
+    assert [c.status for c in ns["fills"].cases] == ["done"] * 6
+    assert (tmp_path / "bin.h5").exists() and (tmp_path / "fills" / "angle=60_rate=172.h5").exists()
     assert "floor" in capsys.readouterr().out
 
 

@@ -2,6 +2,7 @@
 equals its own single run; a failing case is held and the others go on; bad sweeps are
 refused with the field and values."""
 import dataclasses
+import json
 
 import h5py
 import numpy as np
@@ -208,3 +209,37 @@ def test_resume_continues_a_killed_sweep(tmp_path):
         da, db = io.read_results(a.path), io.read_results(b.path)
         np.testing.assert_allclose(db["time"], da["time"], rtol=0, atol=1e-12)
         np.testing.assert_allclose(db["particles/position"], da["particles/position"], rtol=0, atol=1e-10)
+
+
+SHARDED = """
+import sys, json
+import numpy as np
+import silojax
+silojax.configure(cpu_devices=2)
+import jax
+from silojax import io, sweep as sw
+setups, values = sw.scene_file_cases(sys.argv[1])
+out = {}
+for d in (1, 2):
+    res = sw.run(sw.batch(setups, values), sys.argv[2] + f"/d{d}", progress=False, log=None, devices=d)
+    out[d] = [io.read_results(c.path)["particles/position"] for c in res.cases]
+print(json.dumps({"devices": len(jax.devices()), "cases": len(values),
+                  "max_diff": max(float(np.abs(a - b).max()) for a, b in zip(out[1], out[2])),
+                  "spread": float(np.abs(out[1][0] - out[1][-1]).max())}))
+"""
+
+
+def test_sharded_over_two_cpu_devices_equals_one_batch(tmp_path):
+    """Three cases split over 2 CPU devices (jax.sharding, one padding case) give each
+    case's single-device batch result to 1e-10 (a subprocess: the device count is fixed
+    when JAX starts)."""
+    import subprocess
+    import sys
+
+    path = scene_file(tmp_path, sweep='"contact.kn" = [2e4, 3e4, 4e4]')
+    done = subprocess.run([sys.executable, "-c", SHARDED, str(path), str(tmp_path)], capture_output=True,
+                          text=True, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    r = json.loads(done.stdout.strip().splitlines()[-1])
+    assert r["devices"] == 2 and r["cases"] == 3
+    assert r["max_diff"] < 1e-10 and r["spread"] > 1e-6, r
