@@ -7,7 +7,7 @@
     advance(params, state) -> state   one time step
     step(params, state) -> state      rebuild if needed, then advance
 
-Batched runs vmap ``advance`` and decide ``rebuild`` once for the batch (PERF-NOTES).
+Batched runs vmap ``advance`` and decide ``rebuild`` once for the batch (``runner.batched_step``).
 Equations: normal F_n = k_n δ − η_n v_n, tangential laws of ``contact.tangential_force``,
 torque τ_i = −R_i F_t (4.20), Newton–Euler m v' = F + m g, I ω' = τ (4.22–4.23). The force
 on wall bin b is the sum of −F_{i,w} over particles touching it there (4.19), averaged over
@@ -605,11 +605,17 @@ def init_state(
         inlet=inlet.init_state(np.asarray(act), inlet_seed, dt_) if scene.has_inlet else None,
         outlet=discharge.init_state(n, inlet_seed, dt_) if scene.has_outlet else None,
     )
+    return st.replace(integ=_first_force(scene, params, st))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _first_force(scene: Scene, params: Params, st: State):
+    """The integrator state with the first force, compiled once per scene: evaluated op by op,
+    the contact law's few hundred operations each compiled on their own (seconds per scene).
+    It does not count as a step of tangential history: its springs are dropped."""
     dyn = DEMDynamics(scene, params, st)
-    # The first force evaluation must not count as a step of tangential history: its
-    # springs are dropped.
-    integ, _, _ = integrate.init(scene.integrator, q, u, dyn, (st.hist_pp, st.hist_pw), scene.dt)
-    return st.replace(integ=integ)
+    integ, _, _ = integrate.init(scene.integrator, st.integ.q, st.integ.u, dyn, (st.hist_pp, st.hist_pw), scene.dt)
+    return integ
 
 
 def make_scene(

@@ -9,7 +9,8 @@ an array ``[N, K]`` aligned with the slots (no per-step scatter).
 - ``cell-list``: jax-md's ``partition.neighbor_list`` (Dense format, cell list) with cutoff
   2 r_max + skin. jax-md is built with ``dr_threshold = 0`` so that its update always
   rebuilds: silojax decides *when* (any particle moved more than skin/2 since the last
-  build), once per batch in batched runs, which avoids the vmap trap of PERF-NOTES.
+  build), once per batch in batched runs: vmapping jax-md's own update would turn its cond
+  into a select and rebuild every member every step.
   Capacity overflow is reported by jax-md's error bits and handled by the runner.
 
 When slots are rebuilt, each contact's spring moves with it: ``remap_history`` looks up
@@ -19,12 +20,37 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib
 import math
 
 import jax.numpy as jnp
 import numpy as np
 
 STRATEGIES = ("all-pairs", "cell-list", "auto")
+
+
+def jax_md_partition():
+    """jax-md's ``partition`` module, imported without running the package's ``__init__``.
+
+    ``import jax_md`` imports every jax-md module, and ``rigid_body`` computes shapes when it
+    is imported: about 12 s and 200 small compilations per process, which every silojax
+    command, notebook kernel and test worker paid. silojax needs only ``partition`` (and
+    the ``space``, ``util`` and ``dataclasses`` it imports). When jax-md is not imported
+    yet, its package is registered bare, with its submodules loaded on first access, so a
+    later ``import jax_md`` and ``jax_md.energy`` still work.
+    """
+    import importlib
+    import importlib.util
+    import sys
+    import types
+
+    if "jax_md" not in sys.modules:
+        spec = importlib.util.find_spec("jax_md")
+        pkg = types.ModuleType("jax_md")
+        pkg.__spec__, pkg.__path__, pkg.__file__ = spec, list(spec.submodule_search_locations), spec.origin
+        pkg.__getattr__ = lambda name: importlib.import_module(f"jax_md.{name}")
+        sys.modules["jax_md"] = pkg
+    return importlib.import_module("jax_md.partition")
 ALL_PAIRS_MAX = 64  # "auto" uses all pairs up to this many particles (K = N − 1 slots)
 
 
@@ -47,9 +73,8 @@ def all_pairs_idx(n: int) -> np.ndarray:
 def jaxmd_neighbor_fn(box: tuple, cutoff: float, capacity_multiplier: float):
     """jax-md neighbour functions for free space in [0, box] (cached: its update_fn is
     static pytree metadata of the list, so the same object must be reused across chunks)."""
-    from jax_md import partition, space  # lazy: jax-md is slow to import
-
-    displacement, _ = space.free()
+    partition = jax_md_partition()
+    displacement, _ = importlib.import_module("jax_md.space").free()
     return partition.neighbor_list(
         displacement,
         np.asarray(box, dtype=np.float64),
@@ -93,7 +118,7 @@ def overflowed(nbrs) -> bool:
 
 def overflow_kind(nbrs) -> tuple[bool, bool]:
     """(neighbour slots K overflowed, cell list overflowed) from jax-md's error bits."""
-    from jax_md.partition import PartitionErrorCode as PEC
+    PEC = jax_md_partition().PartitionErrorCode
 
     code = int(nbrs.error.code)
     return bool(code & PEC.NEIGHBOR_LIST_OVERFLOW), bool(code & PEC.CELL_LIST_OVERFLOW)

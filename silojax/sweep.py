@@ -200,7 +200,7 @@ def _grow(scene: Scene, sb: State, overflowed: State, size: int) -> State:
     ``overflowed`` (the chunk's end): more slots, or a larger cell capacity."""
     over = np.asarray(overflowed.nbrs.did_buffer_overflow).reshape(size).astype(bool)
     codes = np.asarray(overflowed.nbrs.error.code).reshape(size)
-    from jax_md.partition import PartitionErrorCode as PEC
+    PEC = neighbors.jax_md_partition().PartitionErrorCode
 
     slots = bool(np.any(codes[over] & PEC.NEIGHBOR_LIST_OVERFLOW))
     cells = bool(np.any(codes[over] & PEC.CELL_LIST_OVERFLOW))
