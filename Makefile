@@ -21,9 +21,10 @@ demo: $(STAMP)
 
 # The longest test files first, so the two workers finish together (pytest collects each
 # file once: the rest of tests/ follows in its own order).
-SLOW_TESTS := tests/test_experiments_calibrate.py tests/test_janssen.py tests/test_notebooks.py \
-              tests/test_experiments_calibrate_fill.py tests/test_experiments.py \
-              tests/test_experiments_discharge.py tests/test_readme.py tests/test_discharge.py
+SLOW_TESTS := tests/test_experiments_calibrate_fill.py tests/test_experiments_calibrate.py tests/test_notebooks.py \
+              tests/test_experiments.py tests/test_calibrate.py tests/test_air.py tests/test_inlet.py \
+              tests/test_sweep.py tests/test_experiments_discharge.py tests/test_janssen.py tests/test_numerics.py \
+              tests/test_readme.py tests/test_discharge.py
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check silojax tests experiments

@@ -83,22 +83,19 @@ def run_cases(outdir: Path, args, geometry: dict, cases, until=None, **kw) -> li
     for note in setups[0].notes:
         print("note:", note)
     t0 = time.perf_counter()
-    beds = []
-    for s in setups:
-        t = time.perf_counter()
-        s.state = s.make_bed(progress=not args.no_progress)
-        beds.append(time.perf_counter() - t)
-    t_beds = time.perf_counter() - t0
     values = [{"mode": m, "angle": a, "outlet": D} for m, a, D in cases]
-    b = sweep.batch(setups, values)._replace(names=tuple(names))
-    stops = [until(s) if until is not None else s.until() for s in setups]
+    b, stops = sweep.prepare(setups, values, progress=not args.no_progress)
+    b = b._replace(names=tuple(names))
+    t_beds = time.perf_counter() - t0
+    if until is not None:
+        stops = [until(s) for s in setups]
     res = sweep.run(b, outdir, checkpoint=ck, resume=resume, progress=not args.no_progress, until=stops,
                     record_start=True)
     wall = time.perf_counter() - t0 - t_beds
     infos = []
-    for c, s, t_bed in zip(res.cases, setups, beds):
+    for c, s in zip(res.cases, setups):
         info = {"file": Path(c.path).name, "batch": names, "batch_wall_time_s": wall, "wall_time_s": wall / len(names),
-                "bed_wall_time_s": t_bed, "steps": res.steps, "dt": s.scene.dt, "integrator": s.scene.integrator,
+                "beds_wall_time_s": t_beds, "steps": res.steps, "dt": s.scene.dt, "integrator": s.scene.integrator,
                 "status": c.status, "stopped": c.reason or None, "bed": s.bed_report, "bed_path": s.bed_path,
                 "t_end_reached": c.time, "batch_particle_steps_per_s": res.particle_steps_per_second}
         Path(c.path).with_suffix(".run.json").write_text(json.dumps(info, indent=1))

@@ -303,13 +303,7 @@ def cmd_sweep(args) -> int:
         if args.zip:
             raise SceneError("--zip is for preset options; a scene file sets zip = true in its [sweep] table")
         setups, values = sw.scene_file_cases(path, args.set or ())
-    until = None
-    if hasattr(setups[0], "make_bed"):  # a discharge: each case's settled bed (made one by one, cached)
-        for s, v in zip(setups, values):
-            say(f"case {sw.case_name(v)}:")
-            s.state = s.make_bed(progress=not (args.no_progress or args.quiet), log=say)
-        until = [s.until() for s in setups]
-    b = sw.batch(setups, values)
+    b, until = sw.prepare(setups, values, progress=not (args.no_progress or args.quiet), log=say)
     ck = out / sw.CHECKPOINT
     if args.resume:
         if not ck.exists():

@@ -144,6 +144,20 @@ def _config(s) -> dict:
     return cfg
 
 
+def prepare(setups: list, values: list[dict], *, progress: bool = True, log=print) -> tuple[Batch, list | None]:
+    """``batch`` for any preset's setups, and the per-case stop rules: a discharge's settled
+    beds are made (or loaded from their cache) one case at a time first, and each case stops
+    by its own rule (``DischargeSetup.until``: empty, or an arch). Returns (batch, until)."""
+    until = None
+    if hasattr(setups[0], "make_bed"):
+        for s, v in zip(setups, values):
+            if log:
+                log(f"case {case_name(v)}:")
+            s.state = s.make_bed(progress=progress, log=log)
+        until = [s.until() for s in setups]
+    return batch(setups, values), until
+
+
 # --------------------------------------------------------------------------- compiled chunk
 @functools.lru_cache(maxsize=16)
 def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True):

@@ -218,7 +218,7 @@ import silojax
 silojax.configure(cpu_devices=2)
 import jax
 from silojax import io, sweep as sw
-setups, values = sw.scene_file_cases(sys.argv[1])
+setups, values = sw.scene_file_cases(sys.argv[1], ["scene.t_end=0.035"])
 out = {}
 for d in (1, 2):
     res = sw.run(sw.batch(setups, values), sys.argv[2] + f"/d{d}", progress=False, log=None, devices=d)
