@@ -168,31 +168,35 @@ def compare_cd(paths, out: Path) -> Path:
 
 
 def sweep_pressure(paths, out: Path, labels=None) -> Path:
-    """Mean normal pressure on the hopper walls and on the gate against time, one line per
-    run (a sweep's cases), in two panels."""
+    """Mean normal pressure against time, one line per run (a sweep's cases): for silos one
+    panel for the hopper walls (mean of both) and one for the gate, otherwise one panel per
+    wall (the first four)."""
     from .io import read_results
-    from .sensors import walls_named
+    from .sensors import wall_names
 
     plt, _, _ = pyplot()
-    fig, axs = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
-    for k, p in enumerate(paths):
-        d = read_results(p)
-        if "walls/pressure" not in d or "time" not in d:
-            continue
-        label = labels[k] if labels else (_label(d) or Path(p).stem)
-        bw = d["walls/bin_wall"]
-        for ax, walls in zip(axs, (("left hopper", "right hopper"), ("gate",))):
-            try:
-                idx = np.concatenate([np.flatnonzero(bw == w) for w in walls_named(d, walls)])
-            except ValueError:
+    runs = [read_results(p) for p in paths]
+    runs = [(labels[k] if labels else (_label(d) or Path(p).stem), d) for k, (p, d) in enumerate(zip(paths, runs))
+            if "walls/pressure" in d and "time" in d]
+    names = wall_names(runs[0][1]) if runs else []
+    if {"left hopper", "right hopper", "gate"} <= set(names):
+        panels = [("hopper walls (mean of both)", ("left hopper", "right hopper")), ("gate", ("gate",))]
+    else:
+        panels = [(n or f"wall {w}", (n,) if n else w) for w, n in enumerate(names[:4])]
+    fig, axs = plt.subplots(1, max(1, len(panels)), figsize=(5 * max(1, len(panels)), 4), sharex=True, squeeze=False)
+    for ax, (title, walls) in zip(axs[0], panels):
+        for label, d in runs:
+            have = wall_names(d)
+            ids = [walls] if isinstance(walls, int) else [have.index(w) for w in walls if w in have]
+            if not ids:
                 continue
-            ax.plot(d["time"], d["walls/pressure"][:, idx].mean(1) / 1e3, lw=1.2, label=label)
-    for ax, title in zip(axs, ("hopper walls (mean of both)", "gate")):
+            sel = np.isin(d["walls/bin_wall"], ids)
+            ax.plot(d["time"], d["walls/pressure"][:, sel].mean(1) / 1e3, lw=1.2, label=label)
         ax.set_title(title)
         ax.set_xlabel("t (s)")
         ax.set_ylabel("mean normal pressure (kPa)")
-        if ax.lines:
-            ax.legend(fontsize=8)
+    if axs[0, 0].lines:  # the same cases in every panel: one legend
+        axs[0, 0].legend(fontsize=7)
     return save(fig, out)
 
 
