@@ -13,20 +13,45 @@ PRESET_OPTIONS = ("angle", "rate", "mode", "variant", "outlet", "n", "t_end", "e
 COMMON_OPTIONS = ("dtype", "seed")
 
 
+def _check_preset_options(name, given: dict, args) -> None:
+    """SceneError unless ``given`` (option -> value) are options of preset ``name``, and
+    no --set was given (that is for scene files)."""
+    from . import presets
+    from .scenefile import SceneError
+
+    allowed = set(presets.PRESETS[name]["options"]) | set(COMMON_OPTIONS)
+    options = ", ".join("--" + k.replace("_", "-") for k in sorted(allowed))
+    wrong = [k for k in given if k not in allowed]
+    if wrong:
+        raise SceneError(f"preset {name} takes no {', '.join('--' + k.replace('_', '-') for k in wrong)}; "
+                         f"its options: {options}")
+    if getattr(args, "set", None):
+        raise SceneError(f"--set is for scene files; preset {name} takes options: {options}")
+
+
+def _scene_path(name) -> Path:
+    """A scene file's path, or the bundled scene called ``name``; SceneError naming the
+    presets and bundled scenes otherwise."""
+    from . import presets
+    from .scenefile import BUNDLED, SceneError, bundled
+
+    if Path(name).exists():
+        return Path(name)
+    found = bundled(name)
+    if found is None:
+        names = sorted(f.stem for f in BUNDLED.glob("*.toml"))
+        raise SceneError(f"'{name}' is neither a scene file nor a preset; presets: {', '.join(presets.PRESETS)}; "
+                         f"bundled scenes: {', '.join(names)}")
+    return found
+
+
 def _load(path, args=None):
     from . import presets
     from .scenefile import SceneError, load_scene
 
     given = {k: getattr(args, k) for k in PRESET_OPTIONS if args is not None and getattr(args, k, None) is not None}
     if path in presets.PRESETS:
-        allowed = set(presets.PRESETS[path]["options"]) | set(COMMON_OPTIONS)
-        wrong = [k for k in given if k not in allowed]
-        if wrong:
-            raise SceneError(f"preset {path} takes no {', '.join('--' + k.replace('_', '-') for k in wrong)}; "
-                             f"its options: {', '.join('--' + k.replace('_', '-') for k in sorted(allowed))}")
-        if getattr(args, "set", None):
-            raise SceneError(f"--set is for scene files; preset {path} takes options: "
-                             f"{', '.join('--' + k.replace('_', '-') for k in sorted(allowed))}")
+        _check_preset_options(path, given, args)
         if "every" in given:
             given["sample_every"] = given.pop("every")
         try:
@@ -37,16 +62,7 @@ def _load(path, args=None):
         raise SceneError(f"options {', '.join('--' + k.replace('_', '-') for k in given)} belong to presets "
                          f"({', '.join(presets.PRESETS)}); '{path}' is a scene file — set them in it, "
                          "or with --set SECTION.KEY=VALUE")
-    if not Path(path).exists():
-        from .scenefile import BUNDLED, bundled
-
-        found = bundled(path)
-        if found is None:
-            names = sorted(f.stem for f in BUNDLED.glob("*.toml"))
-            raise SceneError(f"'{path}' is neither a scene file nor a preset; presets: {', '.join(presets.PRESETS)}; "
-                             f"bundled scenes: {', '.join(names)}")
-        path = str(found)
-    return load_scene(path, getattr(args, "set", None) or ())
+    return load_scene(_scene_path(path), getattr(args, "set", None) or ())
 
 
 def cmd_presets(args) -> int:
@@ -274,14 +290,15 @@ def cmd_sweep(args) -> int:
     out = Path(args.output)
     say = (lambda *a: None) if args.quiet else (lambda m: print(m, file=sys.stderr))  # noqa: E731
     given = {k: getattr(args, k) for k in PRESET_OPTIONS if getattr(args, k, None) is not None}
+    ck = out / sw.CHECKPOINT
+    if args.resume:
+        if not ck.exists():
+            raise SceneError(f"--resume: no sweep checkpoint at {ck}; run without --resume to start from t = 0")
+    elif out.exists() and any(out.iterdir()) and not args.overwrite:  # before any bed is settled
+        raise SceneError(f"{out} is not empty (an earlier sweep, perhaps a stopped one): continue it with "
+                         "--resume, or start again with --overwrite")
     if args.scene in presets.PRESETS:
-        allowed = set(presets.PRESETS[args.scene]["options"]) | set(COMMON_OPTIONS)
-        wrong = [k for k in given if k not in allowed]
-        if wrong:
-            raise SceneError(f"preset {args.scene} takes no {', '.join('--' + k.replace('_', '-') for k in wrong)}; "
-                             f"its options: {', '.join('--' + k.replace('_', '-') for k in sorted(allowed))}")
-        if args.set:
-            raise SceneError(f"--set is for scene files; preset {args.scene} takes options")
+        _check_preset_options(args.scene, given, args)
         rename = {"every": "sample_every"}
         axes = {rename.get(k, k): v for k, v in given.items() if len(v) > 1}
         fixed = {rename.get(k, k): v[0] for k, v in given.items() if len(v) == 1}
@@ -292,27 +309,13 @@ def cmd_sweep(args) -> int:
         if given:
             raise SceneError(f"options {', '.join('--' + k.replace('_', '-') for k in given)} belong to presets; "
                              f"a scene file sweeps the keys of its [sweep] table")
-        path = Path(args.scene)
-        if not path.exists():
-            from .scenefile import bundled
-
-            found = bundled(args.scene)
-            if found is None:
-                raise SceneError(f"'{args.scene}' is neither a scene file nor a preset ({', '.join(presets.PRESETS)})")
-            path = found
+        path = _scene_path(args.scene)
         if args.zip:
             raise SceneError("--zip is for preset options; a scene file sets zip = true in its [sweep] table")
         setups, values = sw.scene_file_cases(path, args.set or ())
     b, until = sw.prepare(setups, values, progress=not (args.no_progress or args.quiet), log=say)
-    ck = out / sw.CHECKPOINT
-    if args.resume:
-        if not ck.exists():
-            raise SceneError(f"--resume: no sweep checkpoint at {ck}; run without --resume to start from t = 0")
-    elif out.exists() and any(out.iterdir()):
-        if not args.overwrite:
-            raise SceneError(f"{out} is not empty (an earlier sweep, perhaps a stopped one): continue it with "
-                             "--resume, or start again with --overwrite")
-        shutil.rmtree(out)
+    if not args.resume and out.exists():
+        shutil.rmtree(out)  # --overwrite (checked above)
     r = setups[0].report
     say(f"{len(values)} cases of {b.scene.n} particles in one batch; dt = {r['dt']:.4g} s "
         f"(stable up to {r['dt_stable']:.4g} s for case {b.names[0]}; every case is checked)")
