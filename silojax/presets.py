@@ -67,7 +67,11 @@ class PresetSetup:
         kw.setdefault("chunk_steps", 2000)
         return runner.run(self.scene, self.params, self.state, self.t_end,
                           sample_every=self.sample_every, out=out,
-                          scene_json=json.dumps(self.config), **kw)
+                          scene_json=json.dumps(self.record()), **kw)
+
+    def record(self) -> dict:
+        """The scene record a results file carries (``silojax run``, a sweep's case files)."""
+        return self.config
 
 
 def _check_range(name, v, lo, hi, open_lo=True):
@@ -314,9 +318,12 @@ class DischargeSetup(PresetSetup):
         kw.setdefault("chunk_steps", 2000)
         kw.setdefault("until", self.until())
         kw.setdefault("record_start", True)
-        cfg = dict(self.config, bed=dict(self.bed_config, path=str(self.bed_path), settle=self.bed_report))
         return runner.run(self.scene, self.params, st, self.t_end, sample_every=self.sample_every,
-                          out=out, scene_json=json.dumps(cfg), **kw)
+                          out=out, scene_json=json.dumps(self.record()), **kw)
+
+    def record(self) -> dict:
+        """The scene record a results file carries: the config and the bed it started from."""
+        return dict(self.config, bed=dict(self.bed_config, path=str(self.bed_path), settle=self.bed_report))
 
 
 def silo_discharge(

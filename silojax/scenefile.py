@@ -297,7 +297,11 @@ class SceneSetup:
         kw.setdefault("checkpoint", self.options["checkpoint"])
         return runner.run(self.scene, self.params, self.state, self.t_end,
                           sample_every=self.sample_every, out=out,
-                          scene_json=json.dumps(self.config), **kw)
+                          scene_json=json.dumps(self.record()), **kw)
+
+    def record(self) -> dict:
+        """The scene record a results file carries (``silojax run``, a sweep's case files)."""
+        return self.config
 
 
 def parse(raw: dict, base: Path = Path(".")) -> dict:

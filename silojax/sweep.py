@@ -134,14 +134,7 @@ def batch(setups: list, values: list[dict], *, until=None) -> Batch:
         raise SweepError(f"the cases start at different steps {sorted(steps)}: a sweep starts them together")
     states = runner.common_neighbor_lists([s.state for s in setups], s0.scene.n)
     return Batch(s0.scene, runner.stack([s.params for s in setups]), runner.stack(states), float(s0.t_end),
-                 float(s0.sample_every), names, tuple(values), tuple(_config(s) for s in setups))
-
-
-def _config(s) -> dict:
-    cfg = dict(getattr(s, "config", {}) or {})
-    if getattr(s, "bed_config", None):
-        cfg["bed"] = dict(s.bed_config, path=str(s.bed_path), settle=s.bed_report)
-    return cfg
+                 float(s0.sample_every), names, tuple(values), tuple(s.record() for s in setups))
 
 
 def prepare(setups: list, values: list[dict], *, progress: bool = True, log=print) -> tuple[Batch, list | None]:
