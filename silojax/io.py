@@ -20,15 +20,21 @@ Layout of ``OUT.h5`` (T samples, N particle slots, B wall bins, W walls); README
 
 Crash safety: each chunk of samples goes to its own file ``OUT.h5.d/chunk_NNNNN.h5``
 (written to a temporary name and renamed, so it is whole or absent), and ``OUT.h5`` is
-re-made after every chunk — also by rename — as a small file of HDF5 virtual datasets over
-the chunks. A killed run therefore leaves a valid ``OUT.h5`` holding every finished chunk.
-``finalize`` copies everything into one self-contained ``OUT.h5`` and removes the folder.
+re-made — also by rename — as a small file of HDF5 virtual datasets over the chunks. A
+killed run therefore leaves a valid ``OUT.h5``, and ``--resume`` continues from every
+finished chunk in the folder. The index is re-made after the first chunk and then after a
+chunk when ``index_every`` seconds (2 s) have passed since it last was: rewriting it costs
+time in the number of chunks × datasets, so re-making it after every one of many short
+chunks (small scenes, quick runs) costs more than the simulation, while a chunk of a large
+scene takes longer than that and is indexed as soon as it is written. ``finalize`` copies
+everything into one self-contained ``OUT.h5`` and removes the folder.
 """
 from __future__ import annotations
 
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 import h5py
@@ -41,10 +47,13 @@ def _atomic_h5(path: Path):
 
 
 class ResultWriter:
-    def __init__(self, path, scene_json: str, static: dict, keep_samples: int | None = None):
+    def __init__(self, path, scene_json: str, static: dict, keep_samples: int | None = None,
+                 index_every: float = 2.0):
         """``keep_samples`` None: a fresh run (old results removed). Otherwise a resumed run
         keeps the first ``keep_samples`` samples already written (from the chunk folder of
-        a killed run, or from a finalised file) and appends after them."""
+        a killed run, or from a finalised file) and appends after them. ``index_every``:
+        the least wall time in s between two re-makings of the index ``OUT.h5`` while the
+        run goes on (0: after every chunk)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.dir = self.path.with_name(self.path.name + ".d")
@@ -53,6 +62,8 @@ class ResultWriter:
         self.shapes: dict[str, list] = {}
         self.dtypes: dict[str, np.dtype] = {}
         self.chunks: list[Path] = []
+        self.index_every = index_every
+        self._indexed_at = None
         if keep_samples is None:
             if self.dir.exists():
                 shutil.rmtree(self.dir)
@@ -115,7 +126,10 @@ class ResultWriter:
 
     def append(self, samples: dict):
         self._write_chunk(samples)
-        self._write_index(virtual=True)
+        now = time.monotonic()
+        if self._indexed_at is None or now - self._indexed_at >= self.index_every:
+            self._write_index(virtual=True)
+            self._indexed_at = time.monotonic()
 
     def _write_header(self, f):
         f.attrs["format"] = "silojax-results-1"

@@ -74,9 +74,10 @@ def test_resume_equals_uninterrupted(tmp_path, small_bin):
 
 
 def test_killed_run_leaves_valid_file(tmp_path, small_bin):
-    """Between chunks OUT.h5 is complete (virtual datasets over finished chunks)."""
+    """Between chunks OUT.h5 is complete (virtual datasets over finished chunks; re-made
+    after every chunk with ``index_every=0``)."""
     scene, params, st = small_bin
-    w = io.ResultWriter(tmp_path / "k.h5", "{}", runner.wall_static(scene, params))
+    w = io.ResultWriter(tmp_path / "k.h5", "{}", runner.wall_static(scene, params), index_every=0.0)
     res = runner.run(scene, params, st, 0.01, sample_every=0.005, progress=False)
     w.append({k: v[:1] for k, v in res.samples.items()})
     w.append({k: v[1:] for k, v in res.samples.items()})
@@ -85,6 +86,22 @@ def test_killed_run_leaves_valid_file(tmp_path, small_bin):
     d = io.read_results(tmp_path / "k.h5")
     np.testing.assert_array_equal(d["particles/position"], res.samples["particles/position"])
     assert d["time"].shape == (2,)
+
+
+def test_resume_takes_chunks_the_index_does_not_hold_yet(tmp_path, small_bin):
+    """The index lags the chunk folder by up to ``index_every`` s; a resumed writer counts
+    every finished chunk in the folder, not only those the index holds."""
+    scene, params, st = small_bin
+    res = runner.run(scene, params, st, 0.015, sample_every=0.005, progress=False)
+    w = io.ResultWriter(tmp_path / "k.h5", "{}", runner.wall_static(scene, params), index_every=1e9)
+    for i in range(3):
+        w.append({k: v[i:i + 1] for k, v in res.samples.items()})
+    assert io.read_results(tmp_path / "k.h5")["time"].shape == (1,)  # indexed after the first only
+    w2 = io.ResultWriter(tmp_path / "k.h5", "{}", runner.wall_static(scene, params), keep_samples=3)
+    assert w2.n_samples == 3
+    w2.finalize()
+    np.testing.assert_array_equal(io.read_results(tmp_path / "k.h5")["particles/position"],
+                                  res.samples["particles/position"])
 
 
 def test_unstable_run_stops_with_diagnosis(tmp_path):
