@@ -72,6 +72,128 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int) -> dict:
     }
 
 
+def _timed(fn, *args, reps: int = 3):
+    """Best wall time (s) of ``fn(*args)`` over ``reps`` calls after one warm-up call."""
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> dict:
+    """Per-phase cost of a step at state ``st``: each piece jitted alone and timed as a loop
+    of ``steps`` calls (ms per call), with how often it runs per step over ``steps`` real
+    steps. The pieces: the force kernel (pair and wall terms), the whole ``advance``
+    (force, integration, in-run checks, wall sums), the rebuild test, jax-md's update, the
+    history remap, the inlet and outlet blocks, a sample record, the host round trip of a
+    chunk, and an HDF5 append."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from silojax import engine, io, runner, sensors
+
+    fns = engine.make_step(scene)
+    loop = lambda f: jax.jit(lambda p, s: jax.lax.fori_loop(0, steps, lambda i, x: f(p, x), s))  # noqa: E731
+    per = lambda f: 1e3 * _timed(loop(f), params, st, reps=reps) / steps  # noqa: E731
+    nudge = lambda s, v: s.replace(integ=s.integ.replace(u=s.integ.u + 1e-300 * v))  # noqa: E731
+
+    def force(p, s):
+        f, _, _ = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.hist_pp, s.hist_pw))
+        return nudge(s, f)
+
+    def pairs(p, s):
+        F = engine._pair_terms(scene, p, s, s.integ.q, s.integ.u, s.hist_pp, False)[0]
+        return nudge(s, jnp.pad(F, ((0, 0), (0, 1))))
+
+    def walls(p, s):
+        F = engine._wall_terms(scene, p, s, s.integ.q, s.integ.u, s.hist_pw, False)[0]
+        return nudge(s, jnp.pad(F, ((0, 0), (0, 1))))
+
+    row = {"n": scene.n, "active": int(np.sum(np.asarray(st.active))), "K": int(st.nbr_idx.shape[1]),
+           "step_ms": per(fns.step), "advance_ms": per(fns.advance), "force_ms": per(force)}
+    if scene.n > 1:
+        row["pair_terms_ms"] = per(pairs)
+    if scene.n_walls:
+        row["wall_terms_ms"] = per(walls)
+    row["needs_rebuild_ms"] = per(lambda p, s: nudge(s, fns.needs_rebuild(s).astype(s.integ.u.dtype)))
+    if scene.neighbor == "cell-list":
+        origin = jnp.asarray(scene.origin, st.position.dtype)
+        upd = jax.jit(lambda s: s.nbrs.update(s.position - origin))
+        row["jaxmd_update_ms"] = 1e3 * _timed(upd, st, reps=reps)
+        nb = upd(st)
+        from silojax import neighbors
+        remap = jax.jit(lambda s, idx: neighbors.remap_history(s.nbr_idx, s.hist_pp, idx, scene.n))
+        row["history_remap_ms"] = 1e3 * _timed(remap, st, nb.idx, reps=reps)
+    if scene.has_inlet:
+        row["inlet_block_ms"] = 1e3 * _timed(jax.jit(lambda p, s: fns.insert(p, s)), params, st, reps=reps)
+        row["inlet_blocks_per_step"] = 1.0 / scene.inlet_every
+    if scene.has_outlet:
+        row["outlet_block_ms"] = 1e3 * _timed(jax.jit(lambda p, s: fns.outlet(p, s)), params, st, reps=reps)
+        row["outlet_blocks_per_step"] = 1.0 / scene.outlet_every
+    rec = jax.jit(lambda p, s: runner.sample_record(scene, p, sensors.cleared(s)))
+    row["sample_record_ms"] = 1e3 * _timed(rec, params, st, reps=reps)
+    # real steps: how often the list is rebuilt here
+    end = runner.steps_function(scene, steps)(params, st)
+    row["rebuilds_per_step"] = (int(end.n_rebuilds) - int(st.n_rebuilds)) / steps
+    # a chunk as the runner runs it (one sample of ``steps`` steps) against the bare loop
+    chunk = runner.chunk_function(scene, steps, 1, True)
+    row["chunk_ms"] = 1e3 * _timed(chunk, params, st, reps=reps)
+    row["host_round_trip_ms"] = row["chunk_ms"] - steps * row["step_ms"]
+    _, recs = chunk(params, st)
+    recs = runner.add_stresses({k: np.asarray(v) for k, v in recs.items()}, runner.wall_static(scene, params),
+                               scene.thickness)
+    if out_dir is not None:
+        w = io.ResultWriter(Path(out_dir) / "phase.h5", "{}", runner.wall_static(scene, params), index_every=0.0)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            w.append(recs)
+        row["hdf5_append_ms"] = 1e3 * (time.perf_counter() - t0) / reps
+        w.finalize()
+    return row
+
+
+def phase_states(which: str, n: int):
+    """(scene, params, state) of a phase profile: ``static`` the settled frictional bed of
+    the table; ``fill`` the thesis fill (``fast``, 45°, 172 ml/s) 0.2 s in, discs raining
+    into the empty silo; ``discharge`` the thesis discharge (``fast``, 45°, varied) 0.1 s
+    after the gate opened (its bed is settled once and cached under results/beds)."""
+    from silojax import materials, presets, runner, scenes
+
+    if which == "static":
+        pp = materials.make_law(2.8322e4, 2.5740e4, 0.33, restitution=0.5, model="cundall-strack")
+        pw = materials.make_law(5.6645e4, 4.5314e4, 0.35, restitution=0.5, model="cundall-strack")
+        width = 0.4 if n > 2000 else 0.1 * max(1, round((n / 300) ** 0.5))
+        scene, params, st = scenes.vertical_bin(n, width=width, pp=pp, pw=pw, neighbor="cell-list")
+        res = runner.run(scene, params, st, 4000 * scene.dt, sample_every=1000 * scene.dt, progress=False,
+                         particles=False, log=None)
+        return scene, params, res.state
+    if which == "fill":
+        s = presets.thesis_fill(45.0, 172.0, variant="fast", n=n, t_end=0.2, sample_every=0.05)
+        res = s.run(progress=False, log=None, particles=False, keep_samples=False)
+        return s.scene, s.params, res.state
+    if which == "discharge":
+        s = presets.thesis_discharge(45.0, "varied", variant="fast", n=n, t_end=0.1, sample_every=0.05)
+        res = s.run(progress=False, log=None, particles=False, keep_samples=False, until=None)
+        return s.scene, s.params, res.state
+    raise ValueError(f"phase state {which!r}: allowed static, fill, discharge")
+
+
+def phase_table(rows: list) -> str:
+    keys = [k for k in rows[0] if k not in ("case",)]
+    keys = list(dict.fromkeys(k for r in rows for k in r if k != "case"))
+    lines = ["| quantity | " + " | ".join(r["case"] for r in rows) + " |", "|---|" + "---|" * len(rows)]
+    for k in keys:
+        lines.append(f"| {k} | " + " | ".join(f"{r[k]:.3g}" if isinstance(r.get(k), float) else str(r.get(k, ""))
+                                            for r in rows) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
@@ -79,7 +201,25 @@ def main():
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--phases", nargs="*", metavar="CASE", default=None,
+                    help="per-phase profile instead of the table: any of static, fill, discharge (default all)")
+    ap.add_argument("--n", type=int, default=7500, help="particles of the phase profile")
     a = ap.parse_args()
+    if a.phases is not None:
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for case in a.phases or ["static", "fill", "discharge"]:
+            print(f"phases: {case}, {a.n} discs", flush=True)
+            scene, params, st = phase_states(case, a.n)
+            r = dict(case=case, **phases(scene, params, st, steps=a.steps // 2 or 1, reps=a.repeats, out_dir=out))
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+        (out / "bench_phases.json").write_text(json.dumps(rows, indent=1))
+        (out / "bench_phases.md").write_text(phase_table(rows))
+        print(phase_table(rows))
+        print(f"wrote {out / 'bench_phases.json'} and {out / 'bench_phases.md'}")
+        return
     if a.one:
         r = one(int(a.one[0]), a.one[1], a.one[2] == "1", a.steps, a.repeats)
         print("RESULT " + json.dumps(r))

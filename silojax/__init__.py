@@ -27,7 +27,11 @@ _LAZY = {
 }
 
 
-def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devices: int | None = None) -> None:
+_CLASSIC_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devices: int | None = None,
+              fast_compile: bool | None = True) -> None:
     """Set JAX's process-wide options for silojax; call before any array exists.
 
     ``x64``: 64-bit floats (``jax_enable_x64``), which scenes use unless they ask for
@@ -39,8 +43,25 @@ def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devi
     setting alone. The dispatch mode is fixed once JAX has made its CPU client: changing it
     later raises RuntimeError rather than being silently ignored. ``cpu_devices``: how many
     CPU devices JAX makes (``jax_num_cpu_devices``), over which a sweep can split its cases
-    (``silojax sweep --devices N``); also fixed once JAX has started.
+    (``silojax sweep --devices N``); also fixed once JAX has started. ``fast_compile``: XLA's
+    CPU backend emits its fused kernels with the classic LLVM IR emitters
+    (``--xla_cpu_use_fusion_emitters=false`` in ``XLA_FLAGS``), which compile a DEM step in
+    about 35 % less time at the same step speed (docs/performance.md, Start-up); ``None``
+    leaves ``XLA_FLAGS`` alone. Read when JAX makes its CPU client, so also fixed then.
     """
+    import os
+
+    if fast_compile is not None:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_cpu_use_fusion_emitters" not in flags:  # a flag the user set wins
+            from jax._src import xla_bridge
+
+            if xla_bridge.backends_are_initialized():
+                if fast_compile:
+                    raise RuntimeError("silojax.configure(fast_compile=True) must come before JAX makes its first "
+                                       "array: call it at the start of the program (or fast_compile=None)")
+            elif fast_compile:
+                os.environ["XLA_FLAGS"] = (flags + " " + _CLASSIC_EMITTERS).strip()
     import jax
 
     jax.config.update("jax_enable_x64", bool(x64))

@@ -1,5 +1,6 @@
 """The command line a user meets: exit codes and sentences instead of tracebacks, the
 overwrite guard, --resume, Ctrl-C, --version/--quiet, bundled names, CSV messages."""
+import os
 import subprocess
 import sys
 
@@ -141,3 +142,19 @@ def test_set_overrides_a_scene_key_checked_like_the_file(tmp_path, capsys):
     assert "contact.kn = -1 is out of range" in capsys.readouterr().err
     assert cli.main(["info", str(p), "--set", "kn=5"]) == 2
     assert "SECTION.KEY=VALUE" in capsys.readouterr().err
+
+
+def test_configure_sets_compile_flag_once_and_leaves_a_users_own():
+    """``configure()`` asks XLA for its classic CPU emitters before JAX starts; a flag the
+    user set for them is kept, and after JAX has started the request is refused, not ignored."""
+    code = ("import os, silojax; silojax.configure(); import jax.numpy as jnp; jnp.zeros(1); "
+            "print(os.environ.get('XLA_FLAGS', ''));\n"
+            "try:\n    import os; os.environ['XLA_FLAGS'] = ''; silojax.configure()\n"
+            "except RuntimeError as e:\n    print('refused:', e)")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env).stdout
+    assert "--xla_cpu_use_fusion_emitters=false" in out.splitlines()[0]
+    assert "refused:" in out and "before JAX makes its first array" in out
+    env["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=true"
+    out = subprocess.run([sys.executable, "-c", code.split(";\n")[0]], capture_output=True, text=True, env=env).stdout
+    assert out.strip() == "--xla_cpu_use_fusion_emitters=true"
