@@ -8,6 +8,10 @@ memory and compile caches do not mix. Results: results/bench/bench_step.json and
 
     python experiments/bench_step.py            # the full table (about 5 minutes)
     python experiments/bench_step.py --quick    # 300 discs only (a smoke run)
+    python experiments/bench_step.py --phases static fill --n 7500   # where a step's time goes
+
+``--phases`` times each piece of a step alone (``phases``) on a settled bed, a filling silo
+and a discharge, and writes results/bench/bench_phases.json and .md (docs/performance.md).
 """
 from __future__ import annotations
 
@@ -86,70 +90,101 @@ def _timed(fn, *args, reps: int = 3):
 
 
 def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> dict:
-    """Per-phase cost of a step at state ``st``: each piece jitted alone and timed as a loop
-    of ``steps`` calls (ms per call), with how often it runs per step over ``steps`` real
-    steps. The pieces: the force kernel (pair and wall terms), the whole ``advance``
-    (force, integration, in-run checks, wall sums), the rebuild test, jax-md's update, the
-    history remap, the inlet and outlet blocks, a sample record, the host round trip of a
-    chunk, and an HDF5 append."""
+    """Per-phase cost of a step at state ``st`` (ms per call), with how often each runs per
+    step. Each piece is jitted alone; the per-step pieces are timed as loops of ``steps``
+    calls. On a shared machine the speed drifts by up to 2× over seconds, so every piece is
+    timed once per round, ``reps`` rounds, and the best of each is kept.
+
+    The pieces: the whole step; ``advance`` (force, integration, in-run checks, wall sums);
+    the force kernel and its pair and wall terms; the wall sums; the rebuild test; jax-md's
+    update; the history remap; the inlet and outlet blocks; a sample record; a chunk as the
+    runner compiles it (samples in a scan); and, from a ``runner.run`` of a few chunks, the
+    host's time between chunks (results to NumPy, checks, a checkpoint) and an HDF5 append.
+    """
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from silojax import engine, io, runner, sensors
+    from silojax import engine, io, neighbors, runner, sensors
 
     fns = engine.make_step(scene)
+    implicit = engine.integrate.implicit_damping(scene.integrator)
     loop = lambda f: jax.jit(lambda p, s: jax.lax.fori_loop(0, steps, lambda i, x: f(p, x), s))  # noqa: E731
-    per = lambda f: 1e3 * _timed(loop(f), params, st, reps=reps) / steps  # noqa: E731
     nudge = lambda s, v: s.replace(integ=s.integ.replace(u=s.integ.u + 1e-300 * v))  # noqa: E731
 
+    # every output a step uses is kept (forces, new springs, overlap ratios), so that XLA
+    # cannot drop part of the work as unused
     def force(p, s):
-        f, _, _ = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.hist_pp, s.hist_pw))
-        return nudge(s, f)
+        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.hist_pp, s.hist_pw))
+        return nudge(s, f).replace(hist_pp=hp, hist_pw=hw, max_overlap_seen=jnp.max(aux["overlap_ratio"]))
 
     def pairs(p, s):
-        F = engine._pair_terms(scene, p, s, s.integ.q, s.integ.u, s.hist_pp, False)[0]
-        return nudge(s, jnp.pad(F, ((0, 0), (0, 1))))
+        F, tau, hp, ratio, _ = engine._pair_terms(scene, p, s, s.integ.q, s.integ.u, s.hist_pp, implicit)
+        return nudge(s, jnp.concatenate([F, tau[:, None]], 1)).replace(hist_pp=hp, max_overlap_seen=jnp.max(ratio))
 
     def walls(p, s):
-        F = engine._wall_terms(scene, p, s, s.integ.q, s.integ.u, s.hist_pw, False)[0]
-        return nudge(s, jnp.pad(F, ((0, 0), (0, 1))))
+        F, tau, hw, ratio, _ = engine._wall_terms(scene, p, s, s.integ.q, s.integ.u, s.hist_pw, implicit)
+        return nudge(s, jnp.concatenate([F, tau[:, None]], 1)).replace(hist_pw=hw, max_overlap_seen=jnp.max(ratio))
 
-    row = {"n": scene.n, "active": int(np.sum(np.asarray(st.active))), "K": int(st.nbr_idx.shape[1]),
-           "step_ms": per(fns.step), "advance_ms": per(fns.advance), "force_ms": per(force)}
+    def force_and_sums(p, s):
+        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.hist_pp, s.hist_pw))
+        return nudge(s, f).replace(hist_pp=hp, hist_pw=hw, max_overlap_seen=jnp.max(aux["overlap_ratio"]),
+                                   sensor_acc=s.sensor_acc + engine.wall_sums(scene, aux, s.integ.u, implicit))
+
+    # name -> (function, arguments, calls per timing)
+    pieces = {"step": (loop(fns.step), (params, st), steps), "advance": (loop(fns.advance), (params, st), steps),
+              "force": (loop(force), (params, st), steps)}
     if scene.n > 1:
-        row["pair_terms_ms"] = per(pairs)
+        pieces["pair_terms"] = (loop(pairs), (params, st), steps)
     if scene.n_walls:
-        row["wall_terms_ms"] = per(walls)
-    row["needs_rebuild_ms"] = per(lambda p, s: nudge(s, fns.needs_rebuild(s).astype(s.integ.u.dtype)))
+        pieces["wall_terms"] = (loop(walls), (params, st), steps)
+        pieces["force_and_wall_sums"] = (loop(force_and_sums), (params, st), steps)
+    pieces["needs_rebuild"] = (loop(lambda p, s: nudge(s, fns.needs_rebuild(s).astype(s.integ.u.dtype))),
+                               (params, st), steps)
     if scene.neighbor == "cell-list":
         origin = jnp.asarray(scene.origin, st.position.dtype)
         upd = jax.jit(lambda s: s.nbrs.update(s.position - origin))
-        row["jaxmd_update_ms"] = 1e3 * _timed(upd, st, reps=reps)
-        nb = upd(st)
-        from silojax import neighbors
+        pieces["jaxmd_update"] = (upd, (st,), 1)
         remap = jax.jit(lambda s, idx: neighbors.remap_history(s.nbr_idx, s.hist_pp, idx, scene.n))
-        row["history_remap_ms"] = 1e3 * _timed(remap, st, nb.idx, reps=reps)
+        pieces["history_remap"] = (remap, (st, upd(st).idx), 1)
     if scene.has_inlet:
-        row["inlet_block_ms"] = 1e3 * _timed(jax.jit(lambda p, s: fns.insert(p, s)), params, st, reps=reps)
-        row["inlet_blocks_per_step"] = 1.0 / scene.inlet_every
+        pieces["inlet_block"] = (jax.jit(fns.insert), (params, st), 1)
     if scene.has_outlet:
-        row["outlet_block_ms"] = 1e3 * _timed(jax.jit(lambda p, s: fns.outlet(p, s)), params, st, reps=reps)
-        row["outlet_blocks_per_step"] = 1.0 / scene.outlet_every
-    rec = jax.jit(lambda p, s: runner.sample_record(scene, p, sensors.cleared(s)))
-    row["sample_record_ms"] = 1e3 * _timed(rec, params, st, reps=reps)
-    # real steps: how often the list is rebuilt here
+        pieces["outlet_block"] = (jax.jit(fns.outlet), (params, st), 1)
+    pieces["sample_record"] = (jax.jit(lambda p, s: runner.sample_record(scene, p, sensors.cleared(s))), (params, st), 1)
+    pieces["chunk"] = (runner.chunk_function(scene, steps, 1, True), (params, st), steps)
+    best = {k: float("inf") for k in pieces}
+    for f, args, _ in pieces.values():
+        jax.block_until_ready(f(*args))
+    for _ in range(reps):
+        for k, (f, args, calls) in pieces.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            best[k] = min(best[k], (time.perf_counter() - t0) / calls)
+    row = {"n": scene.n, "active": int(np.sum(np.asarray(st.active))), "K": int(st.nbr_idx.shape[1])}
+    row.update({f"{k}_ms": 1e3 * v for k, v in best.items()})
+    if scene.n_walls:
+        row["wall_sums_ms"] = row.pop("force_and_wall_sums_ms") - row["force_ms"]
+    # the rest of advance: the integrator's arithmetic, parking and the in-run checks
+    row["integration_and_checks_ms"] = row["advance_ms"] - row["force_ms"] - row.get("wall_sums_ms", 0.0)
+    row["chunk_ms_per_step"] = row.pop("chunk_ms")
     end = runner.steps_function(scene, steps)(params, st)
     row["rebuilds_per_step"] = (int(end.n_rebuilds) - int(st.n_rebuilds)) / steps
-    # a chunk as the runner runs it (one sample of ``steps`` steps) against the bare loop
-    chunk = runner.chunk_function(scene, steps, 1, True)
-    row["chunk_ms"] = 1e3 * _timed(chunk, params, st, reps=reps)
-    row["host_round_trip_ms"] = row["chunk_ms"] - steps * row["step_ms"]
-    _, recs = chunk(params, st)
-    recs = runner.add_stresses({k: np.asarray(v) for k, v in recs.items()}, runner.wall_static(scene, params),
-                               scene.thickness)
+    if scene.has_inlet:
+        row["inlet_blocks_per_step"] = 1.0 / scene.inlet_every
+    if scene.has_outlet:
+        row["outlet_blocks_per_step"] = 1.0 / scene.outlet_every
     if out_dir is not None:
+        # the runner's own loop: 3 chunks of one sample; what is not compute is the host's
+        ck = Path(out_dir) / "phase.checkpoint.npz"
+        t_end = float(st.time) + 3 * steps * scene.dt
+        kw = dict(sample_every=steps * scene.dt, chunk_steps=steps, progress=False, log=None, guard=False)
+        runner.run(scene, params, st, t_end, checkpoint=ck, **kw)  # compiled and warm
+        t0 = time.perf_counter()
+        res = runner.run(scene, params, st, t_end, checkpoint=ck, **kw)
+        row["between_chunks_ms"] = 1e3 * (time.perf_counter() - t0 - res.wall_time) / 3
         w = io.ResultWriter(Path(out_dir) / "phase.h5", "{}", runner.wall_static(scene, params), index_every=0.0)
+        recs = {k: v[:1] for k, v in res.samples.items()}
         t0 = time.perf_counter()
         for _ in range(reps):
             w.append(recs)

@@ -366,7 +366,12 @@ def figures(out: Path, hon, land, factors, tw):
         lab = f"{r['groups']} from {'/'.join(f'{s:g}' for s in r['start'])} k*"
         axs[0].semilogy(np.maximum(r["loss"], 1e-30), ".-", label=lab)
     axs[0].set(xlabel="iteration", ylabel="loss", title="twin fits: loss")
-    axs[0].legend(fontsize=7)
+    if tw:
+        axs[0].legend(fontsize=7)
+    else:  # the bin part alone (the tests' quick run): say so rather than draw empty axes
+        for ax in axs:
+            ax.text(0.5, 0.5, "no twin fits in this run (--parts twins)", ha="center", va="center",
+                    transform=ax.transAxes)
     names = ["contact.kn", "wall_contact.kn"]
     x = np.arange(len(tw))
     for j, n in enumerate(names):

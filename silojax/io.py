@@ -117,12 +117,15 @@ class ResultWriter:
     def _write_chunk(self, samples: dict):
         c = self.dir / f"chunk_{len(self.chunks):05d}.h5"
         tmp, f = _atomic_h5(c)
+        arrays = {k: np.asarray(v) for k, v in samples.items()}
         with f:
-            for k, v in samples.items():
-                f.create_dataset(k, data=np.asarray(v))
+            for k, v in arrays.items():
+                f.create_dataset(k, data=v)
         os.replace(tmp, c)
         self.chunks.append(c)
-        self._note(c)
+        for k, v in arrays.items():  # as _note would read them back, without reopening the file
+            self.shapes.setdefault(k, []).append(v.shape)
+            self.dtypes[k] = v.dtype
 
     def append(self, samples: dict):
         self._write_chunk(samples)
