@@ -2,7 +2,8 @@
 
 Importing silojax changes nothing in JAX. Call ``silojax.configure()`` once, before any
 array is made, for the settings silojax is tested with: float64 (the default dtype of every
-scene) and synchronous CPU dispatch (which the air model's host-callback solves need). The
+scene) and synchronous CPU dispatch (which the air model's host-callback solves need);
+``fast_compile=True`` asks for quicker compiles (about 35 % less time). The
 command line, the tests and the notebooks call it; a scene that asks for float64 while
 JAX is in 32-bit mode is refused with a message saying so.
 
@@ -31,7 +32,7 @@ _CLASSIC_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 
 
 def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devices: int | None = None,
-              fast_compile: bool | None = True) -> None:
+              fast_compile: bool | None = None) -> None:
     """Set JAX's process-wide options for silojax; call before any array exists.
 
     ``x64``: 64-bit floats (``jax_enable_x64``), which scenes use unless they ask for
@@ -43,11 +44,13 @@ def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devi
     setting alone. The dispatch mode is fixed once JAX has made its CPU client: changing it
     later raises RuntimeError rather than being silently ignored. ``cpu_devices``: how many
     CPU devices JAX makes (``jax_num_cpu_devices``), over which a sweep can split its cases
-    (``silojax sweep --devices N``); also fixed once JAX has started. ``fast_compile``: XLA's
-    CPU backend emits its fused kernels with the classic LLVM IR emitters
+    (``silojax sweep --devices N``); also fixed once JAX has started. ``fast_compile=True``:
+    XLA's CPU backend emits its fused kernels with the classic LLVM IR emitters
     (``--xla_cpu_use_fusion_emitters=false`` in ``XLA_FLAGS``), which compile a DEM step in
-    about 35 % less time at the same step speed (docs/performance.md, Start-up); ``None``
-    leaves ``XLA_FLAGS`` alone. Read when JAX makes its CPU client, so also fixed then.
+    about 35 % less time at the same step speed (docs/performance.md, Start-up). Not the
+    default: it changes the last bits of the arithmetic, so a chaotic bed packs differently,
+    and the tests are checked with XLA's default. ``None`` leaves ``XLA_FLAGS`` alone. Read
+    when JAX makes its CPU client, so also fixed then.
     """
     import os
 
