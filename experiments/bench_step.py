@@ -220,7 +220,7 @@ def phase_states(which: str, n: int):
 
 
 def phase_table(rows: list) -> str:
-    keys = [k for k in rows[0] if k not in ("case",)]
+    """Markdown: one row per quantity, one column per case (blank where a case lacks it)."""
     keys = list(dict.fromkeys(k for r in rows for k in r if k != "case"))
     lines = ["| quantity | " + " | ".join(r["case"] for r in rows) + " |", "|---|" + "---|" * len(rows)]
     for k in keys:
