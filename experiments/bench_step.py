@@ -28,6 +28,18 @@ from pathlib import Path
 OUT = Path(__file__).resolve().parents[1] / "results" / "bench"
 
 
+def bed_scene(n: int, dtype: str = "float64", friction: bool = True):
+    """The benchmark's bin of ``n`` discs on a lattice (Table 4.1 stiffness, e = 0.5, with
+    or without Cundall–Strack friction), jax-md cell list: (scene, params, state)."""
+    from silojax import materials, scenes
+
+    model = "cundall-strack" if friction else "frictionless"
+    pp = materials.make_law(2.8322e4, 2.5740e4 if friction else 0.0, 0.33, restitution=0.5, model=model)
+    pw = materials.make_law(5.6645e4, 4.5314e4 if friction else 0.0, 0.35, restitution=0.5, model=model)
+    width = 0.4 if n > 2000 else 0.1 * max(1, round((n / 300) ** 0.5))
+    return scenes.vertical_bin(n, width=width, pp=pp, pw=pw, neighbor="cell-list", dtype=dtype)
+
+
 def one(n: int, dtype: str, friction: bool, steps: int, repeats: int) -> dict:
     import jax
 
@@ -35,14 +47,9 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int) -> dict:
 
     silojax.configure(x64=dtype == "float64")
 
-    from silojax import materials, runner, scenes
+    from silojax import runner
 
-    model = "cundall-strack" if friction else "frictionless"
-    pp = materials.make_law(2.8322e4, 2.5740e4 if friction else 0.0, 0.33, restitution=0.5, model=model)
-    pw = materials.make_law(5.6645e4, 4.5314e4 if friction else 0.0, 0.35, restitution=0.5, model=model)
-    width = 0.4 if n > 2000 else 0.1 * max(1, round((n / 300) ** 0.5))
-    scene, params, st = scenes.vertical_bin(n, width=width, pp=pp, pw=pw, neighbor="cell-list",
-                                            dtype=dtype)
+    scene, params, st = bed_scene(n, dtype, friction)
     fn = runner.chunk_function(scene, steps, 1, False)
     t0 = time.perf_counter()
     compiled = fn.lower(params, st).compile()
@@ -74,19 +81,6 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int) -> dict:
         "dt": scene.dt,
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
-
-
-def _timed(fn, *args, reps: int = 3):
-    """Best wall time (s) of ``fn(*args)`` over ``reps`` calls after one warm-up call."""
-    import jax
-
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> dict:
@@ -198,13 +192,10 @@ def phase_states(which: str, n: int):
     the table; ``fill`` the thesis fill (``fast``, 45°, 172 ml/s) 0.2 s in, discs raining
     into the empty silo; ``discharge`` the thesis discharge (``fast``, 45°, varied) 0.1 s
     after the gate opened (its bed is settled once and cached under results/beds)."""
-    from silojax import materials, presets, runner, scenes
+    from silojax import presets, runner
 
     if which == "static":
-        pp = materials.make_law(2.8322e4, 2.5740e4, 0.33, restitution=0.5, model="cundall-strack")
-        pw = materials.make_law(5.6645e4, 4.5314e4, 0.35, restitution=0.5, model="cundall-strack")
-        width = 0.4 if n > 2000 else 0.1 * max(1, round((n / 300) ** 0.5))
-        scene, params, st = scenes.vertical_bin(n, width=width, pp=pp, pw=pw, neighbor="cell-list")
+        scene, params, st = bed_scene(n)
         res = runner.run(scene, params, st, 4000 * scene.dt, sample_every=1000 * scene.dt, progress=False,
                          particles=False, log=None)
         return scene, params, res.state

@@ -32,7 +32,7 @@ _CLASSIC_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 
 
 def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devices: int | None = None,
-              fast_compile: bool | None = None) -> None:
+              fast_compile: bool = False) -> None:
     """Set JAX's process-wide options for silojax; call before any array exists.
 
     ``x64``: 64-bit floats (``jax_enable_x64``), which scenes use unless they ask for
@@ -49,28 +49,23 @@ def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devi
     (``--xla_cpu_use_fusion_emitters=false`` in ``XLA_FLAGS``), which compile a DEM step in
     about 35 % less time at the same step speed (docs/performance.md, Start-up). Not the
     default: it changes the last bits of the arithmetic, so a chaotic bed packs differently,
-    and the tests are checked with XLA's default. ``None`` leaves ``XLA_FLAGS`` alone. Read
+    and the tests are checked with XLA's default; ``False`` leaves ``XLA_FLAGS`` alone. Read
     when JAX makes its CPU client, so also fixed then.
     """
     import os
 
-    if fast_compile is not None:
-        flags = os.environ.get("XLA_FLAGS", "")
-        if "xla_cpu_use_fusion_emitters" not in flags:  # a flag the user set wins
-            from jax._src import xla_bridge
-
-            if xla_bridge.backends_are_initialized():
-                if fast_compile:
-                    raise RuntimeError("silojax.configure(fast_compile=True) must come before JAX makes its first "
-                                       "array: call it at the start of the program (or fast_compile=None)")
-            elif fast_compile:
-                os.environ["XLA_FLAGS"] = (flags + " " + _CLASSIC_EMITTERS).strip()
     import jax
+    from jax._src import xla_bridge  # (no public way to ask whether the CPU client exists)
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if fast_compile and "xla_cpu_use_fusion_emitters" not in flags:  # a flag the user set wins
+        if xla_bridge.backends_are_initialized():
+            raise RuntimeError("silojax.configure(fast_compile=True) must come before JAX makes its first "
+                               "array: call it at the start of the program")
+        os.environ["XLA_FLAGS"] = (flags + " " + _CLASSIC_EMITTERS).strip()
 
     jax.config.update("jax_enable_x64", bool(x64))
     if cpu_devices is not None:
-        from jax._src import xla_bridge
-
         if xla_bridge.backends_are_initialized():
             if len(jax.devices("cpu")) != int(cpu_devices):
                 raise RuntimeError(f"silojax.configure(cpu_devices={cpu_devices}) must come before JAX makes its "
@@ -79,8 +74,6 @@ def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devi
             jax.config.update("jax_num_cpu_devices", int(cpu_devices))
     if async_dispatch is None:
         return
-    from jax._src import xla_bridge  # (no public way to ask whether the CPU client exists)
-
     if xla_bridge.backends_are_initialized():
         if bool(jax.config.read("jax_cpu_enable_async_dispatch")) != bool(async_dispatch):
             raise RuntimeError("silojax.configure(async_dispatch=...) must come before JAX makes its first "

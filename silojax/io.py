@@ -103,12 +103,16 @@ class ResultWriter:
                 c.unlink()
 
     def _note(self, c: Path):
+        """Record the datasets of a chunk file already on disk (a resumed run's)."""
         with h5py.File(c, "r") as f:
             def visit(name, obj):
                 if isinstance(obj, h5py.Dataset):
-                    self.shapes.setdefault(name, []).append(obj.shape)
-                    self.dtypes[name] = obj.dtype
+                    self._add(name, obj)
             f.visititems(visit)
+
+    def _add(self, name: str, array) -> None:
+        self.shapes.setdefault(name, []).append(array.shape)
+        self.dtypes[name] = array.dtype
 
     @property
     def n_samples(self) -> int:
@@ -123,9 +127,8 @@ class ResultWriter:
                 f.create_dataset(k, data=v)
         os.replace(tmp, c)
         self.chunks.append(c)
-        for k, v in arrays.items():  # as _note would read them back, without reopening the file
-            self.shapes.setdefault(k, []).append(v.shape)
-            self.dtypes[k] = v.dtype
+        for k, v in arrays.items():  # from the arrays: no need to read the file back
+            self._add(k, v)
 
     def append(self, samples: dict):
         self._write_chunk(samples)
