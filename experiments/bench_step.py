@@ -227,7 +227,7 @@ def main():
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=str(OUT))
-    ap.add_argument("--phases", nargs="*", metavar="CASE", default=None,
+    ap.add_argument("--phases", nargs="*", metavar="CASE", default=None, choices=("static", "fill", "discharge"),
                     help="per-phase profile instead of the table: any of static, fill, discharge (default all)")
     ap.add_argument("--n", type=int, default=7500, help="particles of the phase profile")
     a = ap.parse_args()
