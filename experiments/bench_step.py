@@ -40,8 +40,15 @@ def bed_scene(n: int, dtype: str = "float64", friction: bool = True):
     return scenes.vertical_bin(n, width=width, pp=pp, pw=pw, neighbor="cell-list", dtype=dtype)
 
 
-def one(n: int, dtype: str, friction: bool, steps: int, repeats: int) -> dict:
+def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str | None = None,
+        settle_steps: int = 4000, state_file: str | None = None) -> dict:
+    """Compile time and best particle-steps/s of ``steps``-step chunks on the bed of ``n``
+    discs after ``settle_steps`` steps from its lattice. ``state_file``: that bed's whole
+    state, loaded from there when the file exists, else saved there after settling (so
+    several processes time one bed, settled once). ``dump`` saves the bed (arrays, walls,
+    laws, Δt, skin) to an .npz for another code to run it (bench_lammps.py)."""
     import jax
+    import numpy as np
 
     import silojax
 
@@ -54,10 +61,21 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     compiled = fn.lower(params, st).compile()
     t_compile = time.perf_counter() - t0
-    # settle (lattice -> bed); overflow handled by the runner
-    res = runner.run(scene, params, st, 4000 * scene.dt, sample_every=1000 * scene.dt, progress=False,
-                     particles=False, log=None)
-    st = res.state
+    if state_file and Path(state_file).exists():
+        st, _ = runner.load_checkpoint(state_file, st)
+    else:  # settle (lattice -> bed); overflow handled by the runner
+        res = runner.run(scene, params, st, settle_steps * scene.dt, sample_every=min(1000, settle_steps) * scene.dt,
+                         progress=False, particles=False, log=None)
+        st = res.state
+        if state_file:
+            runner.save_checkpoint(state_file, scene, st)
+    if dump:
+        law = lambda c: {k: float(getattr(c, k)) for k in ("kn", "kt", "damping", "mu")}  # noqa: E731
+        np.savez(dump, position=np.asarray(st.position), velocity=np.asarray(st.velocity),
+                 omega=np.asarray(st.omega), radius=np.asarray(st.radius), mass=np.asarray(st.mass),
+                 wall_a=np.asarray(params.wall_a), wall_b=np.asarray(params.wall_b), gravity=np.asarray(params.gravity),
+                 dt=scene.dt, skin=scene.skin, thickness=scene.thickness,
+                 pp=json.dumps(law(params.pp)), pw=json.dumps(law(params.pw)))
     fn = runner.chunk_function(scene, steps, 1, False)
     compiled = fn.lower(params, st).compile()
     times = []
@@ -78,6 +96,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int) -> dict:
         "particle_steps_per_s": n * steps / best,
         "particle_steps_per_s_median": n * steps / sorted(times)[len(times) // 2],
         "neighbor_slots": int(st.nbr_idx.shape[1]), "rebuilds": int(st.n_rebuilds),
+        "y_centre_of_mass": float(np.sum(np.asarray(st.mass) * np.asarray(st.position)[:, 1]) / np.sum(np.asarray(st.mass))),
         "dt": scene.dt,
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -224,6 +243,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--one", nargs=3, metavar=("N", "DTYPE", "FRICTION"))
+    ap.add_argument("--dump", default=None, help="with --one: save the bed to this .npz (for bench_lammps.py)")
+    ap.add_argument("--settle", type=int, default=4000, help="with --one: steps from the lattice before timing")
+    ap.add_argument("--state", default=None, help="with --one: the settled state, loaded if there, else saved")
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=str(OUT))
@@ -247,7 +269,7 @@ def main():
         print(f"wrote {out / 'bench_phases.json'} and {out / 'bench_phases.md'}")
         return
     if a.one:
-        r = one(int(a.one[0]), a.one[1], a.one[2] == "1", a.steps, a.repeats)
+        r = one(int(a.one[0]), a.one[1], a.one[2] == "1", a.steps, a.repeats, a.dump, a.settle, a.state)
         print("RESULT " + json.dumps(r))
         return
     configs = [(300, "float64", 1)] if a.quick else [
