@@ -107,6 +107,13 @@ def landscape(make, cases, factors, seeds=1):
 
 
 # --------------------------------------------------------------------------- 3
+# The memory section only reads the compiled program's buffer plan, which XLA makes before
+# LLVM: compiled at LLVM -O0 with the classic emitters, its temporaries equal the default
+# compile's to 1e-5 (measured: 15.2211 / 15.2213 MiB, 360.7467 / 360.7470 MiB at 1,000 steps)
+# and it compiles about 2.5x quicker (6.6 -> 2.9 s, 7.3 -> 2.4 s). It is never run.
+PLAN_ONLY = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+
+
 def memory(make, window_start, lengths):
     """Compiled temporary bytes of value_and_grad for rollouts of ``lengths`` steps."""
     rows = []
@@ -122,7 +129,7 @@ def memory(make, window_start, lengths):
             p = base.replace(n_samples=n_samples, sample_times=times, observable=obs,
                              target=np.ones(base.scene.n_bins), weights=np.ones(base.scene.n_bins), checkpoint=ck)
             g = jax.jit(jax.value_and_grad(lambda th, pr, st, p=p: cal.loss(p, th, pr, st)[0]))
-            comp = g.lower(jnp.asarray(p.theta0), p.params, p.state).compile()
+            comp = g.lower(jnp.asarray(p.theta0), p.params, p.state).compile(PLAN_ONLY)
             mem = comp.memory_analysis()
             rows.append({"steps": n_samples * sps, "checkpoint": ck,
                          "temp_MiB": mem.temp_size_in_bytes / 2**20})

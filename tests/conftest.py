@@ -57,3 +57,15 @@ def build(positions, radius, *, density=1000.0, velocity=None, omega=None, pp=No
 @pytest.fixture
 def tmp(tmp_path):
     return tmp_path
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``--dist loadgroup`` (``make test``) the tests of a module that share a
+    module-scoped fixture (a settled bed, a compiled fluid scene) run on one worker, so the
+    fixture is built once; every other test is a unit of its own, so that the two workers
+    take the long ones as they come and finish together (a whole module, such as the five
+    notebooks, no longer has to run on one worker)."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info and any(d.scope == "module" for defs in info.name2fixturedefs.values() for d in defs):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
