@@ -262,7 +262,7 @@ class DischargeSetup(PresetSetup):
         """The settled, colour-banded bed at t = 0 (from the cache when it is there)."""
         if self.bed_state is not None:
             return self.bed_state
-        from . import bed
+        from . import bed, runner
 
         path = Path(self.bed_path)
         if path.exists():
@@ -288,7 +288,8 @@ class DischargeSetup(PresetSetup):
             if log:
                 log(f"bed: settled in {rep['t_settle']:.3g} s simulated ({rep['wall_time_s']:.0f} s), "
                     f"top at {top:.3g} m; saved {path}")
-        self.bed_state = bed.restart(st)
+        # the slots given for settling from a lattice are more than the settled bed needs
+        self.bed_state = bed.restart(runner.fit_neighbor_list(self.scene, st))
         return self.bed_state
 
     def until(self):

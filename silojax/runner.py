@@ -341,6 +341,29 @@ def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool 
     return st.replace(nbrs=nb, nbr_idx=nb.idx, hist_pp=hist, ref_pos=st.position)
 
 
+def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> State:
+    """``st`` with its cell list re-allocated at its positions with the slots they need now
+    (jax-md's allocate: the fullest row × ``capacity_multiplier``), the springs carried to
+    the new slots, where that is at most ``shrink_below`` of the slots it has; else ``st``.
+
+    Every slot costs in every step (the pair terms are O(N K), the history remap O(N K²)),
+    and the runner only ever grows K. A settled bed keeps the slots that were given for its
+    filling (``init_state(..., neighbor_slots=10)``): a discharge's 7,500-disc bed came with
+    K = 19 where no disc had more than 6 neighbours and an allocate gives 9.
+    The forces are the same (every pair within the cutoff is in either list); only the order
+    of the zero-padded sums over slots changes, in the last bits.
+    """
+    if st.nbrs is None:
+        return st
+    nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
+    pos = st.position - jnp.asarray(scene.origin, st.position.dtype)
+    nb = neighbors.allocate(nfn, pos, 0, st.nbrs.cell_list_capacity or 0)
+    if nb.idx.shape[1] > shrink_below * st.nbr_idx.shape[1]:
+        return st
+    hist = neighbors.remap_history(st.nbr_idx, st.hist_pp, nb.idx, scene.n)
+    return st.replace(nbrs=nb, nbr_idx=nb.idx, hist_pp=hist, ref_pos=st.position)
+
+
 # --------------------------------------------------------------------------- checkpoints
 def state_leaves(st: State) -> dict:
     """Every leaf of ``st`` as a NumPy array, keyed by its pytree path (checkpoints, beds)."""

@@ -52,3 +52,26 @@ def test_all_pairs_table():
     assert idx.shape == (4, 3)
     for i in range(4):
         assert sorted(idx[i]) == [j for j in range(4) if j != i]
+
+
+def test_fitting_the_slots_keeps_the_springs_and_the_trajectory():
+    """A settled bed that carries more slots than it needs (as a silo's bed does, given 10
+    extra for its filling) runs with the slots fitted to its positions: fewer slots, every
+    spring carried, and over 1,000 steps the same trajectory to 1e-12 m."""
+    scene, params, st = scenes.vertical_bin(120, width=0.05, neighbor="cell-list")
+    st = runner.run(scene, params, st, 0.08, sample_every=0.02, progress=False,
+                    particles=False, log=None).state
+    wide = runner.grow_neighbor_list(scene, runner.grow_neighbor_list(scene, st))
+    fit = runner.fit_neighbor_list(scene, wide)
+    k_wide, k_fit = wide.nbr_idx.shape[1], fit.nbr_idx.shape[1]
+    assert k_fit <= 2 / 3 * k_wide
+    assert runner.fit_neighbor_list(scene, fit) is fit  # nothing to gain: left as it is
+    # the same springs: per particle, as many, and the same sum of their magnitudes
+    hf, hw = np.asarray(fit.hist_pp), np.asarray(wide.hist_pp)
+    np.testing.assert_array_equal((hf != 0).sum(1), (hw != 0).sum(1))
+    np.testing.assert_allclose(np.abs(hf).sum(1), np.abs(hw).sum(1), rtol=1e-12, atol=0)
+    assert (hw != 0).sum() > 50
+    a, b = runner.rollout(scene, params, wide, 1000), runner.rollout(scene, params, fit, 1000)
+    assert float(jnp.max(jnp.abs(a.velocity))) > 1e-3  # the bed still moves: the check means something
+    np.testing.assert_allclose(np.asarray(b.position), np.asarray(a.position), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=1e-9)
