@@ -28,7 +28,7 @@ SLOW_TESTS := tests/test_experiments_discharge.py tests/test_experiments.py test
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check silojax tests experiments
-	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=12 $(SLOW_TESTS) tests
+	$(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder --durations=12 $(SLOW_TESTS) tests
 
 bench: $(STAMP)
 	$(PY) experiments/bench_step.py

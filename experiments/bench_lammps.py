@@ -17,9 +17,9 @@ steps right after, on the same machine state:
   (η_n = γ_n m_eff), set here from the mean disc's m_eff, so its damping is close, not equal.
 
 Masses are equal: LAMMPS makes a particle's mass from a sphere's volume, so each disc's
-density is given as m / (4/3 π r³), m = silojax's disc mass (ρ π r² × thickness); its moment
-of inertia is then a sphere's, 2/5 m r², against a disc's 1/2 m r² in silojax (no effect on
-speed). Both codes start from the same bed; LAMMPS's contact springs start at zero. That
+density is given as m / (4/3 π r³), m = silojax's disc mass (ρ π r² × thickness); the moment
+of inertia is a disc's, ½ m r², in both (``fix nve/sphere disc``). Both codes start from the
+same bed; LAMMPS's contact springs start at zero. That
 both run the same bed is checked: the total mass LAMMPS read, and how far the bed's centre
 of mass sinks over the timed steps in each code (within 10 %).
 
@@ -32,7 +32,7 @@ the codes, since this machine's speed drifts by up to 2× over minutes.
 LAMMPS: Debian's package (``apt-get install -y lammps``, 29 Sep 2021, with GRANULAR, with
 MPI, without OpenMP). Without ``lmp`` on the PATH the script says so and exits 0.
 
-    python experiments/bench_lammps.py              # 7,500 discs, 2 rounds (about 5 minutes)
+    python experiments/bench_lammps.py              # 7,500 discs, 2 rounds (about 8 minutes)
     python experiments/bench_lammps.py --quick      # 300 discs, 1 round (a smoke run)
 
 Results: results/bench/bench_lammps.json and .md.
@@ -59,7 +59,8 @@ INSTALL = "apt-get install -y lammps   (Debian's LAMMPS, with the GRANULAR packa
 
 
 def tsuji_alpha(e: float) -> float:
-    """LAMMPS's tsuji damping factor α(e) (pair granular docs): η_n = α √(m_eff k_n)."""
+    """LAMMPS's tsuji damping factor α(e) (pair granular docs): η_n = α √(m_eff k_n) (N·s/m,
+    m_eff in kg, k_n in N/m)."""
     c = (1.2728, -4.2783, 11.087, -22.348, 27.467, -18.022, 4.8218)
     return sum(ci * e**i for i, ci in enumerate(c))
 
@@ -68,6 +69,9 @@ def tsuji_restitution(zeta: float) -> float:
     """The e to give LAMMPS's tsuji damping so that η_n = 2 ζ √(m_eff k_n), silojax's."""
     from scipy.optimize import brentq
 
+    lo, hi = tsuji_alpha(1.0) / 2.0, tsuji_alpha(1e-3) / 2.0  # α falls from e = 0.001 to e = 1
+    if not lo < zeta < hi:
+        raise ValueError(f"damping ratio ζ = {zeta:g}: LAMMPS's tsuji damping represents {lo:.3g} < ζ < {hi:.3g}")
     return brentq(lambda e: tsuji_alpha(e) - 2.0 * zeta, 1e-3, 1.0)
 
 
@@ -79,8 +83,16 @@ def lammps_files(bed: dict, folder: Path, style: str) -> Path:
     pts = np.concatenate([wa, wb])
     xlo, xhi = float(pts[:, 0].min()), float(pts[:, 0].max())
     ylo, yhi = float(pts[:, 1].min()), float(pts[:, 1].max())
-    if not np.all(np.isclose(wa[:, 0], wb[:, 0]) | np.isclose(wa[:, 1], wb[:, 1])):
-        raise ValueError("bench_lammps: walls must be axis-aligned planes (the benchmark bin)")
+    vertical, flat = np.isclose(wa[:, 0], wb[:, 0]), np.isclose(wa[:, 1], wb[:, 1])
+    at = lambda c, v: np.isclose(c, v, rtol=0, atol=1e-12)  # noqa: E731
+    if not (len(wa) == 3 and vertical.sum() == 2 and flat.sum() == 1 and at(wa[vertical, 0], xlo).sum() == 1
+            and at(wa[vertical, 0], xhi).sum() == 1 and at(wa[flat, 1], ylo).all()):
+        raise ValueError("bench_lammps: the walls must be the benchmark bin's: a left wall at the lowest x, a right "
+                         "wall at the highest x and a floor at the lowest y (LAMMPS gets them as planes)")
+    for name, c in (("pp", json.loads(str(bed["pp"]))), ("pw", json.loads(str(bed["pw"])))):
+        if not c["damping_is_ratio"] or c["damping_t"] != 0 or c["model"] != "cundall-strack":
+            raise ValueError(f"bench_lammps: the {name} law must be Cundall–Strack with its damping as a ratio and "
+                             f"no tangential dashpot, as LAMMPS's tsuji/linear_history runs it; got {c}")
     rho = m / (4.0 / 3.0 * np.pi * r**3)  # LAMMPS: mass = density × sphere volume
     n = len(r)
     with open(folder / "bed.data", "w") as f:
@@ -99,7 +111,8 @@ def lammps_files(bed: dict, folder: Path, style: str) -> Path:
         wall = f"granular {law(pw)}"
     elif style == "gran/hooke/history":
         m_pair = float(np.mean(m)) / 2.0  # m_eff of two mean discs; a wall's m_eff is m
-        gn = lambda c, me: 2.0 * c["damping"] * np.sqrt(c["kn"] / me)  # noqa: E731  (η_n = γ_n m_eff)
+        # γ_n = 2 ζ √(k_n / m_eff) (1/s), so that η_n = γ_n m_eff (N·s/m)
+        gn = lambda c, me: 2.0 * c["damping"] * np.sqrt(c["kn"] / me)  # noqa: E731
         pair = (f"pair_style gran/hooke/history {pp['kn']:.17g} {pp['kt']:.17g} {gn(pp, m_pair):.17g} 0.0 "
                 f"{pp['mu']:.17g} 0\npair_coeff * *")
         wall = f"hooke/history {pw['kn']:.17g} {pw['kt']:.17g} {gn(pw, 2 * m_pair):.17g} 0.0 {pw['mu']:.17g} 0"
@@ -120,7 +133,7 @@ read_data bed.data
 fix wx all wall/gran {wall} xplane {xlo:.17g} {xhi:.17g}
 fix wy all wall/gran {wall} yplane {ylo:.17g} NULL
 fix g all gravity {np.hypot(*g):.17g} vector {g[0] / np.hypot(*g):.17g} {g[1] / np.hypot(*g):.17g} 0
-fix i all nve/sphere
+fix i all nve/sphere disc
 fix e all enforce2d
 neighbor {float(bed['skin']):.17g} bin
 neigh_modify delay 0 every 1 check yes
@@ -138,13 +151,14 @@ print "YCM ${{yc}}"
     return path
 
 
-def lammps_rate(script: Path, ranks: int, steps: int) -> dict:
+def lammps_rate(script: Path, ranks: int, steps: int, cores: set | None = None) -> dict:
     """Run ``script`` on ``ranks`` MPI ranks: particle-steps/s from LAMMPS's Loop time, the
     total mass it read (kg) and the bed's centre of mass height at the end (m)."""
     cmd = ["lmp", "-in", script.name, "-var", "steps", str(steps), "-log", "none", "-nocite"]
     if ranks > 1:
         cmd = ["mpirun", "--allow-run-as-root", "--bind-to", "core", "-np", str(ranks)] + cmd
-    p = subprocess.run(cmd, cwd=script.parent, capture_output=True, text=True)
+    pin = (lambda: os.sched_setaffinity(0, cores)) if cores else None  # as silojax's process is
+    p = subprocess.run(cmd, cwd=script.parent, capture_output=True, text=True, preexec_fn=pin)
     loop = re.search(r"Loop time of ([0-9.eE+-]+) on (\d+) procs for (\d+) steps with (\d+) atoms", p.stdout)
     if p.returncode or not loop:
         raise RuntimeError(f"LAMMPS failed ({' '.join(cmd)}):\n{(p.stdout + p.stderr)[-2000:]}")
@@ -157,8 +171,8 @@ def lammps_rate(script: Path, ranks: int, steps: int) -> dict:
 
 def silojax_rate(n: int, cores: set, steps: int, repeats: int, settle: int, state: Path, dump: Path | None) -> dict:
     """bench_step.py --one in a process pinned to ``cores`` (XLA sizes its thread pool from
-    the cores it sees at start-up); the first settles the bed and saves it to ``state``, the
-    others time that same bed."""
+    the cores it sees at start-up), timing the bed saved in ``state`` (settled there by the
+    first call, which also writes ``dump`` for LAMMPS)."""
     cmd = [sys.executable, str(HERE / "bench_step.py"), "--one", str(n), "float64", "1", "--steps", str(steps),
            "--repeats", str(repeats), "--settle", str(settle), "--state", str(state)] + (["--dump", str(dump)] if dump else [])
     p = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=lambda: os.sched_setaffinity(0, cores))
@@ -191,31 +205,30 @@ def main(argv=None):
     if shutil.which("lmp") is None:
         print(f"bench_lammps: no `lmp` on the PATH, nothing compared. Install LAMMPS with\n    {INSTALL}")
         return None
-    n = a.n or (300 if a.quick else 7500)
-    rounds = a.rounds or (1 if a.quick else 2)
-    settle = a.settle or (4000 if a.quick else 50000)
+    n = a.n if a.n is not None else (300 if a.quick else 7500)
+    rounds = a.rounds if a.rounds is not None else (1 if a.quick else 2)
+    settle = a.settle if a.settle is not None else (4000 if a.quick else 50000)
     cores = sorted(os.sched_getaffinity(0))
     counts = [1, 2] if len(cores) >= 2 else [1]
-    lsteps = a.steps * a.repeats
     best: dict = {}
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
-        folder, bed_path = Path(tmp), Path(tmp) / "bed.npz"
+        folder = Path(tmp)
+        print(f"silojax: {n} discs, {settle} steps from the lattice (once, all cores)", flush=True)
+        silojax_rate(n, set(cores), 1, 1, settle, folder / "state.npz", folder / "bed.npz")
+        bed = dict(np.load(folder / "bed.npz"))
+        scripts = {st: lammps_files(bed, folder, st) for st in ("granular", "gran/hooke/history")}
+        mass = float(bed["mass"].sum())
+        y_cm = float((bed["mass"] * bed["position"][:, 1]).sum() / mass)
+        r_min = float(bed["radius"].min())
         for k in range(rounds):
             for c in counts:
                 print(f"round {k + 1}/{rounds}, {c} core(s): silojax", flush=True)
-                s = silojax_rate(n, set(cores[:c]), a.steps, a.repeats, settle, folder / "state.npz",
-                                 bed_path if not bed_path.exists() else None)
+                s = silojax_rate(n, set(cores[:c]), a.steps, a.repeats, settle, folder / "state.npz", None)
                 runs.append(dict(code="silojax", cores=c, **s))
-                if not (folder / "in.granular").exists():
-                    bed = dict(np.load(bed_path))
-                    scripts = {st: lammps_files(bed, folder, st) for st in ("granular", "gran/hooke/history")}
-                    mass = float(bed["mass"].sum())
-                    y_cm = float((bed["mass"] * bed["position"][:, 1]).sum() / mass)
-                    r_min = float(bed["radius"].min())
                 for st, script in scripts.items():
                     print(f"round {k + 1}/{rounds}, {c} rank(s): LAMMPS {st}", flush=True)
-                    r = lammps_rate(script, c, lsteps)
+                    r = lammps_rate(script, c, s["steps_advanced"], set(cores[:c]))
                     runs.append(dict(code="lammps", style=st, cores=c, **r))
                     # the same bed: LAMMPS read every disc's mass, and its bed sinks as far as
                     # silojax's over the same steps (the bed is still compacting)
@@ -232,9 +245,10 @@ def main(argv=None):
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"machine": platform.platform(), "cpus": len(cores), "date": time.strftime("%Y-%m-%d %H:%M"), "n": n,
-            "settle_steps": settle, "silojax_steps": f"{a.repeats} chunks of {a.steps}", "lammps_steps": lsteps, "rounds": rounds,
+            "settle_steps": settle, "silojax_steps": f"{a.repeats} chunks of {a.steps}",
+            "lammps_steps": "as many as silojax advanced", "rounds": rounds,
             "lammps": next(r["version"] for r in runs if r["code"] == "lammps"),
-            "mass_convention": "equal masses (LAMMPS density = m / (4/3 π r³)); sphere inertia in LAMMPS",
+            "mass_convention": "equal masses (LAMMPS density = m / (4/3 π r³)); disc inertia in both",
             "note": "best of the rounds on a shared machine; the ratios are the result"}
     (out / "bench_lammps.json").write_text(json.dumps({"meta": meta, "best": rows, "runs": runs}, indent=1))
     md = (f"{n} discs settled {settle} steps, float64, friction with history; best of {rounds} round(s), "

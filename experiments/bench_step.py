@@ -70,7 +70,8 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
         if state_file:
             runner.save_checkpoint(state_file, scene, st)
     if dump:
-        law = lambda c: {k: float(getattr(c, k)) for k in ("kn", "kt", "damping", "mu")}  # noqa: E731
+        law = lambda c: dict({k: float(getattr(c, k)) for k in ("kn", "kt", "damping", "damping_t", "mu")},  # noqa: E731
+                             damping_is_ratio=bool(c.damping_is_ratio), model=c.model)
         np.savez(dump, position=np.asarray(st.position), velocity=np.asarray(st.velocity),
                  omega=np.asarray(st.omega), radius=np.asarray(st.radius), mass=np.asarray(st.mass),
                  wall_a=np.asarray(params.wall_a), wall_b=np.asarray(params.wall_b), gravity=np.asarray(params.gravity),
@@ -78,7 +79,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
                  pp=json.dumps(law(params.pp)), pw=json.dumps(law(params.pw)))
     fn = runner.chunk_function(scene, steps, 1, False)
     compiled = fn.lower(params, st).compile()
-    times = []
+    times, advanced = [], 0
     for _ in range(repeats):
         t0 = time.perf_counter()
         st2, _ = compiled(params, st)
@@ -87,15 +88,17 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
         if st2.nbrs is not None and bool(st2.nbrs.did_buffer_overflow):
             st = runner.grow_neighbor_list(scene, st)
             compiled = runner.chunk_function(scene, steps, 1, False).lower(params, st).compile()
+            times.pop()  # that chunk was run again with more slots: neither its time nor its steps count
             continue
         st = st2
+        advanced += steps
     best = min(times)
     return {
         "n": n, "dtype": dtype, "friction": friction, "steps_per_chunk": steps,
         "compile_s": t_compile, "best_chunk_s": best, "median_chunk_s": sorted(times)[len(times) // 2],
         "particle_steps_per_s": n * steps / best,
         "particle_steps_per_s_median": n * steps / sorted(times)[len(times) // 2],
-        "neighbor_slots": int(st.nbr_idx.shape[1]), "rebuilds": int(st.n_rebuilds),
+        "steps_advanced": advanced, "neighbor_slots": int(st.nbr_idx.shape[1]), "rebuilds": int(st.n_rebuilds),
         "y_centre_of_mass": float(np.sum(np.asarray(st.mass) * np.asarray(st.position)[:, 1]) / np.sum(np.asarray(st.mass))),
         "dt": scene.dt,
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

@@ -326,9 +326,8 @@ def common_neighbor_lists(states, n: int) -> list:
 def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool = False) -> State:
     """Re-allocate the cell list at ``st``'s positions with more neighbour slots (``slots``)
     and/or a larger cell capacity (``cells``), carrying the springs to the new slots."""
-    nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
+    nfn, pos = _list_at(scene, st)
     k_old = st.nbr_idx.shape[1]
-    pos = st.position - jnp.asarray(scene.origin, st.position.dtype)
     cap_old = st.nbrs.cell_list_capacity or 0
     cap = cap_old + max(1, cap_old // 2) if cells else cap_old
     extra = max(2, k_old // 2) if slots else max(0, k_old - int(nfn.allocate(pos).idx.shape[1]))
@@ -337,6 +336,17 @@ def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool 
         if not slots or nb.idx.shape[1] > k_old or nb.idx.shape[1] >= scene.n - 1:
             break
         extra *= 2
+    return _with_list(scene, st, nb)
+
+
+def _list_at(scene: Scene, st: State):
+    """(jax-md neighbour functions of ``scene``, ``st``'s positions in the list's frame)."""
+    nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
+    return nfn, st.position - jnp.asarray(scene.origin, st.position.dtype)
+
+
+def _with_list(scene: Scene, st: State, nb) -> State:
+    """``st`` with the neighbour list ``nb`` built at its positions, the springs carried to its slots."""
     hist = neighbors.remap_history(st.nbr_idx, st.hist_pp, nb.idx, scene.n)
     return st.replace(nbrs=nb, nbr_idx=nb.idx, hist_pp=hist, ref_pos=st.position)
 
@@ -348,20 +358,19 @@ def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> S
 
     Every slot costs in every step (the pair terms are O(N K), the history remap O(N K²)),
     and the runner only ever grows K. A settled bed keeps the slots that were given for its
-    filling (``init_state(..., neighbor_slots=10)``): a discharge's 7,500-disc bed came with
-    K = 19 where no disc had more than 6 neighbours and an allocate gives 9.
+    settling from a lattice (``init_state(..., neighbor_slots=10)``): a discharge's 7,500-disc
+    bed came with K = 19 where no disc had more than 6 neighbours and an allocate gave 10. A
+    later overflow grows the list again as usual (a recompile).
     The forces are the same (every pair within the cutoff is in either list); only the order
     of the zero-padded sums over slots changes, in the last bits.
     """
     if st.nbrs is None:
         return st
-    nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
-    pos = st.position - jnp.asarray(scene.origin, st.position.dtype)
+    nfn, pos = _list_at(scene, st)
     nb = neighbors.allocate(nfn, pos, 0, st.nbrs.cell_list_capacity or 0)
     if nb.idx.shape[1] > shrink_below * st.nbr_idx.shape[1]:
         return st
-    hist = neighbors.remap_history(st.nbr_idx, st.hist_pp, nb.idx, scene.n)
-    return st.replace(nbrs=nb, nbr_idx=nb.idx, hist_pp=hist, ref_pos=st.position)
+    return _with_list(scene, st, nb)
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -1,5 +1,6 @@
 """experiments/bench_lammps.py: LAMMPS gets the same bed and the same contact law as silojax
 (the LAMMPS run is skipped where `lmp` is not installed)."""
+import re
 import shutil
 
 import numpy as np
@@ -22,7 +23,8 @@ def test_data_file_carries_silojax_masses(tmp_path):
     bl = load_experiment("bench_lammps")
     r = np.array([3e-3, 3.5e-3])
     m = 1150.0 * np.pi * r**2 * 7.5e-3
-    law = '{"kn": 2.8e4, "kt": 2.5e4, "damping": 0.2155, "mu": 0.33}'
+    law = ('{"kn": 2.8e4, "kt": 2.5e4, "damping": 0.2155, "damping_t": 0.0, "mu": 0.33, "damping_is_ratio": true, '
+           '"model": "cundall-strack"}')
     bed = dict(position=np.array([[0.01, 0.003], [0.02, 0.0035]]), velocity=np.zeros((2, 2)), omega=np.zeros(2),
                radius=r, mass=m, wall_a=np.array([[0, 0.1], [0, 0], [0.05, 0]]),
                wall_b=np.array([[0, 0], [0.05, 0], [0.05, 0.1]]), gravity=np.array([0, -9.81]), dt=1e-5, skin=1e-3,
@@ -33,9 +35,18 @@ def test_data_file_carries_silojax_masses(tmp_path):
     d, rho = np.array([float(x[2]) for x in rows]), np.array([float(x[3]) for x in rows])
     np.testing.assert_allclose(rho * 4 / 3 * np.pi * (d / 2) ** 3, m, rtol=1e-14)
     text = script.read_text()
-    assert "xplane 0 0.05" in text and "yplane 0 NULL" in text and "damping tsuji" in text
-    with pytest.raises(ValueError, match="axis-aligned"):
-        bl.lammps_files(dict(bed, wall_b=bed["wall_b"] + 0.01), tmp_path, "granular")
+    xplane = re.search(r"xplane (\S+) (\S+)", text)
+    assert (float(xplane[1]), float(xplane[2])) == (0.0, pytest.approx(0.05, abs=1e-15))
+    assert float(re.search(r"yplane (\S+) NULL", text)[1]) == 0.0 and "damping tsuji" in text
+    assert "nve/sphere disc" in text  # a disc's moment of inertia, as in silojax
+    for wrong in (dict(wall_b=bed["wall_b"] + 0.01),   # slanted walls
+                  dict(wall_a=bed["wall_a"][:2], wall_b=bed["wall_b"][:2])):  # no right wall
+        with pytest.raises(ValueError, match="benchmark bin"):
+            bl.lammps_files(dict(bed, **wrong), tmp_path, "granular")
+    with pytest.raises(ValueError, match="damping as a ratio"):
+        bl.lammps_files(dict(bed, pw=law.replace("true", "false")), tmp_path, "granular")
+    with pytest.raises(ValueError, match="tsuji damping represents"):
+        bl.tsuji_restitution(0.0)
 
 
 @pytest.mark.skipif(shutil.which("lmp") is None, reason="LAMMPS (lmp) not installed: apt-get install -y lammps")
@@ -46,6 +57,7 @@ def test_lammps_runs_the_same_bed(tmp_path):
     s = bs.one(60, "float64", True, 200, 2, str(tmp_path / "bed.npz"))
     bed = dict(np.load(tmp_path / "bed.npz"))
     y0 = float((bed["mass"] * bed["position"][:, 1]).sum() / bed["mass"].sum())
+    assert s["steps_advanced"] == 400
     r = bl.lammps_rate(bl.lammps_files(bed, tmp_path, "granular"), 1, 400)
     assert r["atoms"] == 60 and r["steps"] == 400
     assert r["mass"] == pytest.approx(bed["mass"].sum(), rel=1e-12)
