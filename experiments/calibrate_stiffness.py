@@ -110,7 +110,8 @@ def landscape(make, cases, factors, seeds=1):
 # The memory section only reads the compiled program's buffer plan, which XLA makes before
 # LLVM: compiled at LLVM -O0 with the classic emitters, its temporaries equal the default
 # compile's to 1e-5 (measured: 15.2211 / 15.2213 MiB, 360.7467 / 360.7470 MiB at 1,000 steps)
-# and it compiles about 2.5x quicker (6.6 -> 2.9 s, 7.3 -> 2.4 s). It is never run.
+# and it compiles about 2.5x quicker (6.6 -> 2.9 s, 7.3 -> 2.4 s). It is never run. Both are
+# XLA debug options of the pinned jaxlib (0.10.2); a jaxlib without them refuses the compile.
 PLAN_ONLY = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
 
 
