@@ -226,10 +226,12 @@ def main(argv=None):
                 print(f"round {k + 1}/{rounds}, {c} core(s): silojax", flush=True)
                 s = silojax_rate(n, set(cores[:c]), a.steps, a.repeats, settle, folder / "state.npz", None)
                 runs.append(dict(code="silojax", cores=c, **s))
+                best[(c, "silojax")] = max(best.get((c, "silojax"), 0.0), s["particle_steps_per_s"])
                 for st, script in scripts.items():
                     print(f"round {k + 1}/{rounds}, {c} rank(s): LAMMPS {st}", flush=True)
                     r = lammps_rate(script, c, s["steps_advanced"], set(cores[:c]))
                     runs.append(dict(code="lammps", style=st, cores=c, **r))
+                    best[(c, st)] = max(best.get((c, st), 0.0), r["particle_steps_per_s"])
                     # the same bed: LAMMPS read every disc's mass, and its bed sinks as far as
                     # silojax's over the same steps (the bed is still compacting)
                     drop = (y_cm - s["y_centre_of_mass"], y_cm - r["y_centre_of_mass"])
@@ -237,9 +239,6 @@ def main(argv=None):
                     if not np.isclose(r["mass"], mass, rtol=1e-9) or abs(drop[1] - drop[0]) > 0.1 * abs(drop[0]) + 0.01 * r_min:
                         raise RuntimeError(f"LAMMPS does not run the same bed: mass {r['mass']:.6g} kg against {mass:.6g}, "
                                            f"centre of mass sinks {drop[1]:.4g} m against silojax's {drop[0]:.4g} m")
-                for key, val in [((c, "silojax"), s["particle_steps_per_s"])] + \
-                        [((c, rr["style"]), rr["particle_steps_per_s"]) for rr in runs[-2:]]:
-                    best[key] = max(best.get(key, 0.0), val)
     rows = [{"cores": c, "silojax": best[(c, "silojax")], "granular": best[(c, "granular")],
              "gran/hooke/history": best[(c, "gran/hooke/history")]} for c in counts]
     out = Path(a.out)
@@ -251,7 +250,7 @@ def main(argv=None):
             "mass_convention": "equal masses (LAMMPS density = m / (4/3 π r³)); disc inertia in both",
             "note": "best of the rounds on a shared machine; the ratios are the result"}
     (out / "bench_lammps.json").write_text(json.dumps({"meta": meta, "best": rows, "runs": runs}, indent=1))
-    md = (f"{n} discs settled {settle} steps, float64, friction with history; best of {rounds} round(s), "
+    md = (f"{n} discs, {settle} steps after release from the lattice, float64, friction with history; best of {rounds} round(s), "
           f"{meta['date']}, LAMMPS {meta['lammps']}\n\n" + table(rows))
     (out / "bench_lammps.md").write_text(md)
     print(md)
@@ -260,4 +259,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (RuntimeError, ValueError) as e:  # a sentence, not a traceback, as the other benchmarks do
+        raise SystemExit(f"bench_lammps: {e}") from None
