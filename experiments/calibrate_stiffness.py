@@ -77,7 +77,7 @@ _PREPARED: dict = {}
 
 
 def twin(prob, theta_star):
-    obs, _, diag = jax.jit(lambda th: cal.simulate(prob, th))(jnp.asarray(theta_star))
+    _, (obs, diag) = cal.forward_fn(prob)(theta_star)  # the compile the fit and checks share
     assert int(diag["fail_code"]) == 0
     return cal.with_target(prob, obs)
 

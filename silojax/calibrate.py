@@ -35,7 +35,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import difflib
-import functools
 import math
 import time as _time
 from dataclasses import dataclass, field
@@ -405,21 +404,58 @@ def loss(problem: Problem, theta, params=None, state=None):
     return misfit(problem, obs), (obs, diag)
 
 
-def _bind(problem: Problem, fn):
-    """``fn(θ)`` with the problem's params and state passed as arguments of one jit (not
-    folded into the program as constants)."""
-    jf = jax.jit(fn)
-    return lambda theta: jf(theta, problem.params, problem.state)
+def _program(problem: Problem) -> tuple:
+    """What decides a problem's compiled program, hashable: the scene, the fitted groups and
+    ratios, the rollout's length and the observable's structure. Problems that differ only
+    in arrays (parameters, start state, target, weights, bin areas, observable columns)
+    share it, so a twin's target rollout, its gradient check and the fit that follows
+    compile once, not once each."""
+    o = problem.observable
+    return (problem.scene, problem.groups, problem._ratios(), problem.steps_per_sample, problem.n_samples,
+            o.kind, o.rows, o.labels, o.smooth, o.time_mean, problem.ensemble, problem.checkpoint)
+
+
+def _arrays(problem: Problem) -> tuple:
+    return (problem.params, problem.state, problem.target, problem.weights, problem.area,
+            problem.observable.columns)
+
+
+_COMPILED: dict = {}  # (program, kind) -> jitted function of (θ, *arrays), as engine.make_step caches
+
+
+def _compiled(problem: Problem, kind: str):
+    """``kind`` "loss": θ -> (L, (observable, diagnostics)); "grad": its value_and_grad. One
+    jit per program: the arrays are arguments, not constants folded into it."""
+    key = (_program(problem), kind)
+    if key not in _COMPILED:
+        # keep no arrays of the first problem alive in the cache
+        template = problem.replace(params=None, state=None, target=None, weights=None, area=None,
+                                   theta0=None, lower=None, upper=None, sample_times=None, report=None)
+
+        def fwd(theta, params, state, target, weights, area, columns):
+            p = template.replace(params=params, state=state, target=target, weights=weights, area=area,
+                                 observable=dataclasses.replace(template.observable, columns=columns))
+            return loss(p, theta)
+        _COMPILED[key] = jax.jit(fwd if kind == "loss" else jax.value_and_grad(fwd, has_aux=True))
+    jf, arrays = _COMPILED[key], _arrays(problem)
+    return lambda theta: jf(jnp.asarray(theta), *arrays)
+
+
+def forward_fn(problem: Problem):
+    """θ -> (L, (observable, diagnostics)), compiled once per program (``_program``); the
+    observable at θ* is a twin's target (``with_target``)."""
+    return _compiled(problem, "loss")
 
 
 def value_and_grad_fn(problem: Problem):
-    """θ -> ((L, (observable, diagnostics)), dL/dθ), compiled once per problem."""
-    return _bind(problem, jax.value_and_grad(functools.partial(loss, problem), has_aux=True))
+    """θ -> ((L, (observable, diagnostics)), dL/dθ), compiled once per program."""
+    return _compiled(problem, "grad")
 
 
 def loss_fn(problem: Problem):
-    """θ -> L, compiled once per problem."""
-    return _bind(problem, lambda th, p, s: loss(problem, th, p, s)[0])
+    """θ -> L, compiled once per program (the forward of ``forward_fn``)."""
+    f = forward_fn(problem)
+    return lambda theta: f(theta)[0]
 
 
 def _check_diag(diag, theta, problem):

@@ -24,7 +24,7 @@ def make():
 
 def twin(problem, theta_star):
     """The problem with its target made by the same rollout at θ*."""
-    obs, _, diag = jax.jit(lambda th: cal.simulate(problem, th))(jnp.asarray(theta_star))
+    _, (obs, diag) = cal.forward_fn(problem)(theta_star)
     assert int(diag["fail_code"]) == 0
     return cal.with_target(problem, obs)
 
