@@ -23,10 +23,12 @@ Crash safety: each chunk of samples goes to its own file ``OUT.h5.d/chunk_NNNNN.
 re-made — also by rename — as a small file of HDF5 virtual datasets over the chunks. A
 killed run therefore leaves a valid ``OUT.h5``, and ``--resume`` continues from every
 finished chunk in the folder. The index is re-made after the first chunk and then after a
-chunk when ``index_every`` seconds (2 s) have passed since it last was: rewriting it costs
-time in the number of chunks × datasets, so re-making it after every one of many short
-chunks (small scenes, quick runs) costs more than the simulation, while a chunk of a large
-scene takes longer than that and is indexed as soon as it is written. ``finalize`` copies
+chunk when ``index_every`` seconds (2 s), and at least 20 times its last re-making's own
+time, have passed since it last was: rewriting it costs time in the number of chunks ×
+datasets, so re-making it after every one of many short chunks (small scenes, quick runs)
+costs more than the simulation, while a chunk of a large scene takes longer than that and
+is indexed as soon as it is written; the factor keeps the index under 5 % of the run as
+the chunks pile up. ``finalize`` copies
 everything into one self-contained ``OUT.h5`` and removes the folder.
 """
 from __future__ import annotations
@@ -53,7 +55,7 @@ class ResultWriter:
         keeps the first ``keep_samples`` samples already written (from the chunk folder of
         a killed run, or from a finalised file) and appends after them. ``index_every``:
         the least wall time in s between two re-makings of the index ``OUT.h5`` while the
-        run goes on (0: after every chunk)."""
+        run goes on, or 20 times the last one's own time if longer (0: after every chunk)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.dir = self.path.with_name(self.path.name + ".d")
@@ -64,6 +66,7 @@ class ResultWriter:
         self.chunks: list[Path] = []
         self.index_every = index_every
         self._indexed_at = None
+        self._index_cost = 0.0  # s, the last re-making of the index
         if keep_samples is None:
             if self.dir.exists():
                 shutil.rmtree(self.dir)
@@ -133,9 +136,11 @@ class ResultWriter:
     def append(self, samples: dict):
         self._write_chunk(samples)
         now = time.monotonic()
-        if self._indexed_at is None or now - self._indexed_at >= self.index_every:
+        wait = max(self.index_every, 20 * self._index_cost) if self.index_every > 0 else 0.0
+        if self._indexed_at is None or now - self._indexed_at >= wait:
             self._write_index(virtual=True)
             self._indexed_at = time.monotonic()
+            self._index_cost = self._indexed_at - now
 
     def _write_header(self, f):
         f.attrs["format"] = "silojax-results-1"
@@ -160,12 +165,16 @@ class ResultWriter:
                         t0 += s[0]
                     f.create_virtual_dataset(name, lay)
                 else:
-                    d = f.create_dataset(name, shape=full, dtype=self.dtypes[name])
-                    t0 = 0
-                    for c, s in zip(self.chunks, shapes):
-                        with h5py.File(c, "r") as src:
-                            d[t0:t0 + s[0]] = src[name][...]
-                        t0 += s[0]
+                    f.create_dataset(name, shape=full, dtype=self.dtypes[name])
+            if not virtual:  # each chunk file opened once, all its datasets copied
+                start = {name: 0 for name in self.shapes}
+                for i, c in enumerate(self.chunks):
+                    with h5py.File(c, "r") as src:
+                        for name, shapes in self.shapes.items():
+                            if i < len(shapes):
+                                n = shapes[i][0]
+                                f[name][start[name]:start[name] + n] = src[name][...]
+                                start[name] += n
         os.replace(tmp, self.path)
 
     def finalize(self):

@@ -196,8 +196,7 @@ class SweepResult:
         return self.particle_steps / self.wall_time if self.wall_time > 0 else float("nan")
 
 
-def _fail_reason(st: State, dt: float) -> str:
-    code, step, who = int(st.fail_code), int(st.fail_step), int(st.fail_particle)
+def _fail_reason(code: int, step: int, who: int, dt: float) -> str:
     return (f"{FAIL_CODES[code]} [check {code}] at t = {step * dt:.6g} s (step {step}), particle {who}; "
             f"held at its last good state (step {step - 1})")
 
@@ -342,6 +341,11 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
             rec = {k: np.asarray(v) for k, v in rec.items()}
             step0 = int(np.max(np.asarray(start.step)[:size][~hold]))
             grid = step0 + sps * np.arange(1, ns + 1)
+            # the per-case scalars from one host copy: slicing each device array per case is
+            # an eager dispatch per leaf (seconds a chunk in a sweep of small scenes)
+            fails = jax.device_get((new.fail_code, new.fail_step, new.fail_particle))
+            times = np.asarray(new.time)
+            refused = jax.device_get((start.inlet.refused_volume, new.inlet.refused_volume)) if scene.has_inlet else None
             for i, r in enumerate(res):
                 if hold[i]:
                     continue
@@ -351,12 +355,11 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
                     writers[i].append(part)
                     written[i] += int(keep.sum())
                     r.time = float(part["time"][-1])
-                m = member(new, i)
-                if int(m.fail_code):
-                    r.status, r.reason = "failed", _fail_reason(m, dt)
-                elif scene.has_inlet and float(m.inlet.refused_volume) > float(member(start, i).inlet.refused_volume):
-                    msg = (f"inlet throttled by t = {float(m.time):.4g} s: "
-                           f"{float(m.inlet.refused_volume) / inlet.ML:.4g} ml not inserted (band crowded)")
+                if int(fails[0][i]):
+                    r.status, r.reason = "failed", _fail_reason(*(int(f[i]) for f in fails), dt)
+                elif scene.has_inlet and float(refused[1][i]) > float(refused[0][i]):
+                    msg = (f"inlet throttled by t = {float(times[i]):.4g} s: "
+                           f"{float(refused[1][i]) / inlet.ML:.4g} ml not inserted (band crowded)")
                     if scene.inlet_blocked == "stop":
                         r.status, r.reason = "stopped", msg
                     elif not r.notes or not r.notes[-1].startswith("inlet throttled"):
@@ -365,7 +368,7 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
                         r.notes[-1] = msg
                 stop = until[i] if isinstance(until, (list, tuple)) else until
                 if r.status == "running" and stop is not None:
-                    why = stop(m)
+                    why = stop(member(new, i))
                     if why:
                         r.status, r.reason = "stopped", why
                 if r.status != "running" and log:
