@@ -229,18 +229,23 @@ def silo_twin(label: str, make, obs: dict, window, check_windows, starts, steps,
     differences on ``check_windows`` (name -> (window, start)), the loss along k_n at
     ``landscape`` × k* (optional), and twin fits from ``starts`` × k* on ``window``, truncated
     at its start."""
-    rows, fits = [], []
+    rows, fits, twins_ = [], [], {}
     bounds = {"contact.kn": [KN_PP / 20, KN_PP * 5]}
+
+    def twin_on(win, start):  # a check window that is also the fit's: one prepared bed, one target
+        key = (tuple(win), start)
+        if key not in twins_:
+            p = cal.build_problem(make, groups=TIED, window=win, start=start, bounds=bounds, **obs)
+            twins_[key] = twin(p, [math.log(KN_PP)])
+        return twins_[key]
     for name, (win, start) in check_windows.items():
         t0 = time.perf_counter()
-        prob = cal.build_problem(make, groups=TIED, window=win, start=start, bounds=bounds, **obs)
-        prob = twin(prob, [math.log(KN_PP)]).replace(theta0=np.asarray([math.log(0.7 * KN_PP)]))
+        prob = twin_on(win, start).replace(theta0=np.asarray([math.log(0.7 * KN_PP)]))
         for r in cal.gradient_check(prob, rel_steps=(1e-2, 1e-5)):
             rows.append(dict(r, case=name, horizon=win[1] - (start or 0.0), seeds=1))
         print(f"  {label} honesty {name}: {time.perf_counter() - t0:.1f} s "
               + ", ".join(f"h={r['h']:g} {r['rel_error']:.2e}" for r in rows[-2:]))
-    prob = twin(cal.build_problem(make, groups=TIED, window=window, start=window[0], bounds=bounds, **obs),
-                [math.log(KN_PP)])
+    prob = twin_on(window, window[0])
     out = {"honesty": rows, "fits": fits, "window": list(window)}
     if landscape is not None:
         f = cal.loss_fn(prob)
