@@ -19,7 +19,7 @@ them (``--resume`` continues a killed sweep). Then every results file in the fol
   findings checked against ours.
 
 ``--quick`` uses a 0.1 m wide, 0.15 m high silo (outlet 0.02 m) with 40 particles at 15°
-and 45°, 20 and 60 ml/s for 0.8 s, the fast variant for the sweep and one verbatim case beside it: it
+and 45°, 30 and 60 ml/s for 0.7 s, the fast variant for the sweep and one verbatim case beside it: it
 exercises everything in about a minute; its numbers are not the thesis's.
 """
 from __future__ import annotations
@@ -262,8 +262,8 @@ def main(argv=None):
     geometry = {}
     if args.quick:
         geometry = QUICK
-        args.n, args.t_end, args.every = 40, 0.8, 0.02
-        args.rates = [20.0, 60.0]
+        args.n, args.t_end, args.every = 40, 0.7, 0.02
+        args.rates = [30.0, 60.0]
         args.angles = [15.0, 45.0]  # two angles suffice to check the trend (the suite's time)
         args.variants = ["verbatim", "fast"]
         args.force = True

@@ -14,15 +14,15 @@ def test_fill_angle_rate_quick(tmp_path):
     for f in ("fig4_9_fast.png", "fig4_9_verbatim.png", "variants_a45_q60.png", "summary.md", "summary.json"):
         assert (out / f).stat().st_size > 0, f
     figs = {p.name for p in (out / "figures").glob("*.png")}
-    for v, a, q in [("fast", 15, 20), ("fast", 45, 60), ("verbatim", 45, 60)]:
+    for v, a, q in [("fast", 15, 30), ("fast", 45, 60), ("verbatim", 45, 60)]:
         assert f"{v}_a{a}_q{q}_fill_pattern.png" in figs and f"{v}_a{a}_q{q}_fill_pressure.png" in figs
     s = json.loads((out / "summary.json").read_text())
     assert len(s["cases"]) == 5 and s["variant_effect"]
     for c in s["cases"]:
         assert c["inserted"] == 40 and c["refused_ml"] == 0
         assert c["mean_hopper_pressure_Pa"] > 0 and c["mean_gate_pressure_Pa"] > 0
-    # where the bed is at rest by the end, the walls carry its weight; at 20 ml/s the last
-    # discs land ~0.25 s before the end and one may still roll (its force is then not static)
+    # where the bed is at rest by the end, the walls carry its weight; at 30 ml/s the last
+    # discs land ~0.3 s before the end and the bed still moves (its force is then not static)
     rest = [c for c in s["cases"] if c["balance_final"]["kinetic_energy_J"] < 1e-9]
     assert len(rest) >= 3, [c["balance_final"] for c in s["cases"]]
     for c in rest:
