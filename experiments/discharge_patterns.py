@@ -23,8 +23,9 @@ Then, over every results file in the folder:
   zone fractions, arch report, run times; the thesis's findings checked against ours.
 
 ``--quick`` runs a 0.1 m wide, 0.3 m high silo of 150 discs for 0.25 s at 30° and 60°
-(D = 0.03 m), its arch case at 15° with D = 0.01 m (under two diameters) and one constant
-mass-flow run; its numbers are not the thesis's.
+(D = 0.03 m), its arch case at 15° with D = 0.01 m (under two diameters) and constant
+mass-flow at 30° and 60° (so ``discharge_pressure --quick`` runs nothing new); its numbers
+are not the thesis's.
 """
 from __future__ import annotations
 
@@ -150,7 +151,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     geometry, outdir = C.setup_args(args)
     if args.quick:
-        args.angles, args.constant_angles, args.outlet, args.arch_outlet = [30.0, 60.0], [30.0], 0.03, 0.01
+        # constant mass-flow at both angles: discharge_pressure's quick cases, which it then reuses
+        args.angles, args.constant_angles, args.outlet, args.arch_outlet = [30.0, 60.0], [30.0, 60.0], 0.03, 0.01
     if not args.analyse_only:
         cases = [("varied", a, args.outlet) for a in args.angles]
         cases += [] if args.no_arch else [("varied", 15.0, args.arch_outlet)]
