@@ -738,9 +738,12 @@ def prepare(setup, start: float):
                                f"(e.g. {k * every:g})")
     from .inlet import InletBlocked
 
+    # one sample over the whole way (nothing is kept, and the window's rollout clears the wall
+    # sensors at each of its samples): one compile, where sample-sized chunks end in a
+    # shorter last chunk that compiles again; the steps are the same either way
     try:
-        res = runner.run(setup.scene, setup.params, setup.state, k * every, sample_every=every, progress=False,
-                         keep_samples=False, log=None)
+        res = runner.run(setup.scene, setup.params, setup.state, k * every, sample_every=k * every - float(setup.state.time),
+                         progress=False, keep_samples=False, log=None)
     except (runner.SimulationUnstable, InletBlocked) as e:
         raise CalibrationError(f"the run up to start = {start} s did not go through: {e}") from None
     return dataclasses.replace(setup, state=res.state)
