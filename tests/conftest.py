@@ -3,11 +3,14 @@ import os
 from pathlib import Path
 
 # One persistent XLA compilation cache for the whole run: the pytest-xdist workers and the
-# notebook kernels (which inherit this environment) compile many of the same scenes, and
-# each would otherwise compile them again. Set before jax is imported.
+# notebook kernels and subprocesses (which inherit this environment) compile many of the
+# same scenes, and each would otherwise compile them again. Every compile is kept, not only
+# those over JAX's 1 s default: each process also compiles about a thousand small eager
+# operations (50 ms each) that the others have already compiled (measured on six modules:
+# 1,113 entries, 8 MB, CPU time -5 %). Set before jax is imported.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import importlib.util  # noqa: E402
 import sys  # noqa: E402

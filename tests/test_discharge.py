@@ -117,6 +117,31 @@ def test_bed_is_cached_and_banded(runs):
     assert s.bed_report["settled"] and s.bed_report["rms_speed"] < bed.V_SETTLE
 
 
+def test_a_discharge_sweep_equals_its_single_runs(runs):
+    """Both modes of the wide outlet as one batch (``silojax.sweep``, the bed loaded from the
+    cache both single runs used): over the first 0.1 s, while 24 discs leave (and, constant,
+    come back at the top, so the cases differ and the batch-wide rebuild is taken for both),
+    each case's samples equal its single run to 1e-10. Not longer: a rebuild taken for the
+    other case reorders the contact sums, and that round-off, 2e-10 m by 0.15 s, then grows
+    as the flow's chaos does."""
+    from silojax import sweep
+
+    tmp = runs["tmp"]
+    setups = [_setup(tmp, 0.04, mode, t_end=0.1) for mode in ("varied", "constant")]
+    b, until = sweep.prepare(setups, [{"mode": "varied"}, {"mode": "constant"}], progress=False, log=None)
+    res = sweep.run(b, tmp / "sweep", until=until, record_start=True, progress=False, log=None)
+    got = [io.read_results(c.path) for c in res.cases]
+    for d, name in zip(got, ("wide", "constant")):
+        want = runs[name][2]
+        k = len(d["time"])
+        assert k == 3 and np.array_equal(d["time"], want["time"][:k])
+        for key in ("particles/position", "particles/velocity", "walls/pressure", "outlet/removed"):
+            np.testing.assert_allclose(d[key], want[key][:k], rtol=0, atol=1e-10 * max(1.0, np.abs(want[key]).max()),
+                                       err_msg=f"{name} {key}")
+    assert got[0]["outlet/removed"][-1] > 0 and got[1]["outlet/reentered"][-1] > 0
+    assert np.abs(got[0]["particles/position"][-1] - got[1]["particles/position"][-1]).max() > 1e-3
+
+
 def test_bad_input_is_named(tmp):
     with pytest.raises(ValueError, match="mode = 'sideways'"):
         presets.silo_discharge(30.0, "sideways", bed_cache=tmp)
