@@ -224,7 +224,8 @@ def fill_scene(count: int, width: float, height: float, rate: float, t_end: floa
     }
 
 
-def silo_twin(label: str, make, obs: dict, window, check_windows, starts, steps, landscape=None) -> dict:
+def silo_twin(label: str, make, obs: dict, window, check_windows, starts, steps, landscape=None,
+              rel_steps=(1e-2, 1e-5)) -> dict:
     """Tied k_n on a silo's walls (``obs``: observable keywords): the gradient against central
     differences on ``check_windows`` (name -> (window, start)), the loss along k_n at
     ``landscape`` × k* (optional), and twin fits from ``starts`` × k* on ``window``, truncated
@@ -241,10 +242,10 @@ def silo_twin(label: str, make, obs: dict, window, check_windows, starts, steps,
     for name, (win, start) in check_windows.items():
         t0 = time.perf_counter()
         prob = twin_on(win, start).replace(theta0=np.asarray([math.log(0.7 * KN_PP)]))
-        for r in cal.gradient_check(prob, rel_steps=(1e-2, 1e-5)):
+        for r in cal.gradient_check(prob, rel_steps=rel_steps):
             rows.append(dict(r, case=name, horizon=win[1] - (start or 0.0), seeds=1))
         print(f"  {label} honesty {name}: {time.perf_counter() - t0:.1f} s "
-              + ", ".join(f"h={r['h']:g} {r['rel_error']:.2e}" for r in rows[-2:]))
+              + ", ".join(f"h={r['h']:g} {r['rel_error']:.2e}" for r in rows[-len(rel_steps):]))
     prob = twin_on(window, window[0])
     out = {"honesty": rows, "fits": fits, "window": list(window)}
     if landscape is not None:
@@ -260,11 +261,12 @@ def silo_twin(label: str, make, obs: dict, window, check_windows, starts, steps,
     return out
 
 
-def fill_twin(raw: dict, window, starts, steps, check_windows):
+def fill_twin(raw: dict, window, starts, steps, check_windows, rel_steps=(1e-2, 1e-5)):
     """Hopper walls and gate (``cd-profile``) of a filling silo: the gradient through the whole
     fill and through a truncated window, and twin fits (``silo_twin``)."""
     make = cal.scene_factory(raw, Path("."), source="calibration fill")
-    out = silo_twin("fill", make, {"observable": "cd-profile"}, window, check_windows, starts, steps)
+    out = silo_twin("fill", make, {"observable": "cd-profile"}, window, check_windows, starts, steps,
+                    rel_steps=rel_steps)
     return dict(out, count=raw["inlet"]["count"])
 
 
@@ -530,7 +532,9 @@ def main(argv=None):
         identifiability_figure(out, summary["identifiability"])
     if "fill" in parts:
         print("a filling silo")
-        summary["fill"] = fill_twin(fill, fill_win, (0.5, 2.0) if not a.quick else (2.0,), 20, fill_checks)
+        # quick: the small step only (the test's; the larger one costs two more 0.5 s fills)
+        summary["fill"] = fill_twin(fill, fill_win, (0.5, 2.0) if not a.quick else (2.0,), 20, fill_checks,
+                                    rel_steps=(1e-2, 1e-5) if not a.quick else (1e-5,))
     if "discharge" in parts:
         print("a discharge")
         dn, dwin = (150, (0.2, 0.24)) if a.quick else (600, (0.4, 0.44))
