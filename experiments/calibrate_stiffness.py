@@ -475,7 +475,9 @@ def main(argv=None):
     touch = 0.004  # s: the lowest discs reach the floor (the release windows start there)
     if a.quick:
         count, width, every, settle, t_end = 40, 0.04, 0.0005, 0.15, 0.3
-        cases = {"release 30 ms": ((touch, touch + 0.03), None, (1,)),
+        # the release window's rollout starts at touch: no disc touches anything before, so that
+        # state does not depend on k, and its program (60 samples) is the settled 30 ms one's
+        cases = {"release 30 ms": ((touch, touch + 0.03), touch, (1,)),
                  "settled 3 ms": ((settle, settle + 0.003), settle, (1,)),
                  "settled 30 ms": ((settle, settle + 0.03), settle, (1, 2))}
         steps, factors = (1e-2, 1e-5), np.geomspace(1 / 3, 3, 3)
