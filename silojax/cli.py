@@ -320,7 +320,7 @@ def cmd_sweep(args) -> int:
     say(f"{len(values)} cases of {b.scene.n} particles in one batch; dt = {r['dt']:.4g} s "
         f"(stable up to {r['dt_stable']:.4g} s for case {b.names[0]}; every case is checked)")
     try:
-        res = sw.run(b, out, chunk_steps=getattr(setups[0], "options", {}).get("chunk_steps", 2000),
+        res = sw.run(b, out, chunk_steps=(getattr(setups[0], "options", None) or {}).get("chunk_steps", 2000),
                      progress=not (args.no_progress or args.quiet), until=until, resume=args.resume,
                      devices=args.devices or 1, record_start=until is not None, log=say)
     except KeyboardInterrupt:

@@ -257,6 +257,7 @@ class DischargeSetup(PresetSetup):
     arch_window: float = 1.0
     bed_state: object = None
     bed_report: dict | None = None
+    options: dict | None = None  # a scene file's [output] options (chunk_steps, particles, checkpoint)
 
     def make_bed(self, progress: bool = True, log=print):
         """The settled, colour-banded bed at t = 0 (from the cache when it is there)."""
@@ -265,7 +266,13 @@ class DischargeSetup(PresetSetup):
         from . import bed, runner
 
         path = Path(self.bed_path)
-        if path.exists():
+        if self.settle_time == 0:  # a scene file's bed as given (e.g. read from a settled run)
+            st = self.state
+            self.bed_report = {"t_settle": 0.0, "rms_speed": bed.rms_speed(st), "settled": False,
+                               "wall_time_s": 0.0, "steps": 0}
+            if self.bed_config["band"] > 0:
+                st = st.replace(layer=jnp.asarray(bed.colour_bands(st.position, st.active, self.bed_config["band"])))
+        elif path.exists():
             st, meta = bed.load(path, self.state)
             self.bed_report = meta["bed"]["settle"]
             if log:
@@ -276,7 +283,8 @@ class DischargeSetup(PresetSetup):
                     f"(at most {self.settle_time:g} s), to be cached in {path}")
             st, rep = bed.settle(self.scene, self.params_closed, self.state, t_max=self.settle_time,
                                  progress=progress, log=log, sample_every=self.sample_every)
-            st = st.replace(layer=jnp.asarray(bed.colour_bands(st.position, st.active, self.bed_config["band"])))
+            if self.bed_config["band"] > 0:  # (0: a scene file's own layers)
+                st = st.replace(layer=jnp.asarray(bed.colour_bands(st.position, st.active, self.bed_config["band"])))
             top = float(np.max(np.where(np.asarray(st.active), np.asarray(st.position[:, 1] + st.radius), -np.inf)))
             rep["bed_top"] = top
             band_low = float(self.params.outlet.lower[1])
@@ -316,7 +324,8 @@ class DischargeSetup(PresetSetup):
         from . import runner
 
         st = self.make_bed(progress=kw.get("progress", True), log=kw.get("log", print))
-        kw.setdefault("chunk_steps", 2000)
+        for k, v in (self.options or {"chunk_steps": 2000}).items():
+            kw.setdefault(k, v)
         kw.setdefault("until", self.until())
         kw.setdefault("record_start", True)
         return runner.run(self.scene, self.params, st, self.t_end, sample_every=self.sample_every,

@@ -73,11 +73,16 @@ _INLET = {"rate": ("num0", 0.0, INF, None), "lower": ("vec2", -INF, INF, None),
           "fraction": ("any", None, None, None), "density": ("num", 0.0, INF, None),
           "seed": ("int", 0, 2**31, 0), "blocked": ("str", ("throttle", "stop"), None, "throttle"),
           "interval": ("num", 0.0, INF, 1e-4), "tries": ("int", 1, 1000, 8)}
+_OUTLET = {"mode": ("str", ("varied", "constant"), None, "varied"),
+           "depth": ("num", 0.0, INF, None), "reentry_height": ("num", 0.0, INF, 0.05),
+           "settle": ("num0", 0.0, INF, 3.0), "bands": ("num0", 0.0, INF, 0.05),
+           "arch_window": ("num0", 0.0, INF, 1.0), "interval": ("num", 0.0, INF, 1e-4),
+           "tries": ("int", 1, 1000, 4), "bed_cache": ("path", None, None, "results/beds")}
 _AIR = {"inflow": ("num", 0.0, INF, 0.1092), "density": ("num", 0.0, INF, 1.184),
         "viscosity": ("num", 0.0, INF, 1.965e-5), "field": ("str", ("stokes", "navier-stokes"), None, "stokes"),
         "h": ("num", 0.0, INF, 0.02), "grid": ("num", 0.0, INF, 0.005)}
 _TOP = {"scene", "contact", "wall_contact", "walls", "silo", "particles", "particles_file", "particle_blocks",
-        "neighbors", "output", "inlet", "air"}
+        "neighbors", "output", "inlet", "outlet", "air"}
 
 
 def size_mix_config(key: str, c: dict):
@@ -328,6 +333,8 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
     if "silo" in raw:
         cfg["silo"] = silo_walls_config(_check("silo", raw["silo"], _SILO))
         cfg["walls"] += cfg["silo"]["walls"]
+    if "outlet" in raw:
+        cfg["outlet"] = _outlet_config(_check("outlet", raw["outlet"], _OUTLET), cfg.get("silo"), "inlet" in raw)
     if "air" in raw:
         if "silo" not in raw:
             raise SceneError("[air] needs a [silo]: the air field is computed in the silo's geometry")
@@ -382,6 +389,47 @@ def _inlet_config(c: dict) -> dict:
     return dict(c, radius=[float(r) for r in radii], fraction=[float(f) for f in frac])
 
 
+def _outlet_config(c: dict, silo_cfg: dict | None, has_inlet: bool) -> dict:
+    """``[outlet]``: a discharge of the ``[silo]``. The bed (the listed particles) settles
+    with the gate closed for up to ``settle`` s (0: it starts as given), is coloured in
+    horizontal bands ``bands`` m high (0: the particles' own layers) and cached in
+    ``bed_cache``; at t = 0 the gate opens. A disc whose centre falls ``depth`` m below the
+    outlet (default two largest diameters) has left; in ``constant`` mode it re-enters
+    through a band ``reentry_height`` m high across the top of the silo."""
+    if silo_cfg is None:
+        raise SceneError("[outlet] needs a [silo]: the outlet is the gap the silo's gate closes")
+    if not silo_cfg["gate"]:
+        raise SceneError("[outlet] opens the silo's gate at t = 0, after the bed has settled on it: "
+                         "remove silo.gate = false")
+    if has_inlet:
+        raise SceneError("a scene with both an [inlet] and an [outlet] is not supported: fill with [inlet], "
+                         "or discharge a bed with [outlet]")
+    if not c["reentry_height"] < silo_cfg["height"]:
+        raise SceneError(f"outlet.reentry_height = {c['reentry_height']!r} m: allowed (0, silo.height = "
+                         f"{silo_cfg['height']:g})")
+    return c
+
+
+def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
+    """(scene keywords, the outlet's (mode, y_cut, lower, upper), the gate's wall index) of an ``[outlet]``."""
+    from . import silo
+
+    oc, g = cfg["outlet"], cfg["silo"]
+    rmax = float(np.max(R))
+    try:
+        silo.check_discharge_outlet(g["width"], g["outlet"], 2 * rmax)
+    except silo.GeometryError as e:
+        raise SceneError(str(e)) from None
+    depth = 4.0 * rmax if oc["depth"] is None else oc["depth"]
+    y_cut = -depth
+    lower, upper = (0.0, g["height"] - oc["reentry_height"]), (g["width"], g["height"])
+    top = max(g["height"], float(np.max(pos[:n_active, 1] + R[:n_active])) if n_active else 0.0)
+    kw = dict(outlet_every=max(1, int(round(oc["interval"] / dt))), outlet_tries=oc["tries"],
+              domain=((0.0, y_cut - 4 * rmax), (g["width"], top)))
+    gate = [w["name"] for w in cfg["walls"]].index(silo.WALL_NAMES[2])
+    return kw, (oc["mode"], y_cut, lower, upper), gate
+
+
 def setup(cfg: dict) -> SceneSetup:
     """Scene, params and initial state from a normalised config (``parse``)."""
     from . import engine, inlet, stability
@@ -423,13 +471,14 @@ def setup(cfg: dict) -> SceneSetup:
         except inlet.InletError as e:
             raise SceneError(str(e)) from None
         cfg["inlet"]["estimate"] = band
+    outlet_kw, op, gate = _discharge(cfg, pos, R, n_active, dt) if "outlet" in cfg else ({}, None, None)
     scene, park = engine.make_scene(
         n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
         wall_bins=tuple(w["segments"] for w in walls), neighbor=nb["strategy"], skin=nb["skin"],
         capacity_multiplier=nb["capacity_multiplier"], integrator=sc["integrator"],
         limit_damping=sc["limit_damping"], cg_iterations=sc["cg_iterations"],
         max_overlap=sc["max_overlap"], thickness=sc["thickness"], dtype=sc["dtype"], air="air" in cfg,
-        **inlet_kw)
+        **inlet_kw, **outlet_kw)
     ip = None
     if ic is not None:
         from .model import real_dtype
@@ -446,7 +495,12 @@ def setup(cfg: dict) -> SceneSetup:
                                                 viscosity=a["viscosity"], kind=a["field"], h=a["h"],
                                                 grid=a["grid"])
         cfg["air"]["computed"] = info
-    params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip, air_field=air_field)
+    if op is not None:
+        from . import discharge
+        from .model import real_dtype
+
+        op = discharge.make_params(*op, dtype=real_dtype(scene))
+    params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip, op, air_field=air_field)
     active = np.arange(n) < n_active
     if "silo" in cfg:  # a closed silo: every particle starts inside its walls
         from . import silo
@@ -469,8 +523,39 @@ def setup(cfg: dict) -> SceneSetup:
         raise SceneError(str(e)) from None
     cfg = json.loads(json.dumps(cfg))
     cfg["scene"]["dt_used"] = dt
+    if op is not None:
+        return _discharge_setup(cfg, scene, params, state, gate, rep)
     return SceneSetup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg["output"],
                       cfg, rep)
+
+
+def _discharge_setup(cfg: dict, scene, params, state, gate: int, rep: dict):
+    """A scene file with an ``[outlet]`` as the discharge presets' ``DischargeSetup``: its
+    bed settled (gate closed: ``params_closed``) and cached, then discharged (gate open)."""
+    import jax.numpy as jnp
+
+    from . import bed, discharge, silo
+    from .presets import DischargeSetup
+
+    oc, g = cfg["outlet"], cfg["silo"]
+    g["hopper_height"] = float(silo.hopper_height(g["width"], g["angle"], g["outlet"]))
+    closed = params.replace(wall_on=jnp.ones(scene.n_walls, bool))
+    params = params.replace(wall_on=jnp.arange(scene.n_walls) != gate)
+    op = params.outlet
+    cfg["discharge"] = {"mode": oc["mode"], "y_cut": float(op.y_cut), "reentry_lower": [float(v) for v in op.lower],
+                        "reentry_upper": [float(v) for v in op.upper], "count": int(np.sum(np.asarray(state.active))),
+                        "arch_window": oc["arch_window"], "reentered_colour": discharge.REENTERED}
+    # everything that shapes the settled bed, and nothing that does not (the mode, t_end)
+    bed_config = {k: v for k, v in cfg.items() if k not in ("outlet", "discharge", "scene", "output")}
+    bed_config.update(scene={k: v for k, v in cfg["scene"].items() if k not in ("t_end", "name")},
+                      every=cfg["output"]["every"], settle=oc["settle"], band=oc["bands"],
+                      v_settle=bed.V_SETTLE)
+    name = cfg["scene"]["name"] if isinstance(cfg["scene"]["name"], str) else "scene"
+    path = Path(oc["bed_cache"]) / f"bed_{name}_{bed.key(bed_config)}.h5"
+    opts = {k: cfg["output"][k] for k in ("chunk_steps", "particles", "checkpoint")}
+    return DischargeSetup(scene, params, state, cfg["scene"]["t_end"], cfg["output"]["every"], cfg, rep, [],
+                          params_closed=closed, bed_path=str(path), bed_config=bed_config,
+                          settle_time=oc["settle"], arch_window=oc["arch_window"], options=opts)
 
 
 BUNDLED = Path(__file__).parent / "scenes"
