@@ -288,15 +288,27 @@ def cmd_sweep(args) -> int:
     from .scenefile import SceneError
 
     out = Path(args.output)
-    say = (lambda *a: None) if args.quiet else (lambda m: print(m, file=sys.stderr))  # noqa: E731
+    K, me = args.processes, args.process_id
+    if K < 1 or not 0 <= me < K:
+        raise SceneError(f"--processes {K} --process-id {me}: allowed --processes >= 1 and --process-id in "
+                         f"0 .. {max(K, 1) - 1}")
+    if (K > 1) != (args.coordinator is not None):
+        raise SceneError("--processes N (N >= 2) and --coordinator HOST:PORT go together: every process is "
+                         "given both, and its own --process-id")
+    who = f"process {me} of {K}: " if K > 1 else ""
+    say = (lambda *a: None) if args.quiet else (lambda m: print(who + m, file=sys.stderr))  # noqa: E731
     given = {k: getattr(args, k) for k in PRESET_OPTIONS if getattr(args, k, None) is not None}
-    ck = out / sw.CHECKPOINT
+    ck = out / sw.process_checkpoint(me, K)
     if args.resume:
         if not ck.exists():
             raise SceneError(f"--resume: no sweep checkpoint at {ck}; run without --resume to start from t = 0")
     elif out.exists() and any(out.iterdir()) and not args.overwrite:  # before any bed is settled
         raise SceneError(f"{out} is not empty (an earlier sweep, perhaps a stopped one): continue it with "
                          "--resume, or start again with --overwrite")
+    if K > 1:
+        if not args.resume and out.exists() and me == 0:
+            shutil.rmtree(out)  # --overwrite (checked above), before any process writes
+        sw.join(args.coordinator, K, me)  # every process has checked the folder once this returns
     if args.scene in presets.PRESETS:
         _check_preset_options(args.scene, given, args)
         rename = {"every": "sample_every"}
@@ -313,16 +325,29 @@ def cmd_sweep(args) -> int:
         if args.zip:
             raise SceneError("--zip is for preset options; a scene file sets zip = true in its [sweep] table")
         setups, values = sw.scene_file_cases(path, args.set or ())
-    b, until = sw.prepare(setups, values, progress=not (args.no_progress or args.quiet), log=say)
-    if not args.resume and out.exists():
+    mine = sw.process_cases(len(values), K, me)
+    b, until = sw.prepare([setups[i] for i in mine], [values[i] for i in mine],
+                          progress=not (args.no_progress or args.quiet), log=say)
+    if K == 1 and not args.resume and out.exists():
         shutil.rmtree(out)  # --overwrite (checked above)
-    r = setups[0].report
-    say(f"{len(values)} cases of {b.scene.n} particles in one batch; dt = {r['dt']:.4g} s "
-        f"(stable up to {r['dt_stable']:.4g} s for case {b.names[0]}; every case is checked)")
+    r = setups[mine[0]].report
+    say(f"{len(mine)} cases of {b.scene.n} particles in one batch" + (f" ({len(values)} in the sweep)" if K > 1 else "")
+        + f"; dt = {r['dt']:.4g} s (stable up to {r['dt_stable']:.4g} s for case {b.names[0]}; every case is checked)")
     try:
         res = sw.run(b, out, chunk_steps=(getattr(setups[0], "options", None) or {}).get("chunk_steps", 2000),
                      progress=not (args.no_progress or args.quiet), until=until, resume=args.resume,
-                     devices=args.devices or 1, record_start=until is not None, log=say)
+                     devices=args.devices or 1, record_start=until is not None, log=say, checkpoint=ck)
+        if K > 1:
+            import jax
+
+            sw.write_process_report(out, me, K, res)
+            say("done; waiting for the other processes")
+            jax.distributed.shutdown()  # returns once every process has written its report
+            if me != 0:
+                for c in res.cases:
+                    print(f"{c.name}: {c.status}" + (f" ({c.reason})" if c.reason else ""))
+                return 3 if any(c.status == "failed" for c in res.cases) else 0
+            res = sw.read_process_reports(out, K)
     except KeyboardInterrupt:
         print(f"\ninterrupted; the cases' results so far are in {out}; continue with: "
               f"silojax sweep {' '.join(sys.argv[2:]) if sys.argv[1:2] == ['sweep'] else args.scene + ' ...'} --resume",
@@ -338,7 +363,7 @@ def cmd_sweep(args) -> int:
         figures.append(compare_cd(paths, out / "compare_cd.png"))
     except ValueError as e:  # not a silo, or a case without samples
         say(f"note: no compare_cd.png ({e})")
-    figures.append(sweep_pressure(paths, out / "pressure.png", labels=list(b.names)))
+    figures.append(sweep_pressure(paths, out / "pressure.png", labels=[c.name for c in res.cases]))
     failed = [c for c in res.cases if c.status == "failed"]
     for c in res.cases:
         print(f"{c.name}: {c.status}" + (f" ({c.reason})" if c.reason else ""))
@@ -398,6 +423,12 @@ def main(argv=None) -> int:
     p.add_argument("--zip", action="store_true", help="pair the options' i-th values instead of every combination")
     p.add_argument("--devices", type=int, default=None,
                    help="split the cases over N CPU devices (jax.sharding; default 1: one vmapped batch)")
+    p.add_argument("--processes", type=int, default=1, metavar="K",
+                   help="run the sweep as K processes (jax.distributed; e.g. one per node), each its own share "
+                        "of the cases; process 0 writes the summary once all are done")
+    p.add_argument("--process-id", dest="process_id", type=int, default=0, metavar="I",
+                   help="this process's index, 0 .. K-1")
+    p.add_argument("--coordinator", metavar="HOST:PORT", help="where process 0 listens (with --processes)")
     p.add_argument("-o", "--output", required=True, help="output folder: <case>.h5, summary.csv/.md, figures")
     p.add_argument("--resume", action="store_true", help="continue a stopped sweep from its checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier sweep in the folder")

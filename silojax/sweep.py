@@ -230,7 +230,7 @@ def shard(b: Batch, devices: int):
     multiple of ``devices`` and a function that puts a stacked pytree on the devices, its
     case axis split over them (``NamedSharding`` over a one-axis mesh ``case``)."""
     size = len(b.names)
-    have = jax.devices()
+    have = jax.local_devices()  # (with jax.distributed, jax.devices() holds every process's)
     if devices > len(have):
         raise SweepError(f"devices = {devices}: JAX sees {len(have)} ({have[0].platform}); on CPU, "
                          "silojax.configure(cpu_devices=N) (silojax sweep --devices N) before JAX starts")
@@ -397,6 +397,76 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
         io.set_attrs(r.path, sweep_status=r.status, sweep_reason=r.reason)
     _save(ck, b, sb, res, written, pad)
     out.state = jax.tree.map(lambda x: x[:size], sb) if pad else sb
+    return out
+
+
+# --------------------------------------------------------------------------- processes
+def join(coordinator: str, processes: int, process_id: int, *, timeout: float = 300.0) -> None:
+    """Join a sweep run by ``processes`` processes (``jax.distributed.initialize``); call
+    before JAX makes its first array. Every process waits here until all have joined (up to
+    ``timeout`` s), so the output folder is checked by each before any writes to it. The
+    processes exchange no arrays: each runs its own cases (``process_cases``) on its own
+    devices, and ``jax.distributed.shutdown`` at the end waits for all of them."""
+    if not isinstance(coordinator, str) or not re.fullmatch(r"[^:\s]+:\d+", coordinator):
+        raise SweepError(f"coordinator = {coordinator!r}: expected HOST:PORT, e.g. localhost:8476 (the host "
+                         "of process 0, where the coordinator listens)")
+    if not (isinstance(processes, int) and processes >= 2):
+        raise SweepError(f"processes = {processes!r}: allowed integers >= 2 (1 needs no coordinator)")
+    if not (isinstance(process_id, int) and 0 <= process_id < processes):
+        raise SweepError(f"process_id = {process_id!r}: allowed 0 .. {processes - 1} for {processes} processes")
+    # a process that finishes its cases early waits for the others in shutdown; a sweep's
+    # slices may differ by hours, so that wait is not bounded here
+    jax.distributed.initialize(coordinator, processes, process_id, initialization_timeout=int(timeout),
+                               shutdown_timeout_seconds=30 * 24 * 3600)
+
+
+def process_cases(n_cases: int, processes: int, process_id: int) -> list[int]:
+    """The cases (indices) process ``process_id`` of ``processes`` runs: contiguous blocks
+    whose sizes differ by at most one, the first ``n_cases % processes`` one larger."""
+    if processes > n_cases:
+        raise SweepError(f"{processes} processes for {n_cases} cases: at most one process per case")
+    q, r = divmod(n_cases, processes)
+    start = process_id * q + min(process_id, r)
+    return list(range(start, start + q + (process_id < r)))
+
+
+def process_checkpoint(process_id: int, processes: int) -> str:
+    return CHECKPOINT if processes == 1 else f"sweep.checkpoint.p{process_id}of{processes}.npz"
+
+
+def _report_path(out_dir, process_id: int, processes: int) -> Path:
+    return Path(out_dir) / f"process-{process_id}of{processes}.json"
+
+
+def write_process_report(out_dir, process_id: int, processes: int, res: SweepResult) -> Path:
+    """What one process of a multi-process sweep ran: its cases' outcomes and its counts."""
+    path = _report_path(out_dir, process_id, processes)
+    rep = {"cases": [dataclasses.asdict(c) for c in res.cases], "wall_time": res.wall_time, "steps": res.steps,
+           "particle_steps": res.particle_steps, "devices": len(jax.local_devices())}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(rep))
+    tmp.replace(path)
+    return path
+
+
+def read_process_reports(out_dir, processes: int) -> SweepResult:
+    """Every process's cases, in the sweep's order, as one SweepResult (state None; wall
+    time the longest process's, steps and particle-steps summed); SweepError naming the
+    processes whose report is missing."""
+    reps, missing = [], []
+    for i in range(processes):
+        p = _report_path(out_dir, i, processes)
+        if not p.exists():
+            missing.append(i)
+        else:
+            reps.append(json.loads(p.read_text()))
+    if missing:
+        raise SweepError(f"no report from process(es) {missing} in {out_dir}: they did not finish "
+                         "(their case files hold what they ran; --resume continues them)")
+    out = SweepResult([CaseResult(**c) for r in reps for c in r["cases"]], None)
+    out.wall_time = max(r["wall_time"] for r in reps)
+    out.steps = max(r["steps"] for r in reps)
+    out.particle_steps = sum(r["particle_steps"] for r in reps)
     return out
 
 

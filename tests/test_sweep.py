@@ -243,3 +243,56 @@ def test_sharded_over_two_cpu_devices_equals_one_batch(tmp_path):
     r = json.loads(done.stdout.strip().splitlines()[-1])
     assert r["devices"] == 2 and r["cases"] == 3
     assert r["max_diff"] < 1e-10 and r["spread"] > 1e-6, r
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_with_jax_distributed(tmp_path):
+    """`silojax sweep --processes 2` on localhost (jax.distributed, CPU): each process runs
+    one of the two cases and writes its file; process 0 writes the summary once both are
+    done. Every case equals the one-process sweep's to 1e-10."""
+    import subprocess
+    import sys
+
+    path = scene_file(tmp_path)
+    setups, values = sw.scene_file_cases(path)
+    one = sw.run(sw.batch(setups, values), tmp_path / "one", progress=False, log=None)
+    out, port = tmp_path / "two", _free_port()
+    cmd = [sys.executable, "-m", "silojax.cli", "sweep", str(path), "-o", str(out), "--no-progress",
+           "--processes", "2", "--coordinator", f"localhost:{port}", "--process-id"]
+    procs = [subprocess.Popen(cmd + [str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in (0, 1)]
+    done = [p.communicate(timeout=300) for p in procs]
+    for p, (_o, e) in zip(procs, done):
+        assert p.returncode == 0, e[-3000:]
+    assert "process 1 of 2: 1 cases" in done[1][1] and "(2 in the sweep)" in done[1][1]
+    assert "wrote 2 case files" in done[0][0]  # process 0 summarises every process's cases
+    rows = (out / "summary.csv").read_text().splitlines()
+    assert len(rows) == 3 and all(",done," in r for r in rows[1:])
+    assert sorted(p.name for p in out.glob("process-*.json")) == ["process-0of2.json", "process-1of2.json"]
+    for c in one.cases:
+        got, want = io.read_results(out / f"{c.name}.h5"), io.read_results(c.path)
+        assert len(got["time"]) == 10
+        for key in ("particles/position", "particles/velocity", "walls/pressure"):
+            np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-10 * max(1.0, np.abs(want[key]).max()),
+                                       err_msg=f"{c.name} {key}")
+
+
+def test_process_cases_and_bad_process_options(tmp_path, capsys):
+    assert [sw.process_cases(5, 2, i) for i in (0, 1)] == [[0, 1, 2], [3, 4]]
+    assert [sw.process_cases(4, 3, i) for i in range(3)] == [[0, 1], [2], [3]]
+    with pytest.raises(sw.SweepError, match="3 processes for 2 cases"):
+        sw.process_cases(2, 3, 0)
+    with pytest.raises(sw.SweepError, match="expected HOST:PORT"):
+        sw.join("localhost", 2, 0)
+    path = scene_file(tmp_path)
+    for extra, match in [(["--processes", "2"], "go together"), (["--coordinator", "localhost:1"], "go together"),
+                         (["--processes", "2", "--process-id", "2", "--coordinator", "localhost:1"], "--process-id in 0 .. 1")]:
+        assert cli.main(["sweep", str(path), "-o", str(tmp_path / "x"), "-q"] + extra) == 2
+        assert match in capsys.readouterr().err
