@@ -65,13 +65,14 @@ class InletParams:
 
 @pytree_dataclass
 class InletState:
-    next: jnp.ndarray  # int32, the slot the inlet inserts next (== N when the queue is empty)
+    next: jnp.ndarray  # int32, the slot the inlet inserts next (== end when the queue is empty)
     owed: jnp.ndarray  # m³ accrued and not yet inserted
     key: jnp.ndarray  # uint32[2] random key
     inserted: jnp.ndarray  # int32 count
     inserted_volume: jnp.ndarray  # m³
     refused_volume: jnp.ndarray  # m³ the inlet could not place (band crowded)
     failed_attempts: jnp.ndarray  # int32 attempts that hit a particle or a wall
+    end: jnp.ndarray  # int32, the slot after the last queued one (N, unless a sweep padded the table)
 
 
 ML = 1e-6  # m³ in one ml: inlet rates are given in ml/s of solid (the thesis's unit)
@@ -107,7 +108,8 @@ def init_state(active, seed: int = 0, dtype=jnp.float64) -> InletState:
                          f"slot {nxt} is inactive but slot {nxt + int(np.argmax(act[nxt:]))} is active")
     z = jnp.zeros((), dtype)
     i0 = jnp.zeros((), jnp.int32)
-    return InletState(jnp.asarray(nxt, jnp.int32), z, jax.random.PRNGKey(seed), i0, z, z, i0)
+    return InletState(jnp.asarray(nxt, jnp.int32), z, jax.random.PRNGKey(seed), i0, z, z, i0,
+                      jnp.asarray(len(act), jnp.int32))
 
 
 def due(scene, st):
@@ -169,7 +171,7 @@ def insert(scene, params, st):
     n = scene.n
     dtb = scene.inlet_every * scene.dt
     t = st.time
-    open_ = (t >= ip.t_start) & (t < ip.t_stop) & (ins.next < n)
+    open_ = (t >= ip.t_start) & (t < ip.t_stop) & (ins.next < ins.end)
     owed = ins.owed + jnp.where(open_, ip.rate * dtb, 0.0)
     key, sub = jax.random.split(ins.key)
     draws = jax.random.uniform(sub, (scene.inlet_tries, 2), dtype=st.radius.dtype)
@@ -181,7 +183,7 @@ def insert(scene, params, st):
         integ, active, owed, nxt, count, vol_in, failed = c
         k = jnp.minimum(nxt, n - 1)
         r = R[k]
-        want = (nxt < n) & (owed >= vol_all[k])
+        want = (nxt < ins.end) & (owed >= vol_all[k])
         cand = band_point(ip.lower, ip.upper, r, draws[j])
         ok = want & is_free(params, integ.q[:, :2], active, R, cand, r)
         integ = place(scene, st.mass, g, integ, k, cand, ip.velocity, ok)
@@ -196,7 +198,7 @@ def insert(scene, params, st):
     refused = jnp.maximum(owed - cap, 0.0)
     owed = jnp.minimum(owed, cap)
     ins = InletState(nxt.astype(jnp.int32), owed, key, count.astype(jnp.int32), vol_in,
-                     ins.refused_volume + refused, failed.astype(jnp.int32))
+                     ins.refused_volume + refused, failed.astype(jnp.int32), ins.end)
     return st.replace(integ=integ, active=active, inlet=ins)
 
 

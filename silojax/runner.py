@@ -351,6 +351,21 @@ def _with_list(scene: Scene, st: State, nb) -> State:
     return st.replace(nbrs=nb, nbr_idx=nb.idx, hist_pp=hist, ref_pos=st.position)
 
 
+def remade_neighbor_list(scene: Scene, st: State, slots: int = 0, cell_capacity: int = 0) -> State:
+    """``st`` with a neighbour list made anew for ``scene`` at its positions, with at least
+    ``slots`` slots (and cell capacity), every spring carried to its new slot. ``st.nbr_idx``
+    must mark empty slots with ``scene.n``."""
+    if scene.neighbor != "cell-list":
+        idx = jnp.asarray(neighbors.all_pairs_idx(scene.n))
+        return st.replace(nbrs=None, nbr_idx=idx, ref_pos=st.position,
+                          hist_pp=neighbors.remap_history(st.nbr_idx, st.hist_pp, idx, scene.n))
+    nfn, pos = _list_at(scene, st)
+    nb = neighbors.allocate(nfn, pos, 0, cell_capacity)
+    if nb.idx.shape[1] < slots:
+        nb = neighbors.allocate(nfn, pos, slots - nb.idx.shape[1], cell_capacity)
+    return _with_list(scene, st, nb)
+
+
 def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> State:
     """``st`` with its cell list re-allocated at its positions with the slots they need now
     (jax-md's allocate: the fullest row × ``capacity_multiplier``), the springs carried to
@@ -371,6 +386,74 @@ def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> S
     if nb.idx.shape[1] > shrink_below * st.nbr_idx.shape[1]:
         return st
     return _with_list(scene, st, nb)
+
+
+# --------------------------------------------------------------------------- a fill's active prefix
+PREFIX_MIN = 256  # slots: the smallest prefix a fill's chunk runs on
+
+
+def prefix_slots(scene: Scene, params: Params, st: State, steps: int) -> int | None:
+    """The particle slots a fill's chunk of ``steps`` steps needs, or None for all of them.
+
+    An inlet inserts its queue in slot order, so during a fill only slots below
+    ``inlet.next`` are active and every slot above is parked, touching nothing. A chunk can
+    insert at most (owed + Q Δt_b × blocks) / v_min discs (each takes its volume from what is
+    owed, and owed starts below twice the largest disc's), so it runs on the first P slots,
+    P a power of two (at least ``PREFIX_MIN``) above ``next`` plus that bound. The slots are
+    independent, so the prefix's trajectory is the full table's bit for bit; only sums over
+    particles (energies, wall sensors) may differ in the last bit. A cell-list scene only (an
+    all-pairs table lists every slot in every row), and only when P is at most half the table.
+    """
+    if not scene.has_inlet or scene.neighbor != "cell-list" or scene.n < 2 * PREFIX_MIN:
+        return None
+    ins, ip = st.inlet, params.inlet
+    nxt, end = int(ins.next), int(ins.end)
+    if nxt < end:
+        vol = np.asarray(inlet.particle_volume(scene, st.radius[nxt:end]))
+        blocks = -(-steps // scene.inlet_every) + 1
+        accrued = float(ins.owed) + float(ip.rate) * blocks * scene.inlet_every * scene.dt
+        nxt = min(end, nxt + int(math.ceil(accrued / float(vol.min()))) + 1)
+    p = max(PREFIX_MIN, 1 << max(0, nxt - 1).bit_length())
+    return p if 2 * p <= scene.n else None
+
+
+_PER_PARTICLE = ("radius", "mass", "inertia", "species", "layer", "active", "park", "ref_pos", "hist_pp",
+                 "hist_pw")
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def take_prefix(st: State, p: int) -> State:
+    """The first ``p`` slots of ``st`` (``prefix_slots``): empty neighbour slots marked ``p``."""
+    nb = st.nbrs
+    nb = dataclasses.replace(nb, idx=jnp.minimum(nb.idx[:p], p), reference_position=nb.reference_position[:p])
+    return st.replace(integ=jax.tree.map(lambda a: a[:p], st.integ), nbr_idx=jnp.minimum(st.nbr_idx[:p], p),
+                      nbrs=nb, inlet=st.inlet.replace(end=jnp.minimum(st.inlet.end, p)),
+                      **{k: getattr(st, k)[:p] for k in _PER_PARTICLE})
+
+
+@jax.jit
+def put_prefix(full: State, part: State) -> State:
+    """``full`` with its first slots and every scalar from ``part`` (``take_prefix``'s, run on)."""
+    p, n = part.radius.shape[0], full.radius.shape[0]
+    cat = lambda a, b: jnp.concatenate([b, a[p:]])  # noqa: E731
+    back = lambda i: jnp.where(i >= p, n, i)  # noqa: E731
+    nb = dataclasses.replace(part.nbrs, idx=cat(full.nbrs.idx, back(part.nbrs.idx)),
+                             reference_position=cat(full.nbrs.reference_position, part.nbrs.reference_position))
+    return part.replace(integ=jax.tree.map(cat, full.integ, part.integ), nbr_idx=cat(full.nbr_idx, back(part.nbr_idx)),
+                        nbrs=nb, inlet=part.inlet.replace(end=full.inlet.end),
+                        **{k: cat(getattr(full, k), getattr(part, k)) for k in _PER_PARTICLE})
+
+
+def _pad_record(rec: dict, full: State, p: int) -> dict:
+    """A prefix chunk's samples with the parked slots ``p``.. of ``full`` appended."""
+    tail = {"particles/position": full.position, "particles/velocity": full.velocity, "particles/angle": full.angle,
+            "particles/angular_velocity": full.omega, "particles/radius": full.radius,
+            "particles/species": full.species, "particles/layer": full.layer, "particles/active": full.active}
+    for k, v in tail.items():
+        if k in rec:
+            t = np.asarray(v)[p:]
+            rec[k] = np.concatenate([rec[k], np.broadcast_to(t, (len(rec[k]),) + t.shape)], 1)
+    return rec
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -401,8 +484,13 @@ def load_checkpoint(path, template: State) -> tuple[State, dict]:
                                  cell_list_capacity=meta["nbrs"]["cell_list_capacity"])
         template = template.replace(nbrs=nb)
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
-    vals = [jnp.asarray(leaves[jax.tree_util.keystr(p)]) for p, _ in flat]
+    keys = [jax.tree_util.keystr(p) for p, _ in flat]
+    vals = [jnp.asarray(leaves[k]) if k in leaves or k not in ADDED_LEAVES else v for k, (_, v) in zip(keys, flat)]
     return jax.tree_util.tree_unflatten(treedef, vals), meta
+
+
+# leaves a checkpoint written before them lacks; the template's value is what they held then
+ADDED_LEAVES = {".inlet.end"}
 
 
 # --------------------------------------------------------------------------- run
@@ -424,6 +512,7 @@ def run(
     scene_json: str | None = None,
     until=None,
     record_start: bool = False,
+    prefix: bool = True,
     log=print,
 ) -> RunResult:
     """Advance ``state`` to time ``t_end`` (s); see the module docstring.
@@ -434,7 +523,8 @@ def run(
     (state -> reason or None) is asked after every chunk; a reason ends the run early
     (``RunResult.stopped``), e.g. a settled bed or an arch over the outlet. With
     ``record_start`` the start state is the first sample (its wall forces: those the state
-    carries from its last interval).
+    carries from its last interval). ``prefix``: during a fill, run each chunk on the
+    slots it can reach (``prefix_slots``; the same trajectory, less work).
     """
     rep = guard_report(scene, params, state)
     if guard:
@@ -498,9 +588,17 @@ def run(
             start = state
             grown = 0
             while True:
-                fn = chunk_function(scene, sps, ns, particles)
+                p = prefix_slots(scene, params, start, ns * sps) if prefix else None
                 t0 = _time.perf_counter()
-                new, rec = fn(params, start)
+                if p is None:
+                    new, rec = chunk_function(scene, sps, ns, particles)(params, start)
+                else:  # a fill: only the first p slots can be active in this chunk
+                    part, rec = chunk_function(dataclasses.replace(scene, n=p), sps, ns, particles)(
+                        params, take_prefix(start, p))
+                    if int(part.inlet.next) >= p and int(start.inlet.end) > p:
+                        raise RuntimeError(f"a fill's chunk reached the end of its {p}-slot prefix "
+                                           "(prefix_slots' bound is wrong); run with prefix=False")
+                    new = put_prefix(start, part)
                 jax.block_until_ready(new)
                 t_wall += _time.perf_counter() - t0
                 # An overflow drops contacts, which can itself make the chunk fail: grow and
@@ -524,6 +622,8 @@ def run(
                     continue
                 break
             rec = add_stresses({k: np.asarray(v) for k, v in rec.items()}, static, scene.thickness)
+            if p is not None:
+                rec = _pad_record(rec, start, p)
             if int(new.fail_code) != 0:
                 _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_samples)
             if writer is not None:

@@ -94,6 +94,7 @@ class Batch(NamedTuple):
     names: tuple
     values: tuple  # the sweep's values of each case (dicts)
     configs: tuple  # each case's scene record (JSON-able), as ``silojax run`` writes it
+    counts: tuple | None = None  # each case's own particle slots, where the batch pads them to scene.n
 
 
 def member(tree, i: int):
@@ -105,22 +106,71 @@ def _differs(a, b) -> list[str]:
     return [f.name for f in dataclasses.fields(a) if getattr(a, f.name) != getattr(b, f.name)]
 
 
+def pad_particles(scene: Scene, st: State, like: State) -> State:
+    """``st``, a case with fewer particle slots, with slots up to ``scene.n``: parked,
+    inactive discs, as in ``like`` (a state of ``scene``) but at rest on its parking spots,
+    which touch nothing, are never inserted (``InletState.end`` stays the case's own count),
+    and add only exact zeros to every sum. The neighbour list is made anew for ``scene``
+    with every spring carried over."""
+    n0, n = int(st.radius.shape[0]), scene.n
+    if n0 == n:
+        return st
+    k = n - n0
+    cat = lambda a, b: jnp.concatenate([a, b.astype(a.dtype)])  # noqa: E731
+    park = like.park[n0:]
+    q = jnp.concatenate([park, jnp.zeros((k, 1), park.dtype)], 1)
+    zero3 = jnp.zeros_like(q)
+    integ = st.integ.replace(q=cat(st.integ.q, q), u=cat(st.integ.u, zero3), f=cat(st.integ.f, zero3),
+                             q_prev=cat(st.integ.q_prev, q), u_prev=cat(st.integ.u_prev, zero3))
+    K = st.nbr_idx.shape[1]
+    idx = cat(jnp.where(st.nbr_idx >= n0, n, st.nbr_idx), jnp.full((k, K), n))
+    out = st.replace(
+        integ=integ, radius=cat(st.radius, like.radius[n0:]), mass=cat(st.mass, like.mass[n0:]),
+        inertia=cat(st.inertia, like.inertia[n0:]), species=cat(st.species, like.species[n0:]),
+        layer=cat(st.layer, jnp.zeros(k, jnp.int32)), active=cat(st.active, jnp.zeros(k, bool)),
+        park=cat(st.park, park), ref_pos=cat(st.ref_pos, park), hist_pw=cat(st.hist_pw, jnp.zeros((k,) + st.hist_pw.shape[1:])),
+        nbr_idx=idx, hist_pp=cat(st.hist_pp, jnp.zeros((k, K))),
+        outlet=None if st.outlet is None else st.outlet.replace(waiting=cat(st.outlet.waiting, jnp.zeros(k, bool))))
+    cap = int(like.nbrs.cell_list_capacity or 0) if like.nbrs is not None else 0
+    return runner.remade_neighbor_list(scene, out, K, cap)
+
+
+def _padded(setups: list) -> tuple[Scene, list, tuple | None]:
+    """(the batch's scene, each case's state on it, each case's particle count or None):
+    cases that differ only in their particle count (and so in the parking area's width) are
+    padded to the largest (``pad_particles``)."""
+    n = [s.scene.n for s in setups]
+    if len(set(n)) == 1:
+        return setups[0].scene, [s.state for s in setups], None
+    big = setups[int(np.argmax(n))]
+    for s in setups:
+        diff = [f for f in _differs(big.scene, s.scene) if f not in ("n", "box")]
+        ok = all(b >= a - 1e-12 for a, b in zip(s.scene.box, big.scene.box))
+        if diff or not ok:
+            return setups[0].scene, [s.state for s in setups], None  # batch() names what differs
+    return big.scene, [pad_particles(big.scene, s.state, big.state) for s in setups], tuple(n)
+
+
 def batch(setups: list, values: list[dict], *, until=None) -> Batch:
     """Stack the setups (``presets``/``scenefile`` results, one per case) into a Batch;
-    SweepError when they do not share one static scene, end time or output interval."""
+    SweepError when they do not share one static scene, end time or output interval.
+    Cases that differ only in their particle count are padded to the largest
+    (``pad_particles``; ``Batch.counts``): the padding costs its share of every step."""
     if len(setups) != len(values) or not setups:
         raise SweepError("one setup per case is needed")
-    s0 = setups[0]
     names = tuple(case_name(v) for v in values)
+    scene, states, counts = _padded(setups)
+    s0 = setups[0]
     for s, v in zip(setups[1:], values[1:]):
-        diff = _differs(s0.scene, s.scene)
+        diff = [] if counts else _differs(s0.scene, s.scene)
         if diff:
             hint = {"dt": "set the time step explicitly (scene.dt, or --set scene.dt=...) to one that is "
                           "stable for every case",
                     "box": "give the scene a fixed domain that holds every case",
                     "origin": "give the scene a fixed domain that holds every case",
                     "cutoff": "use one size mix in every case",
-                    "n": "use one particle count in every case"}
+                    "n": "use one particle count in every case, or cases that differ in nothing else "
+                         "(they are then padded to the largest)"}
             detail = "; ".join(f"{f}: {getattr(s0.scene, f)!r} vs {getattr(s.scene, f)!r}"
                                + (f" ({hint[f]})" if f in hint else "") for f in diff)
             raise SweepError(f"cases {names[0]} and {case_name(v)} build different static scenes, so they "
@@ -132,9 +182,9 @@ def batch(setups: list, values: list[dict], *, until=None) -> Batch:
     steps = {int(s.state.step) for s in setups}
     if len(steps) != 1:
         raise SweepError(f"the cases start at different steps {sorted(steps)}: a sweep starts them together")
-    states = runner.common_neighbor_lists([s.state for s in setups], s0.scene.n)
-    return Batch(s0.scene, runner.stack([s.params for s in setups]), runner.stack(states), float(s0.t_end),
-                 float(s0.sample_every), names, tuple(values), tuple(s.record() for s in setups))
+    states = runner.common_neighbor_lists(states, scene.n)
+    return Batch(scene, runner.stack([s.params for s in setups]), runner.stack(states), float(s0.t_end),
+                 float(s0.sample_every), names, tuple(values), tuple(s.record() for s in setups), counts)
 
 
 def prepare(setups: list, values: list[dict], *, progress: bool = True, log=print) -> tuple[Batch, list | None]:
@@ -149,6 +199,13 @@ def prepare(setups: list, values: list[dict], *, progress: bool = True, log=prin
             s.state = s.make_bed(progress=progress, log=log)
         until = [s.until() for s in setups]
     return batch(setups, values), until
+
+
+def padding_waste(b: Batch) -> float:
+    """The share of the batch's particle slots that are padding (0 when no case is padded)."""
+    if not b.counts:
+        return 0.0
+    return 1.0 - sum(b.counts) / (b.scene.n * len(b.counts))
 
 
 # --------------------------------------------------------------------------- compiled chunk
@@ -277,6 +334,12 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
     pb, sb, pad, place = shard(b, devices)
     if pad and log:
         log(f"{size} cases over {devices} devices: {pad} padding case(s), {pad / (size + pad):.0%} of the work wasted")
+    counts = b.counts or (scene.n,) * size
+    if b.counts and log:
+        log(f"particle counts {sorted(set(counts))} padded to {scene.n} slots: "
+            f"{padding_waste(b):.0%} of the batch's particle slots are padding")
+    trim = lambda rec, i: {k: v[:, :counts[i]] if k.startswith("particles/") else v  # noqa: E731
+                           for k, v in rec.items()}
     written = [0] * size
     ck = Path(checkpoint) if checkpoint is not None else out_dir / CHECKPOINT
     if resume:
@@ -312,7 +375,7 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
     if record_start and not resume:
         rec0 = jax.jit(jax.vmap(lambda p, st: runner.sample_record(scene, p, st, particles)))(pb, sb)
         for i in range(size):
-            part = runner.add_stresses({k: np.asarray(v)[i][None] for k, v in rec0.items()}, statics[i],
+            part = runner.add_stresses(trim({k: np.asarray(v)[i][None] for k, v in rec0.items()}, i), statics[i],
                                        scene.thickness)
             writers[i].append(part)
             written[i] += 1
@@ -350,7 +413,8 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
                 if hold[i]:
                     continue
                 keep = rec["counts/step"][:, i] == grid  # a held case's samples stop at its last full one
-                part = runner.add_stresses({k: v[keep, i] for k, v in rec.items()}, statics[i], scene.thickness)
+                part = runner.add_stresses(trim({k: v[keep, i] for k, v in rec.items()}, i), statics[i],
+                                           scene.thickness)
                 if keep.any():
                     writers[i].append(part)
                     written[i] += int(keep.sum())
