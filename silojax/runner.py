@@ -392,7 +392,7 @@ def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> S
 PREFIX_MIN = 256  # slots: the smallest prefix a fill's chunk runs on
 
 
-def prefix_slots(scene: Scene, params: Params, st: State, steps: int) -> int | None:
+def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None) -> int | None:
     """The particle slots a fill's chunk of ``steps`` steps needs, or None for all of them.
 
     An inlet inserts its queue in slot order, so during a fill only slots below
@@ -400,20 +400,30 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int) -> int | N
     insert at most (owed + Q Δt_b × blocks) / v_min discs (each takes its volume from what is
     owed, and owed starts below twice the largest disc's), so it runs on the first P slots,
     P a power of two (at least ``PREFIX_MIN``) above ``next`` plus that bound. The slots are
-    independent, so the prefix's trajectory is the full table's bit for bit; only sums over
-    particles (energies, wall sensors) may differ in the last bit. A cell-list scene only (an
-    all-pairs table lists every slot in every row), and only when P is at most half the table.
+    independent, so the prefix's trajectory is the full table's to round-off (XLA's
+    arithmetic on a shorter table may differ in the last bit). A cell-list scene only (an
+    all-pairs table lists every slot in every row), and only when P is at most half the
+    table. For a batch (a leading case axis), the largest P over the cases not ``hold``.
     """
     if not scene.has_inlet or scene.neighbor != "cell-list" or scene.n < 2 * PREFIX_MIN:
         return None
     ins, ip = st.inlet, params.inlet
-    nxt, end = int(ins.next), int(ins.end)
-    if nxt < end:
-        vol = np.asarray(inlet.particle_volume(scene, st.radius[nxt:end]))
-        blocks = -(-steps // scene.inlet_every) + 1
-        accrued = float(ins.owed) + float(ip.rate) * blocks * scene.inlet_every * scene.dt
-        nxt = min(end, nxt + int(math.ceil(accrued / float(vol.min()))) + 1)
-    p = max(PREFIX_MIN, 1 << max(0, nxt - 1).bit_length())
+    nxt, end, owed, rate, R = (np.atleast_1d(np.asarray(a)) for a in
+                               jax.device_get((ins.next, ins.end, ins.owed, ip.rate, st.radius)))
+    R = R.reshape(-1, scene.n)
+    rate = np.broadcast_to(rate, nxt.shape)
+    need = 0
+    for i in range(len(nxt)):
+        if hold is not None and hold[i]:
+            continue
+        k, e = int(nxt[i]), int(end[i])
+        if k < e:
+            vmin = float(np.min(np.pi * R[i, k:e] ** 2 * scene.thickness))  # inlet.particle_volume
+            blocks = -(-steps // scene.inlet_every) + 1
+            accrued = float(owed[i]) + float(rate[i]) * blocks * scene.inlet_every * scene.dt
+            k = min(e, k + int(math.ceil(accrued / vmin)) + 1)
+        need = max(need, k)
+    p = max(PREFIX_MIN, 1 << max(0, need - 1).bit_length())
     return p if 2 * p <= scene.n else None
 
 
@@ -421,9 +431,7 @@ _PER_PARTICLE = ("radius", "mass", "inertia", "species", "layer", "active", "par
                  "hist_pw")
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def take_prefix(st: State, p: int) -> State:
-    """The first ``p`` slots of ``st`` (``prefix_slots``): empty neighbour slots marked ``p``."""
+def _take(st: State, p: int) -> State:
     nb = st.nbrs
     nb = dataclasses.replace(nb, idx=jnp.minimum(nb.idx[:p], p), reference_position=nb.reference_position[:p])
     return st.replace(integ=jax.tree.map(lambda a: a[:p], st.integ), nbr_idx=jnp.minimum(st.nbr_idx[:p], p),
@@ -431,9 +439,7 @@ def take_prefix(st: State, p: int) -> State:
                       **{k: getattr(st, k)[:p] for k in _PER_PARTICLE})
 
 
-@jax.jit
-def put_prefix(full: State, part: State) -> State:
-    """``full`` with its first slots and every scalar from ``part`` (``take_prefix``'s, run on)."""
+def _put(full: State, part: State) -> State:
     p, n = part.radius.shape[0], full.radius.shape[0]
     cat = lambda a, b: jnp.concatenate([b, a[p:]])  # noqa: E731
     back = lambda i: jnp.where(i >= p, n, i)  # noqa: E731
@@ -444,15 +450,30 @@ def put_prefix(full: State, part: State) -> State:
                         **{k: cat(getattr(full, k), getattr(part, k)) for k in _PER_PARTICLE})
 
 
-def _pad_record(rec: dict, full: State, p: int) -> dict:
-    """A prefix chunk's samples with the parked slots ``p``.. of ``full`` appended."""
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def take_prefix(st: State, p: int, batched: bool = False) -> State:
+    """The first ``p`` slots of ``st`` (``prefix_slots``; of each case with ``batched``),
+    empty neighbour slots marked ``p``."""
+    return jax.vmap(_take, (0, None))(st, p) if batched else _take(st, p)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def put_prefix(full: State, part: State, batched: bool = False) -> State:
+    """``full`` with its first slots and every scalar from ``part`` (``take_prefix``'s, run on)."""
+    return jax.vmap(_put)(full, part) if batched else _put(full, part)
+
+
+def pad_record(rec: dict, full: State, p: int, batched: bool = False) -> dict:
+    """A prefix chunk's samples ([samples, (case,) p, ...]) with the parked slots ``p``.. of
+    ``full`` appended: as the whole table's would be."""
     tail = {"particles/position": full.position, "particles/velocity": full.velocity, "particles/angle": full.angle,
             "particles/angular_velocity": full.omega, "particles/radius": full.radius,
             "particles/species": full.species, "particles/layer": full.layer, "particles/active": full.active}
+    ax = 2 if batched else 1
     for k, v in tail.items():
         if k in rec:
-            t = np.asarray(v)[p:]
-            rec[k] = np.concatenate([rec[k], np.broadcast_to(t, (len(rec[k]),) + t.shape)], 1)
+            t = np.asarray(v)[:, p:] if batched else np.asarray(v)[p:]
+            rec[k] = np.concatenate([rec[k], np.broadcast_to(t, (len(rec[k]),) + t.shape)], ax)
     return rec
 
 
@@ -594,11 +615,11 @@ def run(
                     new, rec = chunk_function(scene, sps, ns, particles)(params, start)
                 else:  # a fill: only the first p slots can be active in this chunk
                     part, rec = chunk_function(dataclasses.replace(scene, n=p), sps, ns, particles)(
-                        params, take_prefix(start, p))
+                        params, take_prefix(start, p, False))
                     if int(part.inlet.next) >= p and int(start.inlet.end) > p:
                         raise RuntimeError(f"a fill's chunk reached the end of its {p}-slot prefix "
                                            "(prefix_slots' bound is wrong); run with prefix=False")
-                    new = put_prefix(start, part)
+                    new = put_prefix(start, part, False)
                 jax.block_until_ready(new)
                 t_wall += _time.perf_counter() - t0
                 # An overflow drops contacts, which can itself make the chunk fail: grow and
@@ -623,7 +644,7 @@ def run(
                 break
             rec = add_stresses({k: np.asarray(v) for k, v in rec.items()}, static, scene.thickness)
             if p is not None:
-                rec = _pad_record(rec, start, p)
+                rec = pad_record(rec, start, p, False)
             if int(new.fail_code) != 0:
                 _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_samples)
             if writer is not None:

@@ -307,7 +307,7 @@ def shard(b: Batch, devices: int):
 
 def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, progress: bool = True,
         until=None, resume: bool = False, checkpoint=None, devices: int = 1, record_start: bool = False,
-        guard: bool = True, log=print) -> SweepResult:
+        guard: bool = True, prefix: bool = True, log=print) -> SweepResult:
     """Run every case of ``b`` to ``b.t_end`` and write ``out_dir/<case>.h5`` for each.
 
     ``until`` (state of one case -> reason or None, or a list of one per case) is asked of
@@ -316,7 +316,8 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
     ``record_start``: the start state is each case's first sample (as a discharge's
     ``silojax run`` writes it). ``resume`` continues from
     ``out_dir/sweep.checkpoint.npz``. The guard refuses the whole sweep before it starts
-    when any case's Δt is above its stable bound (the message names the case).
+    when any case's Δt is above its stable bound (the message names the case). ``prefix``:
+    fills run each chunk on the slots any case can reach (``runner.prefix_slots``).
     """
     scene, pb, sb = b.scene, b.params, b.state
     size = len(b.names)
@@ -387,8 +388,15 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
             start = sb
             for _ in range(runner.MAX_REGROW + 1):
                 t0 = _time.perf_counter()
-                held = place(jnp.asarray(np.concatenate([hold, np.ones(pad, bool)])))
-                new, rec = chunk_function(scene, sps, ns, particles)(pb, start, held)
+                hold_all = np.concatenate([hold, np.ones(pad, bool)])
+                held = place(jnp.asarray(hold_all))
+                p = runner.prefix_slots(scene, pb, start, ns * sps, hold_all) if prefix else None
+                if p is None:
+                    new, rec = chunk_function(scene, sps, ns, particles)(pb, start, held)
+                else:  # fills: only the first p slots of any case can be active in this chunk
+                    part, rec = chunk_function(dataclasses.replace(scene, n=p), sps, ns, particles)(
+                        pb, runner.take_prefix(start, p, True), held)
+                    new = runner.put_prefix(start, part, True)
                 jax.block_until_ready(new)
                 out.wall_time += _time.perf_counter() - t0
                 if new.nbrs is None or not neighbors.overflowed(new.nbrs):
@@ -402,6 +410,8 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
                 raise RuntimeError("the neighbour list kept overflowing after "
                                    f"{runner.MAX_REGROW} re-allocations (particles piled up or out of the box)")
             rec = {k: np.asarray(v) for k, v in rec.items()}
+            if p is not None:
+                rec = runner.pad_record(rec, start, p, True)
             step0 = int(np.max(np.asarray(start.step)[:size][~hold]))
             grid = step0 + sps * np.arange(1, ns + 1)
             # the per-case scalars from one host copy: slicing each device array per case is
