@@ -390,6 +390,7 @@ def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> S
 
 # --------------------------------------------------------------------------- a fill's active prefix
 PREFIX_MIN = 256  # slots: the smallest prefix a fill's chunk runs on
+PREFIX_MAX_SHARE = 0.8  # of the table: above that a prefix saves too little for its compile
 
 
 def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None) -> int | None:
@@ -399,11 +400,13 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
     ``inlet.next`` are active and every slot above is parked, touching nothing. A chunk can
     insert at most (owed + Q Δt_b × blocks) / v_min discs (each takes its volume from what is
     owed, and owed starts below twice the largest disc's), so it runs on the first P slots,
-    P a power of two (at least ``PREFIX_MIN``) above ``next`` plus that bound. The slots are
+    P above ``next`` plus that bound: a power of two (at least ``PREFIX_MIN``) up to 1,024,
+    then a multiple of 1,024, so that a fill compiles its chunk a few times. The slots are
     independent, so the prefix's trajectory is the full table's to round-off (XLA's
     arithmetic on a shorter table may differ in the last bit). A cell-list scene only (an
-    all-pairs table lists every slot in every row), and only when P is at most half the
-    table. For a batch (a leading case axis), the largest P over the cases not ``hold``.
+    all-pairs table lists every slot in every row), and only while P is at most
+    ``PREFIX_MAX_SHARE`` of the table. For a batch (a leading case axis), the largest P over
+    the cases not ``hold``.
     """
     if not scene.has_inlet or scene.neighbor != "cell-list" or scene.n < 2 * PREFIX_MIN:
         return None
@@ -423,8 +426,9 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
             accrued = float(owed[i]) + float(rate[i]) * blocks * scene.inlet_every * scene.dt
             k = min(e, k + int(math.ceil(accrued / vmin)) + 1)
         need = max(need, k)
-    p = max(PREFIX_MIN, 1 << max(0, need - 1).bit_length())
-    return p if 2 * p <= scene.n else None
+    # few sizes, since each compiles its chunk: powers of two, then multiples of 1,024
+    p = max(PREFIX_MIN, 1 << max(0, need - 1).bit_length()) if need <= 1024 else -(-need // 1024) * 1024
+    return p if p <= PREFIX_MAX_SHARE * scene.n else None
 
 
 _PER_PARTICLE = ("radius", "mass", "inertia", "species", "layer", "active", "park", "ref_pos", "hist_pp",

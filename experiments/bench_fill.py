@@ -1,0 +1,86 @@
+"""Benchmark of a fill on its active prefix: the thesis-size fill (``thesis-fill``, ``fast``,
+7,500 discs queued, 45°, 172 ml/s) is run to ``--t-end`` with ``runner.run``'s prefix, and at
+a few times along it the same chunk of steps is timed on the prefix and on the whole slot
+table, back to back (best of ``--repeats``, after a compile). Results:
+results/bench/bench_fill.json and .md.
+
+    python experiments/bench_fill.py                  # 7,500 queued, to 3 s (about 6 minutes)
+    python experiments/bench_fill.py --quick          # 1,200 queued, to 0.3 s (a smoke run)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+OUT = Path(__file__).resolve().parents[1] / "results" / "bench"
+
+
+def timed(runner, s, st, steps: int, prefix: bool, repeats: int) -> float:
+    """Seconds per step of a ``steps``-step chunk from ``st`` (best of ``repeats``, compiled first)."""
+    best = float("inf")
+    for _ in range(repeats + 1):  # the first call compiles
+        r = runner.run(s.scene, s.params, st, float(st.time) + steps * s.scene.dt, sample_every=steps * s.scene.dt,
+                       chunk_steps=steps, progress=False, prefix=prefix, log=None, guard=False)
+        best = min(best, r.wall_time / r.steps)
+    return best
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=7500)
+    ap.add_argument("--rate", type=float, default=172.0)
+    ap.add_argument("--t-end", type=float, default=3.0)
+    ap.add_argument("--points", type=int, default=4, help="times along the fill at which both are timed")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=str(OUT))
+    a = ap.parse_args(argv)
+    if a.quick:
+        a.n, a.t_end, a.points, a.steps, a.repeats = 1200, 0.3, 2, 500, 1
+    import silojax
+
+    silojax.configure()
+    from silojax import presets, runner
+
+    s = presets.thesis_fill(45.0, a.rate, variant="fast", n=a.n, t_end=a.t_end, sample_every=a.t_end / a.points)
+    st, rows = s.state, []
+    t_run = 0.0
+    for k in range(1, a.points + 1):
+        t0 = time.perf_counter()
+        r = runner.run(s.scene, s.params, st, k * a.t_end / a.points, sample_every=a.t_end / a.points,
+                       chunk_steps=2000, progress=False, log=None)
+        t_run += time.perf_counter() - t0
+        st = r.state
+        p = runner.prefix_slots(s.scene, s.params, st, a.steps)
+        on, off = timed(runner, s, st, a.steps, True, a.repeats), timed(runner, s, st, a.steps, False, a.repeats)
+        act = int(st.active.sum())
+        rows.append({"t_s": float(st.time), "active": act, "prefix_slots": p or a.n, "ms_per_step_prefix": on * 1e3,
+                     "ms_per_step_full": off * 1e3, "speedup": off / on, "particle_steps_per_s_prefix": act / on,
+                     "particle_steps_per_s_full": act / off})
+        print(json.dumps(rows[-1]), flush=True)
+    res = {"preset": "thesis-fill", "variant": "fast", "angle": 45.0, "rate_ml_s": a.rate, "n": a.n,
+           "dt": s.scene.dt, "t_end": a.t_end, "run_wall_s": t_run, "steps_timed": a.steps,
+           "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}, "rows": rows}
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_fill.json").write_text(json.dumps(res, indent=1))
+    md = [f"thesis-fill fast, 45°, {a.rate:g} ml/s, {a.n} discs queued, dt = {s.scene.dt:.4g} s; a {a.steps}-step "
+          f"chunk timed at each point on the active prefix and on the whole table, back to back "
+          f"(best of {a.repeats}); the run to {a.t_end:g} s took {t_run:.0f} s:", "",
+          "| t (s) | active | prefix slots | ms/step, prefix | ms/step, whole table | speed-up | particle-steps/s, prefix |",
+          "|---|---|---|---|---|---|---|"]
+    md += [f"| {r['t_s']:.3g} | {r['active']} | {r['prefix_slots']} | {r['ms_per_step_prefix']:.3g} | "
+           f"{r['ms_per_step_full']:.3g} | {r['speedup']:.2f}× | {r['particle_steps_per_s_prefix']:.3g} |" for r in rows]
+    (out / "bench_fill.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    print(f"wrote {out}/bench_fill.json and .md")
+    return res
+
+
+if __name__ == "__main__":
+    main()
