@@ -1012,9 +1012,7 @@ def preset_factory(name: str, opts: dict, every: float | None = None):
             kw["dt"] = dt
         try:
             s = presets.PRESETS[name]["build"](**kw)
-            if hasattr(s, "make_bed"):
-                s = dataclasses.replace(s, state=s.make_bed(progress=False, log=None))
-            return s
+            return dataclasses.replace(s, state=s.make_bed(progress=False, log=None))
         except (TypeError, ValueError) as e:
             raise CalibrationError(f"preset {name}: {e}") from None
     return make

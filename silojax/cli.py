@@ -93,14 +93,14 @@ def cmd_info(args) -> int:
         print(f"  radius {r:.5g} m: {sel.sum()} particles, mass {m[sel][0]:.4e} kg, "
               f"inertia {np.asarray(st.inertia)[sel][0]:.4e} kg m^2")
     print(f"  t_end = {s.t_end} s, output every {s.sample_every} s, thickness {s.scene.thickness} m")
-    dc = getattr(s, "config", {}).get("discharge")
+    dc = s.config.get("discharge")
     if dc:
         from pathlib import Path as _P
 
         cached = "cached" if _P(s.bed_path).exists() else "made and cached on the first run"
         print(f"  discharge: {dc['mode']} mass-flow through D = {s.config['silo']['outlet']} m; a disc has left "
               f"below y = {dc['y_cut']:.3g} m; initial bed {s.bed_path} ({cached})")
-    ic = getattr(s, "config", {}).get("inlet")
+    ic = s.config.get("inlet")
     if ic:
         est = ic.get("estimate", ic)
         rate = ic.get("rate_ml_s", ic.get("rate"))
@@ -108,7 +108,7 @@ def cmd_info(args) -> int:
               f"band fill fraction ~{est['band_fill_fraction' if 'band_fill_fraction' in est else 'fill_fraction']:.3g}"
               + (f", all in after {ic['time_to_insert_all']:.3g} s" if "time_to_insert_all" in ic else ""))
     print(format_report(s.report))
-    for note in getattr(s, "notes", []):
+    for note in s.notes:
         print("note: " + note)
     if not s.report["stable"]:
         from .stability import refuse_message
@@ -149,10 +149,10 @@ def cmd_run(args) -> int:
         r = s.report
         say(f"dt = {r['dt']:.4g} s, stable up to {r['dt_stable']:.4g} s ({r['integrator']}; "
             "silojax info or --verbose shows every contact mode)")
-    for note in getattr(s, "notes", []):
+    for note in s.notes:
         say("note: " + note)
     out = Path(args.output)
-    opts = getattr(s, "options", {})
+    opts = s.options
     ck = args.checkpoint or opts.get("checkpoint") or str(out.with_suffix(".checkpoint.npz"))
     _run_files(out, ck, args.resume, args.overwrite)
     try:
@@ -174,7 +174,7 @@ def cmd_run(args) -> int:
         return 130
     if res.stopped:
         print(f"ended early: {res.stopped}")
-    if getattr(s, "bed_path", None) and not args.quiet:
+    if s.bed_path and not args.quiet:
         print(f"initial bed: {s.bed_path}")
     print(f"wrote {out} and {out.with_suffix('.xdmf')} (open the .xdmf in ParaView); "
           f"checkpoint {ck}")
@@ -334,7 +334,7 @@ def cmd_sweep(args) -> int:
     say(f"{len(mine)} cases of {b.scene.n} particles in one batch" + (f" ({len(values)} in the sweep)" if K > 1 else "")
         + f"; dt = {r['dt']:.4g} s (stable up to {r['dt_stable']:.4g} s for case {b.names[0]}; every case is checked)")
     try:
-        res = sw.run(b, out, chunk_steps=(getattr(setups[0], "options", None) or {}).get("chunk_steps", 2000),
+        res = sw.run(b, out, chunk_steps=setups[0].options.get("chunk_steps", 2000),
                      progress=not (args.no_progress or args.quiet), until=until, resume=args.resume,
                      devices=args.devices or 1, record_start=until is not None, log=say, checkpoint=ck)
         if K > 1:

@@ -16,7 +16,6 @@ Two contact variants:
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 from . import engine, inlet, materials, silo, stability
 from .model import distinct_masses
 from .scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
+from .setup import Setup
 
 THESIS_DT = 5.2711e-6
 SAMPLE_EVERY = 0.2  # s: the thesis's input file, 5 samples per second
@@ -48,30 +48,7 @@ def contact_laws(variant: str):
     raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
 
 
-@dataclass
-class PresetSetup:
-    """What a preset builds; ``run`` as ``SceneSetup.run``."""
-
-    scene: object
-    params: object
-    state: object
-    t_end: float
-    sample_every: float
-    config: dict
-    report: dict
-    notes: list
-
-    def run(self, out=None, **kw):
-        from . import runner
-
-        kw.setdefault("chunk_steps", 2000)
-        return runner.run(self.scene, self.params, self.state, self.t_end,
-                          sample_every=self.sample_every, out=out,
-                          scene_json=json.dumps(self.record()), **kw)
-
-    def record(self) -> dict:
-        """The scene record a results file carries (``silojax run``, a sweep's case files)."""
-        return self.config
+PresetSetup = Setup  # (the name earlier code used)
 
 
 def _check_range(name, v, lo, hi, open_lo=True):
@@ -180,7 +157,7 @@ def silo_fill(
     wall_segments: tuple = (10, 10, 10),  # (vertical, hopper, gate)
     neighbor: str = "auto",
     laws=None,
-) -> PresetSetup:
+) -> Setup:
     """A silo filled from empty at Q = ``rate`` ml/s (see the module docstring).
 
     ``n`` is the number of particles the inlet inserts (its queue), in the size mix
@@ -229,7 +206,7 @@ def silo_fill(
         "output": {"every": sample_every},
         "notes": notes,
     }
-    return PresetSetup(scene, params, state, t_end, sample_every, config, rep, notes)
+    return Setup(scene, params, state, t_end, sample_every, config, rep, notes)
 
 
 def _law_dict(law) -> dict:
@@ -238,26 +215,24 @@ def _law_dict(law) -> dict:
     return d
 
 
-def thesis_fill(angle: float = 45.0, rate: float = 32.0, variant: str = "verbatim", **kw) -> PresetSetup:
+def thesis_fill(angle: float = 45.0, rate: float = 32.0, variant: str = "verbatim", **kw) -> Setup:
     """Thesis §4.3.1: α ∈ {15, 45, 60}°, Q ∈ {32, 172} ml/s, D = 0.08 m, 7,500 particles,
     0–130 s (other values are allowed; the thesis's are the defaults of the sweep)."""
     return silo_fill(angle, rate, variant=variant, **kw)
 
 
 @dataclass
-class DischargeSetup(PresetSetup):
+class DischargeSetup(Setup):
     """A discharge: the scene, its parameters with the gate open (``params``) and closed
     (``params_closed``, for settling the bed), and where the settled bed is cached.
     ``run`` makes or loads the bed, then discharges it."""
 
     params_closed: object = None
-    bed_path: str | None = None
     bed_config: dict | None = None
     settle_time: float = 3.0
     arch_window: float = 1.0
     bed_state: object = None
     bed_report: dict | None = None
-    options: dict | None = None  # a scene file's [output] options (chunk_steps, particles, checkpoint)
 
     def make_bed(self, progress: bool = True, log=print):
         """The settled, colour-banded bed at t = 0 (from the cache when it is there)."""
@@ -319,17 +294,6 @@ class DischargeSetup(PresetSetup):
             return None
 
         return stop
-
-    def run(self, out=None, **kw):
-        from . import runner
-
-        st = self.make_bed(progress=kw.get("progress", True), log=kw.get("log", print))
-        for k, v in (self.options or {"chunk_steps": 2000}).items():
-            kw.setdefault(k, v)
-        kw.setdefault("until", self.until())
-        kw.setdefault("record_start", True)
-        return runner.run(self.scene, self.params, st, self.t_end, sample_every=self.sample_every,
-                          out=out, scene_json=json.dumps(self.record()), **kw)
 
     def record(self) -> dict:
         """The scene record a results file carries: the config and the bed it started from."""

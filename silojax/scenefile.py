@@ -9,13 +9,13 @@ import csv
 import json
 import math
 import tomllib
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import integrate, materials, neighbors
 from .model import distinct_masses
+from .setup import Setup
 
 
 class SceneError(ValueError):
@@ -283,30 +283,7 @@ def silo_walls_config(c: dict) -> dict:
     return dict(c, walls=walls)
 
 
-@dataclass
-class SceneSetup:
-    scene: object
-    params: object
-    state: object
-    t_end: float
-    sample_every: float
-    options: dict
-    config: dict
-    report: dict
-
-    def run(self, out=None, **kw):
-        from . import runner
-
-        kw.setdefault("chunk_steps", self.options["chunk_steps"])
-        kw.setdefault("particles", self.options["particles"])
-        kw.setdefault("checkpoint", self.options["checkpoint"])
-        return runner.run(self.scene, self.params, self.state, self.t_end,
-                          sample_every=self.sample_every, out=out,
-                          scene_json=json.dumps(self.record()), **kw)
-
-    def record(self) -> dict:
-        """The scene record a results file carries (``silojax run``, a sweep's case files)."""
-        return self.config
+SceneSetup = Setup  # (the name earlier code used)
 
 
 def parse(raw: dict, base: Path = Path(".")) -> dict:
@@ -430,7 +407,7 @@ def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
     return kw, (oc["mode"], y_cut, lower, upper), gate
 
 
-def setup(cfg: dict) -> SceneSetup:
+def setup(cfg: dict) -> Setup:
     """Scene, params and initial state from a normalised config (``parse``)."""
     from . import engine, inlet, stability
 
@@ -525,8 +502,7 @@ def setup(cfg: dict) -> SceneSetup:
     cfg["scene"]["dt_used"] = dt
     if op is not None:
         return _discharge_setup(cfg, scene, params, state, gate, rep)
-    return SceneSetup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg["output"],
-                      cfg, rep)
+    return Setup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg, rep, [], _run_options(cfg))
 
 
 def _discharge_setup(cfg: dict, scene, params, state, gate: int, rep: dict):
@@ -552,10 +528,14 @@ def _discharge_setup(cfg: dict, scene, params, state, gate: int, rep: dict):
                       v_settle=bed.V_SETTLE)
     name = cfg["scene"]["name"] if isinstance(cfg["scene"]["name"], str) else "scene"
     path = Path(oc["bed_cache"]) / f"bed_{name}_{bed.key(bed_config)}.h5"
-    opts = {k: cfg["output"][k] for k in ("chunk_steps", "particles", "checkpoint")}
     return DischargeSetup(scene, params, state, cfg["scene"]["t_end"], cfg["output"]["every"], cfg, rep, [],
-                          params_closed=closed, bed_path=str(path), bed_config=bed_config,
-                          settle_time=oc["settle"], arch_window=oc["arch_window"], options=opts)
+                          _run_options(cfg), bed_path=str(path), params_closed=closed, bed_config=bed_config,
+                          settle_time=oc["settle"], arch_window=oc["arch_window"])
+
+
+def _run_options(cfg: dict) -> dict:
+    """The ``runner.run`` keywords a scene file's ``[output]`` sets."""
+    return {k: cfg["output"][k] for k in ("chunk_steps", "particles", "checkpoint")}
 
 
 BUNDLED = Path(__file__).parent / "scenes"
@@ -599,7 +579,7 @@ def override(raw: dict, assignments) -> dict:
     return raw
 
 
-def load_scene(path, overrides=()) -> SceneSetup:
+def load_scene(path, overrides=()) -> Setup:
     """Read, validate and set up a TOML scene file; ``overrides``: ``section.key=value``
     strings applied first (``override``)."""
     path = Path(path)

@@ -188,17 +188,16 @@ def batch(setups: list, values: list[dict], *, until=None) -> Batch:
 
 
 def prepare(setups: list, values: list[dict], *, progress: bool = True, log=print) -> tuple[Batch, list | None]:
-    """``batch`` for any preset's setups, and the per-case stop rules: a discharge's settled
-    beds are made (or loaded from their cache) one case at a time first, and each case stops
-    by its own rule (``DischargeSetup.until``: empty, or an arch). Returns (batch, until)."""
-    until = None
-    if hasattr(setups[0], "make_bed"):
-        for s, v in zip(setups, values):
-            if log:
-                log(f"case {case_name(v)}:")
-            s.state = s.make_bed(progress=progress, log=log)
-        until = [s.until() for s in setups]
-    return batch(setups, values), until
+    """``batch`` for any setups, and the per-case stop rules: a discharge's settled beds
+    are made (or loaded from their cache) one case at a time first (``Setup.make_bed``), and
+    each case stops by its own rule (``Setup.until``: a discharge's empty silo or arch).
+    Returns (batch, until), until None when no case has a rule."""
+    for s, v in zip(setups, values):
+        if s.bed_path is not None and log:
+            log(f"case {case_name(v)}:")
+        s.state = s.make_bed(progress=progress, log=log)
+    until = [s.until() for s in setups]
+    return batch(setups, values), (until if any(u is not None for u in until) else None)
 
 
 def padding_waste(b: Batch) -> float:

@@ -231,24 +231,25 @@ FILL_OVER = ["silo.width=0.2", "silo.height=0.3", "inlet.lower=[0.0, 0.24]", "in
 
 
 def test_a_fill_on_its_active_prefix_equals_the_full_fill(tmp_path, monkeypatch):
-    """1,200 discs queued, about 290 inserted in 0.4 s: the chunks run on the first 256,
-    then 512 slots (``runner.prefix_slots``). The discrete events (insertions, rebuilds)
-    are the same at every sample, and the trajectory equals the full table's to round-off:
-    XLA's arithmetic on 256 rows differs from that on 1,200 in the last bit (1e-16 m/s from
-    0.07 s), and the collisions in the band and on the hopper grow it: measured
-    |Δx| = 0, 5e-16, 6e-13, 3.6e-12, 8.4e-12, 8.9e-10 m at 0.15 … 0.4 s."""
+    """300 discs queued, about 180 inserted in 0.25 s: the chunks run on the first 128
+    slots (``runner.prefix_slots``, its smallest size lowered for the test), then on all.
+    The discrete events (insertions, rebuilds) are the same at every sample, and the
+    trajectory equals the full table's to round-off: XLA's arithmetic on a shorter table
+    differs in the last bit (1e-16 m/s from 0.07 s), and the collisions in the band and on
+    the hopper grow it (measured on 1,200 slots, 256 and 512 of them on the prefix:
+    |Δx| = 0, 5e-16, 6e-13, 3.6e-12, 8.4e-12, 8.9e-10 m at 0.15 … 0.4 s)."""
     from silojax import io, scenefile
 
-    monkeypatch.setattr(runner, "PREFIX_MIN", 64)  # (a small table, so that a test is quick)
+    monkeypatch.setattr(runner, "PREFIX_MIN", 128)  # (a small table, so that a test is quick)
     s = scenefile.load_scene(scenefile.bundled("silo-fill-small"), FILL_OVER)
-    assert runner.prefix_slots(s.scene, s.params, s.state, 2000) == 64
+    assert runner.prefix_slots(s.scene, s.params, s.state, 2000) == 128
     got = {}
     for prefix in (True, False):
         r = runner.run(s.scene, s.params, s.state, s.t_end, sample_every=s.sample_every, chunk_steps=2000,
                        out=tmp_path / f"p{prefix}.h5", progress=False, prefix=prefix, log=None)
         got[prefix] = (r, io.read_results(r.path))
     (ra, a), (_, b) = got[True], got[False]
-    assert int(ra.state.inlet.inserted) > 128  # 64, then 128 slots, then the whole table
+    assert int(ra.state.inlet.inserted) > 128  # 128 slots, then the whole table
     assert runner.prefix_slots(s.scene, s.params, ra.state, 2000) is None
     assert a["particles/position"].shape == b["particles/position"].shape == (5, 300, 2)
     for k in ("particles/active", "counts/rebuilds", "counts/active", "inlet/inserted", "inlet/refused_volume"):

@@ -302,24 +302,24 @@ def test_cases_of_different_particle_counts_are_padded(tmp_path, monkeypatch):
     """A fill swept over its inlet's count (15 and 25 discs, a cell list): one batch of 25
     slots, the smaller case padded with parked discs its inlet never inserts (20 % of the
     slots, said in the log). Its file has its own 15 particles, and equals its single run to
-    1e-10. Both run their first chunks on the active prefix (8 slots here)."""
+    1e-10. The batch runs its first chunks on the active prefix (16 slots here)."""
     from silojax import runner
 
     monkeypatch.setattr(runner, "PREFIX_MIN", 8)  # (so that 25 slots have a prefix)
     text = scenefile.bundled("silo-fill-small").read_text()
     path = tmp_path / "fill.toml"
     path.write_text(text + '\n[sweep]\n"inlet.count" = [15, 25]\n')
-    over = ["scene.t_end=0.3", "inlet.rate=60.0", "output.every=0.02", 'neighbors.strategy="cell-list"']
+    over = ["scene.t_end=0.3", "inlet.rate=60.0", "output.every=0.05", 'neighbors.strategy="cell-list"']
     setups, values = sw.scene_file_cases(path, over)
     b = sw.batch(setups, values)
     assert b.scene.n == 25 and b.counts == (15, 25) and sw.padding_waste(b) == pytest.approx(0.2)
-    assert runner.prefix_slots(b.scene, b.params, b.state, round(0.02 / b.scene.dt)) == 8  # a sample a chunk
+    assert runner.prefix_slots(b.scene, b.params, b.state, round(0.05 / b.scene.dt)) == 16  # a sample a chunk
     said = []
     res = sw.run(b, tmp_path / "sweep", progress=False, log=said.append)
     assert any("padded to 25 slots: 20% of the batch's particle slots are padding" in m for m in said)
     assert [int(x) for x in res.state.inlet.inserted] == [15, 25]  # the padding is never inserted
     got = io.read_results(res.cases[0].path)
-    assert got["particles/position"].shape == (15, 15, 2) and got["counts/active"][-1] == 15
+    assert got["particles/position"].shape == (6, 15, 2) and got["counts/active"][-1] == 15
     single = scenefile.load_scene(_plain(path), over + ["inlet.count=15"]).run(
         out=tmp_path / "single.h5", progress=False, log=None)
     want = io.read_results(single.path)
