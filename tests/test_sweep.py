@@ -256,13 +256,16 @@ def _free_port() -> int:
 def test_two_processes_with_jax_distributed(tmp_path):
     """`silojax sweep --processes 2` on localhost (jax.distributed, CPU): each process runs
     one of the two cases and writes its file; process 0 writes the summary once both are
-    done. Every case equals the one-process sweep's to 1e-10."""
+    done. Every case equals its own one-process run to 1e-10."""
     import subprocess
     import sys
 
     path = scene_file(tmp_path)
     setups, values = sw.scene_file_cases(path)
-    one = sw.run(sw.batch(setups, values), tmp_path / "one", progress=False, log=None)
+    # each case as a batch of one, as each process runs it: one compile, which the processes
+    # then read from the persistent compilation cache
+    one = [sw.run(sw.batch([s], [v]), tmp_path / f"one{i}", progress=False, log=None).cases[0]
+           for i, (s, v) in enumerate(zip(setups, values))]
     out, port = tmp_path / "two", _free_port()
     cmd = [sys.executable, "-m", "silojax.cli", "sweep", str(path), "-o", str(out), "--no-progress",
            "--processes", "2", "--coordinator", f"localhost:{port}", "--process-id"]
@@ -276,7 +279,7 @@ def test_two_processes_with_jax_distributed(tmp_path):
     rows = (out / "summary.csv").read_text().splitlines()
     assert len(rows) == 3 and all(",done," in r for r in rows[1:])
     assert sorted(p.name for p in out.glob("process-*.json")) == ["process-0of2.json", "process-1of2.json"]
-    for c in one.cases:
+    for c in one:
         got, want = io.read_results(out / f"{c.name}.h5"), io.read_results(c.path)
         assert len(got["time"]) == 10
         for key in ("particles/position", "particles/velocity", "walls/pressure"):
