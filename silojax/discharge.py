@@ -55,6 +55,19 @@ class OutletState:
     failed_attempts: jnp.ndarray  # int32 re-entry tries that found the spot taken
 
 
+def default_y_cut(r_max: float) -> float:
+    """Where a disc has left the silo: its centre two largest diameters (4 r_max) below the
+    outlet (y = 0), m."""
+    return -4.0 * float(r_max)
+
+
+def record(mode: str, y_cut: float, lower, upper, count: int, arch_window: float) -> dict:
+    """The ``discharge`` entry of a results file's scene record."""
+    return {"mode": mode, "y_cut": float(y_cut), "reentry_lower": [float(v) for v in lower],
+            "reentry_upper": [float(v) for v in upper], "count": int(count), "arch_window": arch_window,
+            "reentered_colour": REENTERED}
+
+
 def make_params(mode: str, y_cut: float, lower, upper, velocity=(0.0, 0.0), dtype=jnp.float64) -> OutletParams:
     if mode not in MODES:
         raise ValueError(f"discharge.mode = {mode!r}: allowed {list(MODES)}")

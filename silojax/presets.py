@@ -241,12 +241,15 @@ class DischargeSetup(Setup):
         from . import bed, runner
 
         path = Path(self.bed_path)
+        band = self.bed_config["band"]
+
+        def banded(st):  # (band 0: a scene file's own layers)
+            return st.replace(layer=jnp.asarray(bed.colour_bands(st.position, st.active, band))) if band > 0 else st
+
         if self.settle_time == 0:  # a scene file's bed as given (e.g. read from a settled run)
-            st = self.state
+            st = banded(self.state)
             self.bed_report = {"t_settle": 0.0, "rms_speed": bed.rms_speed(st), "settled": False,
                                "wall_time_s": 0.0, "steps": 0}
-            if self.bed_config["band"] > 0:
-                st = st.replace(layer=jnp.asarray(bed.colour_bands(st.position, st.active, self.bed_config["band"])))
         elif path.exists():
             st, meta = bed.load(path, self.state)
             self.bed_report = meta["bed"]["settle"]
@@ -258,8 +261,7 @@ class DischargeSetup(Setup):
                     f"(at most {self.settle_time:g} s), to be cached in {path}")
             st, rep = bed.settle(self.scene, self.params_closed, self.state, t_max=self.settle_time,
                                  progress=progress, log=log, sample_every=self.sample_every)
-            if self.bed_config["band"] > 0:  # (0: a scene file's own layers)
-                st = st.replace(layer=jnp.asarray(bed.colour_bands(st.position, st.active, self.bed_config["band"])))
+            st = banded(st)
             top = float(np.max(np.where(np.asarray(st.active), np.asarray(st.position[:, 1] + st.radius), -np.inf)))
             rep["bed_top"] = top
             band_low = float(self.params.outlet.lower[1])
@@ -351,7 +353,7 @@ def silo_discharge(
         reentry_height, laws, dt, integrator, thickness, wall_segments)
     top = 1.5 * height
     pos = bed.lattice_in_silo(R, width, height, angle, outlet, a, b, top=top)
-    y_cut = -4.0 * max(radii)
+    y_cut = discharge.default_y_cut(max(radii))
     every = max(1, int(round(outlet_interval / dt_used)))
     scene, park = engine.make_scene(
         n, dt_used, radius=R, positions=pos, wall_a=a, wall_b=b, wall_bins=bins, neighbor=neighbor,
@@ -379,8 +381,7 @@ def silo_discharge(
         "preset": "silo-discharge", "variant": variant, "mode": mode,
         "silo": {"width": width, "height": height, "angle": angle, "outlet": outlet, "gate": False,
                  "hopper_height": h},
-        "discharge": {"mode": mode, "y_cut": y_cut, "reentry_lower": list(lower), "reentry_upper": list(upper),
-                      "count": n, "arch_window": arch_window, "reentered_colour": discharge.REENTERED},
+        "discharge": discharge.record(mode, y_cut, lower, upper, n, arch_window),
         "scene": {"t_end": t_end, "dt_used": dt_used, "integrator": integrator, "dtype": dtype,
                   "thickness": thickness, "density": SOYBEAN_DENSITY},
         "contact": _law_dict(pp), "wall_contact": _law_dict(pw),

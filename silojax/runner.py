@@ -103,16 +103,19 @@ def add_stresses(rec: dict, static: dict, thickness: float) -> dict:
         rec["walls/shear_stress"] = rec["walls/tangential_force"] / area
     return rec
 
+def particle_record(st: State) -> dict:
+    """The per-particle datasets of a sample (``particles/...``), [..., N, ...]."""
+    return {"particles/position": st.position, "particles/velocity": st.velocity,
+            "particles/angle": st.angle, "particles/angular_velocity": st.omega,
+            "particles/radius": st.radius, "particles/species": st.species,
+            "particles/layer": st.layer, "particles/active": st.active}
+
+
 def sample_record(scene: Scene, params: Params, st: State, particles: bool = True) -> dict:
     rec = {"time": st.time, "counts/active": jnp.sum(st.active.astype(jnp.int32)),
            "counts/step": st.step, "counts/rebuilds": st.n_rebuilds}
     if particles:
-        rec.update({
-            "particles/position": st.position, "particles/velocity": st.velocity,
-            "particles/angle": st.angle, "particles/angular_velocity": st.omega,
-            "particles/radius": st.radius, "particles/species": st.species,
-            "particles/layer": st.layer, "particles/active": st.active,
-        })
+        rec.update(particle_record(st))
     if scene.n_walls:
         mean = st.sensor_acc / jnp.maximum(st.sensor_steps, 1).astype(st.sensor_acc.dtype)
         rec.update({"walls/normal_force": mean[:, 0], "walls/tangential_force": mean[:, 1],
@@ -408,7 +411,8 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
     ``PREFIX_MAX_SHARE`` of the table. For a batch (a leading case axis), the largest P over
     the cases not ``hold``.
     """
-    if not scene.has_inlet or scene.neighbor != "cell-list" or scene.n < 2 * PREFIX_MIN:
+    if (not scene.has_inlet or scene.has_outlet or scene.neighbor != "cell-list"
+            or scene.n < 2 * PREFIX_MIN):  # (an outlet parks discs anywhere in the table)
         return None
     ins, ip = st.inlet, params.inlet
     nxt, end, owed, rate, R = (np.atleast_1d(np.asarray(a)) for a in
@@ -421,7 +425,7 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
             continue
         k, e = int(nxt[i]), int(end[i])
         if k < e:
-            vmin = float(np.min(np.pi * R[i, k:e] ** 2 * scene.thickness))  # inlet.particle_volume
+            vmin = float(np.min(inlet.particle_volume(scene, R[i, k:e])))
             blocks = -(-steps // scene.inlet_every) + 1
             accrued = float(owed[i]) + float(rate[i]) * blocks * scene.inlet_every * scene.dt
             k = min(e, k + int(math.ceil(accrued / vmin)) + 1)
@@ -467,14 +471,27 @@ def put_prefix(full: State, part: State, batched: bool = False) -> State:
     return jax.vmap(_put)(full, part) if batched else _put(full, part)
 
 
+def chunk_on_prefix(chunk, scene: Scene, start: State, p: int, hold=None):
+    """(state, samples) of ``chunk(scene', state')`` run on the first ``p`` slots of
+    ``start`` (``take_prefix``), put back into the whole table (``put_prefix``); with
+    ``hold`` (a [B] mask) ``start`` is a batch. RuntimeError when a running fill reached the
+    end of its prefix: ``prefix_slots``' bound would then be wrong. The samples' particle
+    datasets hold the ``p`` slots (``pad_record`` appends the rest)."""
+    batched = hold is not None
+    part, rec = chunk(dataclasses.replace(scene, n=p), take_prefix(start, p, batched))
+    nxt, end = (np.atleast_1d(np.asarray(a)) for a in jax.device_get((part.inlet.next, start.inlet.end)))
+    live = np.ones(nxt.shape, bool) if hold is None else ~np.asarray(hold, bool)
+    if np.any(live & (nxt >= p) & (end > p)):
+        raise RuntimeError(f"a fill's chunk reached the end of its {p}-slot prefix (prefix_slots' bound "
+                           "is wrong); run with prefix=False")
+    return put_prefix(start, part, batched), rec
+
+
 def pad_record(rec: dict, full: State, p: int, batched: bool = False) -> dict:
     """A prefix chunk's samples ([samples, (case,) p, ...]) with the parked slots ``p``.. of
     ``full`` appended: as the whole table's would be."""
-    tail = {"particles/position": full.position, "particles/velocity": full.velocity, "particles/angle": full.angle,
-            "particles/angular_velocity": full.omega, "particles/radius": full.radius,
-            "particles/species": full.species, "particles/layer": full.layer, "particles/active": full.active}
     ax = 2 if batched else 1
-    for k, v in tail.items():
+    for k, v in particle_record(full).items():
         if k in rec:
             t = np.asarray(v)[:, p:] if batched else np.asarray(v)[p:]
             rec[k] = np.concatenate([rec[k], np.broadcast_to(t, (len(rec[k]),) + t.shape)], ax)
@@ -618,12 +635,8 @@ def run(
                 if p is None:
                     new, rec = chunk_function(scene, sps, ns, particles)(params, start)
                 else:  # a fill: only the first p slots can be active in this chunk
-                    part, rec = chunk_function(dataclasses.replace(scene, n=p), sps, ns, particles)(
-                        params, take_prefix(start, p, False))
-                    if int(part.inlet.next) >= p and int(start.inlet.end) > p:
-                        raise RuntimeError(f"a fill's chunk reached the end of its {p}-slot prefix "
-                                           "(prefix_slots' bound is wrong); run with prefix=False")
-                    new = put_prefix(start, part, False)
+                    new, rec = chunk_on_prefix(lambda sc, st: chunk_function(sc, sps, ns, particles)(params, st),
+                                               scene, start, p)
                 jax.block_until_ready(new)
                 t_wall += _time.perf_counter() - t0
                 # An overflow drops contacts, which can itself make the chunk fail: grow and

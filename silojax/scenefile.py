@@ -389,7 +389,7 @@ def _outlet_config(c: dict, silo_cfg: dict | None, has_inlet: bool) -> dict:
 
 def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
     """(scene keywords, the outlet's (mode, y_cut, lower, upper), the gate's wall index) of an ``[outlet]``."""
-    from . import silo
+    from . import discharge, silo
 
     oc, g = cfg["outlet"], cfg["silo"]
     rmax = float(np.max(R))
@@ -397,8 +397,7 @@ def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
         silo.check_discharge_outlet(g["width"], g["outlet"], 2 * rmax)
     except silo.GeometryError as e:
         raise SceneError(str(e)) from None
-    depth = 4.0 * rmax if oc["depth"] is None else oc["depth"]
-    y_cut = -depth
+    y_cut = discharge.default_y_cut(rmax) if oc["depth"] is None else -oc["depth"]
     lower, upper = (0.0, g["height"] - oc["reentry_height"]), (g["width"], g["height"])
     top = max(g["height"], float(np.max(pos[:n_active, 1] + R[:n_active])) if n_active else 0.0)
     kw = dict(outlet_every=max(1, int(round(oc["interval"] / dt))), outlet_tries=oc["tries"],
@@ -518,9 +517,8 @@ def _discharge_setup(cfg: dict, scene, params, state, gate: int, rep: dict):
     closed = params.replace(wall_on=jnp.ones(scene.n_walls, bool))
     params = params.replace(wall_on=jnp.arange(scene.n_walls) != gate)
     op = params.outlet
-    cfg["discharge"] = {"mode": oc["mode"], "y_cut": float(op.y_cut), "reentry_lower": [float(v) for v in op.lower],
-                        "reentry_upper": [float(v) for v in op.upper], "count": int(np.sum(np.asarray(state.active))),
-                        "arch_window": oc["arch_window"], "reentered_colour": discharge.REENTERED}
+    cfg["discharge"] = discharge.record(oc["mode"], op.y_cut, op.lower, op.upper, np.sum(np.asarray(state.active)),
+                                        oc["arch_window"])
     # everything that shapes the settled bed, and nothing that does not (the mode, t_end)
     bed_config = {k: v for k, v in cfg.items() if k not in ("outlet", "discharge", "scene", "output")}
     bed_config.update(scene={k: v for k, v in cfg["scene"].items() if k not in ("t_end", "name")},

@@ -393,9 +393,8 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
                 if p is None:
                     new, rec = chunk_function(scene, sps, ns, particles)(pb, start, held)
                 else:  # fills: only the first p slots of any case can be active in this chunk
-                    part, rec = chunk_function(dataclasses.replace(scene, n=p), sps, ns, particles)(
-                        pb, runner.take_prefix(start, p, True), held)
-                    new = runner.put_prefix(start, part, True)
+                    new, rec = runner.chunk_on_prefix(
+                        lambda sc, st: chunk_function(sc, sps, ns, particles)(pb, st, held), scene, start, p, hold_all)
                 jax.block_until_ready(new)
                 out.wall_time += _time.perf_counter() - t0
                 if new.nbrs is None or not neighbors.overflowed(new.nbrs):
@@ -489,8 +488,13 @@ def join(coordinator: str, processes: int, process_id: int, *, timeout: float = 
         raise SweepError(f"process_id = {process_id!r}: allowed 0 .. {processes - 1} for {processes} processes")
     # a process that finishes its cases early waits for the others in shutdown; a sweep's
     # slices may differ by hours, so that wait is not bounded here
-    jax.distributed.initialize(coordinator, processes, process_id, initialization_timeout=int(timeout),
-                               shutdown_timeout_seconds=30 * 24 * 3600)
+    try:
+        jax.distributed.initialize(coordinator, processes, process_id, initialization_timeout=int(timeout),
+                                   shutdown_timeout_seconds=30 * 24 * 3600)
+    except Exception as e:  # (jaxlib raises its own runtime error types)
+        raise SweepError(f"process {process_id} of {processes} could not join the sweep at {coordinator} within "
+                         f"{timeout:g} s ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); start "
+                         "every process with the same --processes and --coordinator, process 0 on that host") from None
 
 
 def process_cases(n_cases: int, processes: int, process_id: int) -> list[int]:
