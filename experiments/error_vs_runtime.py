@@ -51,6 +51,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np
 
 from silojax import engine, materials, presets, runner, scenes, stability  # noqa: E402
+from silojax.model import disc_mass, distinct_masses  # noqa: E402
 
 INTEGRATORS = ("velocity-verlet", "leapfrog", "centred", "implicit-dashpot")
 DTYPES = ("float64", "float32")
@@ -77,9 +78,8 @@ class Collision:
     law = materials.make_law(float(FAST_PW.kn), model="frictionless", restitution=0.3)
 
     def __init__(self, quick):
-        self.m = scenes.SOYBEAN_DENSITY * math.pi * R**2 * THICK
-        d = materials.describe({"kn": float(self.law.kn), "damping": float(self.law.damping),
-                                "damping_is_ratio": True}, self.m)
+        self.m = disc_mass(scenes.SOYBEAN_DENSITY, R, THICK)
+        d = materials.describe(self.law, self.m)
         self.zeta, self.w0, self.tc = d["zeta"], d["omega0"], d["collision_time"]
         self.wd = self.w0 * math.sqrt(1 - self.zeta**2)
         self.e = d["restitution"]
@@ -144,7 +144,7 @@ class Column:
         self.ladder = [self.sample / k for k in ks]
         self.walls = (np.array([[0.0, 0.0], [self.width, 0.0], [0.0, 0.3]]),
                       np.array([[self.width, 0.0], [self.width, 0.3], [0.0, 0.0]]))
-        self.masses = sorted(set(np.round(scenes.SOYBEAN_DENSITY * np.pi * radius**2 * THICK, 15)))
+        self.masses = list(distinct_masses(scenes.SOYBEAN_DENSITY, radius, THICK))
 
     def build(self, integ, dt, dtype):
         _guard(integ, dt, self.pp, self.pw, self.masses)

@@ -19,7 +19,7 @@ them (``--resume`` continues a killed sweep). Then every results file in the fol
   findings checked against ours.
 
 ``--quick`` uses a 0.1 m wide, 0.15 m high silo (outlet 0.02 m) with 40 particles at 15°
-and 45°, 30 and 60 ml/s for 0.7 s, the fast variant for the sweep and one verbatim case beside it: it
+and 45°, 30 and 60 ml/s for 0.7 s, the fast variant for the sweep and one verbatim case (0.4 s) beside it: it
 exercises everything in about a minute; its numbers are not the thesis's.
 """
 from __future__ import annotations
@@ -31,8 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from silojax import plot, presets, sweep  # noqa: E402
+from silojax import inlet, plot, presets, sweep  # noqa: E402
 from silojax.io import read_results  # noqa: E402
+from silojax.model import disc_mass  # noqa: E402
 from silojax.scenes import SOYBEAN_DENSITY  # noqa: E402
 from silojax.sensors import cd_bins, cd_profile  # noqa: E402
 
@@ -51,7 +52,10 @@ def run_variant(outdir: Path, variant: str, angles, rates, args, geometry: dict,
     if all((outdir / f"{n}.h5").exists() for n in names) and not resume and not args.force:
         print(f"{variant}: results exist, analysed as they are (--force to re-run, --resume to continue)")
         return []
-    fixed = dict(variant=variant, n=args.n, t_end=args.t_end, sample_every=args.every, seed=args.seed, **geometry)
+    # quick: the verbatim case (Δt 5.3e-6 s, implicit) only to 0.4 s, its discs all in by 0.2 s;
+    # the comparison with fast is over the last quarter of the shorter run
+    t_end = 0.4 if args.quick and variant == "verbatim" else args.t_end
+    fixed = dict(variant=variant, n=args.n, t_end=t_end, sample_every=args.every, seed=args.seed, **geometry)
     setups = [presets.thesis_fill(v["angle"], v["rate"], **fixed) for v in values]
     for note in setups[0].notes:
         print("note:", note)
@@ -77,7 +81,7 @@ def balance(d: dict) -> dict:
     fy = float(d["walls/force"][-1][:, 1].sum())
     act = d["particles/active"][-1]
     R = d["particles/radius"][-1][act]
-    w = float(np.sum(SOYBEAN_DENSITY * np.pi * R**2 * d["thickness"]) * 9.81)
+    w = float(np.sum(disc_mass(SOYBEAN_DENSITY, R, d["thickness"])) * 9.81)
     return {"wall_force_y_N": -fy, "weight_N": w, "relative_error": (-fy - w) / w if w else float("nan"),
             "kinetic_energy_J": float(d["energy/kinetic_translational"][-1])}
 
@@ -114,7 +118,7 @@ def analyse(outdir: Path) -> dict:
         case = {
             "variant": variant, "angle": a, "rate_ml_s": q, "t_end": float(t[-1]),
             "inserted": int(ins[-1]), "time_all_inserted_s": t_full,
-            "refused_ml": float(d["inlet/refused_volume"][-1] * 1e6),
+            "refused_ml": float(d["inlet/refused_volume"][-1] / inlet.ML),
             "bed_height_m": float(d["bed/height"][-1]),
             "mean_gate_pressure_Pa": float(gate.mean()), "mean_hopper_pressure_Pa": float(hopper.mean()),
             "final_gate_pressure_Pa": float(gate[-1].mean()), "final_hopper_pressure_Pa": float(hopper[-1].mean()),

@@ -41,11 +41,12 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np
 
 from silojax import engine, integrate, materials, runner, stability  # noqa: E402
+from silojax.model import disc_mass  # noqa: E402
 from silojax.scenes import SOYBEAN_DENSITY  # noqa: E402
 
 R = 3.75e-3
 THICK = 7.5e-3
-MASS = SOYBEAN_DENSITY * math.pi * R**2 * THICK
+MASS = disc_mass(SOYBEAN_DENSITY, R, THICK)
 G = 9.81
 KICK = 0.5          # velocity kick, in units of g/ω₀
 GROWTH = 10.0       # energy growth (in E_s) that marks a run unstable

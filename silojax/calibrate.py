@@ -810,7 +810,7 @@ def problem_from_setups(setups, groups, *, initial=None, bounds=None, observable
             raise CalibrationError("ensemble members differ in their scene (their packings change the layout); "
                                    "use seeds = 1 or a scene whose walls bound the particles")
     every = s0.sample_every
-    sps = max(1, int(round(every / scene.dt)))
+    sps = stability.steps_per(every, scene.dt)
     t_start = float(s0.state.time)
     t_end = float(s0.t_end)
     if window is None:

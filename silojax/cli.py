@@ -102,10 +102,8 @@ def cmd_info(args) -> int:
               f"below y = {dc['y_cut']:.3g} m; initial bed {s.bed_path} ({cached})")
     ic = s.config.get("inlet")
     if ic:
-        est = ic.get("estimate", ic)
-        rate = ic.get("rate_ml_s", ic.get("rate"))
-        print(f"  inlet: Q = {rate:g} ml/s through {ic['lower']} .. {ic['upper']} m, {ic['count']} particles, "
-              f"band fill fraction ~{est['band_fill_fraction' if 'band_fill_fraction' in est else 'fill_fraction']:.3g}"
+        print(f"  inlet: Q = {ic['rate']:g} ml/s through {ic['lower']} .. {ic['upper']} m, {ic['count']} particles, "
+              f"band fill fraction ~{ic['estimate']['fill_fraction']:.3g}"
               + (f", all in after {ic['time_to_insert_all']:.3g} s" if "time_to_insert_all" in ic else ""))
     print(format_report(s.report))
     for note in s.notes:
@@ -401,7 +399,9 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line's parser (``main`` runs what it parses; the README's lines are checked
+    against it)."""
     ap = argparse.ArgumentParser(prog="silojax", description="Differentiable DEM for silos (JAX).")
     ap.add_argument("--version", action="version", version=f"silojax {_version()}")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -457,7 +457,11 @@ def main(argv=None) -> int:
     p.set_defaults(fn=cmd_plot)
     p = sub.add_parser("presets", help="list the ready-made thesis scenes and their options")
     p.set_defaults(fn=cmd_presets)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     import silojax
 
     from .io import ResultsError

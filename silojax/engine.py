@@ -172,8 +172,11 @@ def wall_contacts(scene: Scene, params: Params, st: State):
     return delta, touch
 
 
-def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
-    """Particle–particle contacts over the slots [N, K] (component-wise arrays)."""
+def pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
+    """Particle–particle contacts over the slots [N, K] (component-wise arrays).
+
+    Returns (force N, torque N·m, tangential springs [N, K] m, δ/R, damping terms): the pair
+    half of ``DEMDynamics.force``, public so that benchmarks can time it alone."""
     x, y, vx, vy, w = q[:, 0], q[:, 1], u[:, 0], u[:, 1], u[:, 2]
     R, m = st.radius, st.mass
     xj, yj, vxj, vyj, wj, Rj, mj = _gather(
@@ -191,8 +194,11 @@ def _pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit
     return F, tau, xi, ratio, damp
 
 
-def _wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit: bool):
-    """Particle–wall contacts [N, W]; walls are fixed segments with rounded ends."""
+def wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit: bool):
+    """Particle–wall contacts [N, W]; walls are fixed segments with rounded ends.
+
+    Returns (force N, torque N·m, tangential springs [N, W] m, δ/R, wall terms): the wall
+    half of ``DEMDynamics.force``, public so that benchmarks can time it alone."""
     x, y, vx, vy, w = q[:, 0:1], q[:, 1:2], u[:, 0:1], u[:, 1:2], u[:, 2:3]
     R, m = st.radius[:, None], st.mass[:, None]
     a, b = params.wall_a, params.wall_b
@@ -209,6 +215,17 @@ def _wall_terms(scene: Scene, params: Params, st: State, q, u, hist_pw, implicit
     wall = dict(nx=nx, ny=ny, s=s, fn=fn, ft_along=ft_along, ft=ft,
                 eta=jnp.where(touch, eta, 0.0), touch=touch)
     return F, tau, xi, ratio, wall
+
+
+class ForceAux(NamedTuple):
+    """What ``DEMDynamics.force`` reports beside the force. ``pair_damp`` (n_x, n_y, η per
+    slot) and ``wall`` (the wall terms of ``wall_terms``) are None where the scene has no pairs
+    or no walls; ``overlap_ratio`` is each particle's largest δ/R; ``cg_residual`` the implicit
+    solve's relative residual ‖r‖/‖b‖, None until ``solve`` returns a copy with it."""
+    pair_damp: tuple | None
+    wall: dict | None
+    overlap_ratio: jax.Array
+    cg_residual: jax.Array | None = None
 
 
 class DEMDynamics:
@@ -228,36 +245,33 @@ class DEMDynamics:
         F = jnp.zeros_like(q[:, :2])
         tau = jnp.zeros_like(q[:, 2])
         ratio = jnp.zeros_like(q[:, 2])
-        aux = {}
+        damp = wall = None
         if st.nbr_idx.shape[1] > 0 and scene.n > 1:
-            Fp, tp, hist_pp, rp, damp = _pair_terms(scene, params, st, q, u, hist_pp, self.implicit)
+            Fp, tp, hist_pp, rp, damp = pair_terms(scene, params, st, q, u, hist_pp, self.implicit)
             F, tau, ratio = F + Fp, tau + tp, jnp.maximum(ratio, rp)
-            aux["pair_damp"] = damp
         if scene.n_walls:
-            Fw, tw, hist_pw, rw, wall = _wall_terms(scene, params, st, q, u, hist_pw, self.implicit)
+            Fw, tw, hist_pw, rw, wall = wall_terms(scene, params, st, q, u, hist_pw, self.implicit)
             F, tau, ratio = F + Fw, tau + tw, jnp.maximum(ratio, rw)
-            aux["wall"] = wall
         F = F + st.mass[:, None] * params.gravity[None, :]
         if scene.air:
             F = F + drag.drag(params.air, q[:, :2], u[:, :2], st.radius, scene.thickness)
         f = jnp.concatenate([F, tau[:, None]], axis=1) * st.active[:, None]
-        aux["overlap_ratio"] = ratio
-        return f, (hist_pp, hist_pw), aux
+        return f, (hist_pp, hist_pw), ForceAux(damp, wall, ratio)
 
     # --- implicit normal dashpot: (M + Δt C) u = rhs, C = Σ η n nᵀ over contacts -------
     def _damping_apply(self, aux, v):
         vx, vy = v[:, 0], v[:, 1]
         ox = jnp.zeros_like(vx)
         oy = jnp.zeros_like(vy)
-        if "pair_damp" in aux:
-            nx, ny, eta = aux["pair_damp"]
+        if aux.pair_damp is not None:
+            nx, ny, eta = aux.pair_damp
             z = jnp.zeros((1,), v.dtype)
             vxj = jnp.concatenate([vx, z])[self.st.nbr_idx]
             vyj = jnp.concatenate([vy, z])[self.st.nbr_idx]
             c = eta * ((vx[:, None] - vxj) * nx + (vy[:, None] - vyj) * ny)
             ox, oy = ox + jnp.sum(c * nx, 1), oy + jnp.sum(c * ny, 1)
-        if "wall" in aux:
-            wl = aux["wall"]
+        if aux.wall is not None:
+            wl = aux.wall
             c = wl["eta"] * (vx[:, None] * wl["nx"] + vy[:, None] * wl["ny"])
             ox, oy = ox + jnp.sum(c * wl["nx"], 1), oy + jnp.sum(c * wl["ny"], 1)
         return jnp.stack([ox, oy], 1)
@@ -267,15 +281,18 @@ class DEMDynamics:
         m = self.mass[:, 0]
         a, b, d = m, jnp.zeros_like(m), m
         dt = self.scene.dt
-        for key in ("pair_damp", "wall"):
-            if key in aux:
-                nx, ny, eta = aux[key] if key == "pair_damp" else (aux[key]["nx"], aux[key]["ny"], aux[key]["eta"])
+        wall = None if aux.wall is None else (aux.wall["nx"], aux.wall["ny"], aux.wall["eta"])
+        for terms in (aux.pair_damp, wall):
+            if terms is not None:
+                nx, ny, eta = terms
                 a = a + dt * jnp.sum(eta * nx * nx, 1)
                 b = b + dt * jnp.sum(eta * nx * ny, 1)
                 d = d + dt * jnp.sum(eta * ny * ny, 1)
         return a, b, d
 
-    def solve(self, aux, rhs, dt):
+    def solve(self, aux: ForceAux, rhs, dt):
+        """(u, aux): the implicit dashpot's velocity from (M + Δt C) u = rhs by Jacobi-
+        preconditioned CG, and ``aux`` with the solve's relative residual."""
         act = self.st.active[:, None]
         b = jnp.where(act, rhs[:, :2], 0.0)
         m = self.mass[:, 0:1]
@@ -309,15 +326,15 @@ class DEMDynamics:
 
         v, r, _, _ = jax.lax.fori_loop(0, self.scene.cg_iterations, body, (v, r, p, rz))
         rs, bs = jax.lax.stop_gradient(r), jax.lax.stop_gradient(b)
-        aux["cg_residual"] = contact.safe_norm(rs.ravel()) / jnp.maximum(contact.safe_norm(bs.ravel()), 1e-300)
+        res = contact.safe_norm(rs.ravel()) / jnp.maximum(contact.safe_norm(bs.ravel()), 1e-300)
         w = rhs[:, 2:3] * self.inv_mass[:, 2:3]
-        return jnp.concatenate([v, w], axis=1)
+        return jnp.concatenate([v, w], axis=1), aux._replace(cg_residual=res)
 
 
 # --------------------------------------------------------------------------- sensors
 def wall_sums(scene: Scene, aux, u_new, implicit: bool):
     """(F_n, F_t along a→b, F_x, F_y) exerted on each wall bin by the particles, N."""
-    wl = aux["wall"]
+    wl = aux.wall
     fn = wl["fn"]
     nx, ny, ft = wl["nx"], wl["ny"], wl["ft"]
     if implicit:  # the dashpot force of the implicit solve, with the new velocity
@@ -355,7 +372,12 @@ class StepFunctions(NamedTuple):
 
 @functools.lru_cache(maxsize=64)
 def make_step(scene: Scene) -> StepFunctions:
-    """Pure step functions for ``scene`` (cached so jit caches are shared)."""
+    """Pure step functions for ``scene`` (cached so jit caches are shared).
+
+    These are the raw steps: they run no stability guard and raise on nothing. A neighbour
+    overflow or a failed in-run check is only recorded in the state (``fail_code``,
+    ``neighbors`` overflow) for the caller to read; ``runner.rollout`` and ``runner.run``
+    check Δt first (``runner.check_stable``) and raise on both."""
     implicit = integrate.implicit_damping(scene.integrator)
     cell = scene.neighbor == "cell-list"
     # NumPy constants: this function is cached, and a jnp array made while it is first called
@@ -391,7 +413,7 @@ def make_step(scene: Scene) -> StepFunctions:
         # in-run checks: record the first failure (the runner keeps the last good state)
         finite = jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(u), -1)
         bad_nan = st.active & ~finite
-        ratio = jnp.where(st.active, aux["overlap_ratio"], 0.0)
+        ratio = jnp.where(st.active, aux.overlap_ratio, 0.0)
         bad_ov = ratio > scene.max_overlap
         ke = kinetic_energy_per_particle(st, u)
         bad_ke = jnp.sum(ke) > st.ke_limit
@@ -407,7 +429,7 @@ def make_step(scene: Scene) -> StepFunctions:
                         jnp.where(code == 3, jnp.argmax(ke), jnp.argmax(bad_box))))
         first = (st.fail_code == 0) & (code > 0)
         new_step = st.step + 1
-        res = aux.get("cg_residual", jnp.zeros((), q.dtype))
+        res = jnp.zeros((), q.dtype) if aux.cg_residual is None else aux.cg_residual
         return st.replace(
             integ=integ, hist_pp=hp, hist_pw=hw, sensor_acc=acc,
             sensor_steps=st.sensor_steps + 1,

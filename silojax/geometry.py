@@ -32,3 +32,9 @@ def wall_distance(p, a, b):
     px, py, _ = closest_point_xy(p[:, 0:1], p[:, 1:2], a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
     dist = np.hypot(p[:, 0:1] - np.asarray(px), p[:, 1:2] - np.asarray(py))
     return dist[:, 0] if one else dist
+
+
+def disc_volume(radius, thickness):
+    """V = π r² t, m³: a disc of radius r (m), t (m) thick out of the plane (``Scene.thickness``);
+    the one home of a disc's volume (its mass, the inlet's ml/s budget). NumPy or jnp arrays."""
+    return np.pi * radius**2 * thickness

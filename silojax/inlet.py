@@ -119,7 +119,7 @@ def due(scene, st):
 
 def particle_volume(scene, radius):
     """π r² t, m³ (docs/model.md)."""
-    return jnp.pi * radius**2 * scene.thickness
+    return geometry.disc_volume(radius, scene.thickness)
 
 
 def target_volume(params: InletParams, t):
@@ -238,7 +238,7 @@ def check_band(rate_ml_s: float, lower, upper, velocity, gravity, radii, thickne
             "give inlet.velocity a downward component (e.g. [0, -0.5]) or gravity = [0, -9.81]")
     tf = fall_time(h, v_down, g)
     phi = from_ml_s(rate_ml_s) * tf / (thickness * w * h)
-    per_particle = float(np.mean(np.pi * np.asarray(radii) ** 2 * thickness))
+    per_particle = float(np.mean(geometry.disc_volume(np.asarray(radii, float), thickness)))
     rep = {"fill_fraction": phi, "fall_time": tf, "particles_per_second": from_ml_s(rate_ml_s) / per_particle}
     if interval is not None and tries is not None:
         need = rep["particles_per_second"] * interval

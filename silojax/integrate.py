@@ -7,7 +7,7 @@ particle) and velocities u (v_x, v_y, ω) through a ``Dynamics`` object that pro
     dyn.force(q, u, carry) -> (f, carry, aux)   generalised force (N, N, N·m); ``carry`` is
                                        whatever the force law keeps between steps (the
                                        tangential springs), ``aux`` what it reports;
-    dyn.solve(aux, rhs, dt) -> u       only for ``implicit-dashpot``: solves
+    dyn.solve(aux, rhs, dt) -> (u, aux) only for ``implicit-dashpot``: solves
                                        (M + Δt C) u = rhs with C the normal-dashpot matrix.
 
 They are written in plain arithmetic so that the stability guard applies the very same
@@ -91,7 +91,7 @@ def _centred(s: IntegratorState, dyn, carry, dt):
 
 def _implicit_dashpot(s: IntegratorState, dyn, carry, dt):
     f, carry, aux = dyn.force(s.q, s.u, carry)
-    u = dyn.solve(aux, dyn.mass * s.u + dt * f, dt)
+    u, aux = dyn.solve(aux, dyn.mass * s.u + dt * f, dt)
     q = s.q + dt * u
     return IntegratorState(q, u, f, s.q, s.u), carry, aux
 

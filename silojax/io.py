@@ -43,6 +43,22 @@ import h5py
 import numpy as np
 
 
+def results_dir(sub: str = "") -> Path:
+    """Where notebooks and scripts write: ``$SILOJAX_RESULTS/sub`` if that is set, else
+    ``results/sub`` under the project root (the nearest folder above the working directory
+    that holds ``pyproject.toml``, so that a notebook opened from ``notebooks/`` writes beside
+    the experiments), else under the working directory. Created if missing."""
+    root = os.environ.get("SILOJAX_RESULTS")
+    if root:
+        out = Path(root) / sub
+    else:
+        here = Path.cwd().resolve()
+        top = next((p for p in (here, *here.parents) if (p / "pyproject.toml").exists()), here)
+        out = top / "results" / sub
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
 def _atomic_h5(path: Path):
     tmp = path.with_name(path.name + ".tmp")
     return tmp, h5py.File(tmp, "w")
@@ -50,7 +66,7 @@ def _atomic_h5(path: Path):
 
 class ResultWriter:
     def __init__(self, path, scene_json: str, static: dict, keep_samples: int | None = None,
-                 index_every: float = 2.0):
+                 index_every: float = 10.0):
         """``keep_samples`` None: a fresh run (old results removed). Otherwise a resumed run
         keeps the first ``keep_samples`` samples already written (from the chunk folder of
         a killed run, or from a finalised file) and appends after them. ``index_every``:
@@ -216,7 +232,10 @@ SERIES_WALL_KEYS = ("normal_force", "tangential_force", "force", "pressure", "sh
 
 
 def write_xdmf(h5path) -> Path | None:
-    """An XDMF (v3) file beside ``h5path`` so ParaView opens the particle snapshots."""
+    """An XDMF (v3) file beside ``h5path`` so that ParaView opens the run: at each sample a
+    particle grid (points with radius, species, ..., and velocity as one 3-vector with z = 0)
+    and the walls' sensor bins as line cells carrying that sample's pressure and shear stress
+    (Pa). The arrays stay in the HDF5 file; the XDMF only points at them."""
     h5path = Path(h5path)
     with h5py.File(h5path, "r") as f:
         if "particles/position" not in f:
@@ -224,41 +243,66 @@ def write_xdmf(h5path) -> Path | None:
         T, N, _ = f["particles/position"].shape
         times = f["time"][...]
         fdt = {k: f[f"particles/{k}"].dtype for k in f["particles"]}
+        bins = None
+        if "walls/bin_start" in f and "walls/pressure" in f:
+            bins = (f["walls/bin_start"][...], f["walls/bin_end"][...],
+                    [k for k in ("pressure", "shear_stress") if k in f["walls"]], f["walls/pressure"].dtype)
     name = h5path.name
 
-    def slab(ds, t, comp=None):
-        dt = fdt[ds]
+    def hdf(path, dims, dt):
         kind = "Float" if dt.kind == "f" else ("UChar" if dt.kind == "b" else "Int")
-        prec = dt.itemsize
-        if comp is None and ds != "position" and ds != "velocity":
-            return (f'<DataItem ItemType="HyperSlab" Dimensions="{N}">'
-                    f'<DataItem Dimensions="3 2" Format="XML">{t} 0 1 1 1 {N}</DataItem>'
-                    f'<DataItem Format="HDF" NumberType="{kind}" Precision="{prec}" '
-                    f'Dimensions="{T} {N}">{name}:/particles/{ds}</DataItem></DataItem>')
+        return (f'<DataItem Format="HDF" NumberType="{kind}" Precision="{dt.itemsize}" '
+                f'Dimensions="{" ".join(map(str, dims))}">{name}:{path}</DataItem>')
+
+    def row(path, t, width, dt, comp=None):
+        """Sample ``t`` of a [T, width] dataset, or component ``comp`` of a [T, width, 2] one."""
         if comp is None:
-            return (f'<DataItem ItemType="HyperSlab" Dimensions="{N} 2">'
-                    f'<DataItem Dimensions="3 3" Format="XML">{t} 0 0 1 1 1 1 {N} 2</DataItem>'
-                    f'<DataItem Format="HDF" NumberType="Float" Precision="{prec}" '
-                    f'Dimensions="{T} {N} 2">{name}:/particles/{ds}</DataItem></DataItem>')
-        return (f'<DataItem ItemType="HyperSlab" Dimensions="{N}">'
-                f'<DataItem Dimensions="3 3" Format="XML">{t} 0 {comp} 1 1 1 1 {N} 1</DataItem>'
-                f'<DataItem Format="HDF" NumberType="Float" Precision="{prec}" '
-                f'Dimensions="{T} {N} 2">{name}:/particles/{ds}</DataItem></DataItem>')
+            return (f'<DataItem ItemType="HyperSlab" Dimensions="{width}">'
+                    f'<DataItem Dimensions="3 2" Format="XML">{t} 0 1 1 1 {width}</DataItem>'
+                    f'{hdf(path, (T, width), dt)}</DataItem>')
+        return (f'<DataItem ItemType="HyperSlab" Dimensions="{width}">'
+                f'<DataItem Dimensions="3 3" Format="XML">{t} 0 {comp} 1 1 1 1 {width} 1</DataItem>'
+                f'{hdf(path, (T, width, 2), dt)}</DataItem>')
+
+    def points(t):
+        dt = fdt["position"]
+        return (f'<DataItem ItemType="HyperSlab" Dimensions="{N} 2">'
+                f'<DataItem Dimensions="3 3" Format="XML">{t} 0 0 1 1 1 1 {N} 2</DataItem>'
+                f'{hdf("/particles/position", (T, N, 2), dt)}</DataItem>')
+
+    def velocity(t):  # ParaView's glyphs want three components: (vx, vy, 0)
+        vx, vy = (row("/particles/velocity", t, N, fdt["velocity"], c) for c in (0, 1))
+        return (f'<Attribute Name="velocity" AttributeType="Vector" Center="Node">'
+                f'<DataItem ItemType="Function" Function="JOIN($0, $1, 0 * $0)" Dimensions="{N} 3">'
+                f'{vx}{vy}</DataItem></Attribute>')
+
+    def walls(t):
+        start, end, keys, dt = bins
+        B = len(start)
+        xy = " ".join(f"{v:.9g}" for v in np.concatenate([start, end]).ravel())
+        conn = " ".join(f"{i} {B + i}" for i in range(B))
+        attrs = "".join(f'<Attribute Name="wall {k.replace("_", " ")}" AttributeType="Scalar" Center="Cell">'
+                        f'{row(f"/walls/{k}", t, B, dt)}</Attribute>' for k in keys)
+        return (f'<Grid Name="walls" GridType="Uniform">'
+                f'<Topology TopologyType="Polyline" NodesPerElement="2" NumberOfElements="{B}">'
+                f'<DataItem Format="XML" NumberType="Int" Dimensions="{B} 2">{conn}</DataItem></Topology>'
+                f'<Geometry GeometryType="XY"><DataItem Format="XML" Dimensions="{2 * B} 2">{xy}</DataItem>'
+                f'</Geometry>{attrs}</Grid>')
 
     grids = []
     for t in range(T):
         attrs = "".join(
-            f'<Attribute Name="{a}" AttributeType="Scalar" Center="Node">{slab(a, t)}</Attribute>'
+            f'<Attribute Name="{a}" AttributeType="Scalar" Center="Node">'
+            f'{row(f"/particles/{a}", t, N, fdt[a])}</Attribute>'
             for a in ("radius", "angular_velocity", "species", "layer", "active", "angle") if a in fdt)
-        attrs += "".join(
-            f'<Attribute Name="v{c}" AttributeType="Scalar" Center="Node">{slab("velocity", t, i)}</Attribute>'
-            for i, c in enumerate("xy"))
-        grids.append(
-            f'<Grid Name="t{t}" GridType="Uniform"><Time Value="{times[t]:.9g}"/>'
-            f'<Topology TopologyType="Polyvertex" NumberOfElements="{N}"/>'
-            f'<Geometry GeometryType="XY">{slab("position", t)}</Geometry>{attrs}</Grid>')
+        attrs += velocity(t) if "velocity" in fdt else ""
+        particles = (f'<Grid Name="particles" GridType="Uniform">'
+                     f'<Topology TopologyType="Polyvertex" NumberOfElements="{N}"/>'
+                     f'<Geometry GeometryType="XY">{points(t)}</Geometry>{attrs}</Grid>')
+        grids.append(f'<Grid Name="t{t}" GridType="Collection" CollectionType="Spatial">'
+                     f'<Time Value="{times[t]:.9g}"/>{particles}{walls(t) if bins else ""}</Grid>')
     xml = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
-           '<Grid Name="particles" GridType="Collection" CollectionType="Temporal">'
+           '<Grid Name="run" GridType="Collection" CollectionType="Temporal">'
            + "\n".join(grids) + "</Grid></Domain></Xdmf>\n")
     out = h5path.with_suffix(".xdmf")
     tmp = out.with_name(out.name + ".tmp")

@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import numpy as np
 
 from ._pytree import pytree_dataclass, static_field
 from .contact import TANGENTIAL
@@ -54,6 +55,12 @@ class ContactLaw:
             return 2.0 * self.damping * jnp.sqrt(self.kn * m_eff)
         return self.damping * jnp.ones_like(m_eff)
 
+    def zeta(self, m_eff):
+        """Normal damping ratio ζ = η / (2 √(k_n m_eff)) for a contact of effective mass m_eff."""
+        if self.damping_is_ratio:
+            return self.damping * jnp.ones_like(m_eff)
+        return self.damping / (2.0 * jnp.sqrt(self.kn * m_eff))
+
 
 def zeta_from_restitution(e):
     """ζ(e) = −ln e / √(π² + ln² e), e in (0, 1]; e = 0 maps to critical damping ζ = 1."""
@@ -76,15 +83,13 @@ def collision_time(k: float, m_eff: float, zeta: float) -> float:
     return math.pi / (math.sqrt(k / m_eff) * math.sqrt(1.0 - zeta * zeta))
 
 
-def describe(law_numbers: dict, m_eff: float) -> dict:
-    """η, ζ, e and t_c implied by a law (as plain floats) for one effective mass."""
-    kn = float(law_numbers["kn"])
-    if law_numbers["damping_is_ratio"]:
-        zeta = float(law_numbers["damping"])
-        eta = 2.0 * zeta * math.sqrt(kn * m_eff)
-    else:
-        eta = float(law_numbers["damping"])
-        zeta = eta / (2.0 * math.sqrt(kn * m_eff))
+def describe(law: ContactLaw, m_eff: float) -> dict:
+    """η, ζ, e, t_c and ω₀ of ``law`` (plain floats) for one effective mass m_eff (kg): the
+    numbers of the stability guard and ``silojax info``, from the methods the force uses."""
+    # in float64 whatever the law's dtype: the guard's bound, not the run's arithmetic
+    law = law.replace(kn=np.float64(law.kn), damping=np.float64(law.damping))
+    kn = float(law.kn)
+    eta, zeta = float(law.eta_n(np.float64(m_eff))), float(law.zeta(np.float64(m_eff)))
     return {
         "m_eff": m_eff,
         "eta_n": eta,
@@ -93,6 +98,14 @@ def describe(law_numbers: dict, m_eff: float) -> dict:
         "collision_time": collision_time(kn, m_eff, zeta),
         "omega0": math.sqrt(kn / m_eff),
     }
+
+
+def scene_table(law: ContactLaw) -> dict:
+    """``law`` as a scene file's ``[contact]`` table (the keys ``make_law`` is given there:
+    friction for μ, damping_ratio or damping), as the presets record it in their results."""
+    d = {"kn": float(law.kn), "kt": float(law.kt), "friction": float(law.mu), "model": law.model}
+    d["damping_ratio" if law.damping_is_ratio else "damping"] = float(law.damping)
+    return d
 
 
 def make_law(

@@ -188,6 +188,7 @@ def real_dtype(scene: Scene):
 def disc_mass(density, radius, thickness):
     """m = ρ π r² t, kg: a disc of radius r (m) and density ρ (kg/m³), t (m) thick out of the
     plane (``Scene.thickness``). NumPy or jnp arrays, or numbers."""
+    # ρ·π·r²·t from the left, not ρ·disc_volume: the same bits as the stored regression runs
     return density * np.pi * radius**2 * thickness
 
 

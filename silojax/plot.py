@@ -53,18 +53,51 @@ def _nearest(t, times):
     return [int(np.argmin(np.abs(t - x))) for x in times]
 
 
-def fill_pattern(ax_row, d, times, walls):
-    """Particles coloured by species at the samples nearest ``times``."""
+def species_colour(species):
+    """The colour index (tab10, clim 0..9) of each species: 0 blue, 1 red, 2 purple, 3 grey; one
+    mapping for every snapshot, so that a run's figures agree."""
+    return (np.asarray(species) * 3) % 10
+
+
+def species_legend(ax, d, i):
+    """A legend entry per species present at sample ``i``: its colour and disc diameter."""
+    plt, _, _ = pyplot()
+    from matplotlib.patches import Patch
+
+    sp = np.asarray(d["particles/species"][i])
+    rad = np.asarray(d["particles/radius"][i])
+    act = np.asarray(d["particles/active"][i], bool)
+    cmap = plt.get_cmap("tab10")
+    handles = [Patch(color=cmap(int(species_colour(k)) / 9), label=f"{2e3 * rad[sp == k].mean():.3g} mm")
+               for k in np.unique(sp[act] if act.any() else sp)]
+    ax.legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), title="disc diameter",
+              title_fontsize=8)
+
+
+def snapshot_times(d) -> tuple:
+    """The times (s) a run's snapshots show: for a silo fill the thesis's four times (Figs
+    4.7–4.8), scaled to the run when it is shorter; otherwise four evenly spaced samples."""
     t = d["time"]
-    for ax, i in zip(ax_row, _nearest(t, times)):
+    if _is_silo(d) and not _is_discharge(d):
+        return THESIS_FILL_TIMES if t[-1] >= THESIS_FILL_TIMES[-1] else tuple(
+            np.asarray(THESIS_FILL_TIMES) / 110.0 * t[-1])
+    return tuple(t[np.unique(np.linspace(0, len(t) - 1, 4).round().astype(int))])
+
+
+def fill_pattern(ax_row, d, times, walls):
+    """Particles coloured by size at the samples nearest ``times`` (s)."""
+    t = d["time"]
+    samples = _nearest(t, times)
+    for ax, i in zip(ax_row, samples):
         draw_particles(ax, d["particles/position"][i], d["particles/radius"][i],
-                       d["particles/active"][i], d["particles/species"][i] * 3, walls)
+                       d["particles/active"][i], species_colour(d["particles/species"][i]), walls)
         ax.set_title(f"t = {t[i]:.3g} s, {int(d['counts/active'][i])} particles", fontsize=9)
         ax.set_xlabel("x (m)")
         if walls is not None:
             ax.set_xlim(walls[0][:, 0].min() - 0.01, walls[0][:, 0].max() + 0.01)
             ax.set_ylim(walls[0][:, 1].min() - 0.01, walls[0][:, 1].max() + 0.01)
     ax_row[0].set_ylabel("y (m)")
+    species_legend(ax_row[-1], d, samples[-1])
 
 
 def cd_pressure(ax, runs, t0=0.0, t1=np.inf, styles=("-", "--", ":", "-.")):
@@ -81,11 +114,12 @@ def cd_pressure(ax, runs, t0=0.0, t1=np.inf, styles=("-", "--", ":", "-.")):
 
 
 def segment_pressure(ax, d, segments=THESIS_SEGMENTS):
-    from .sensors import segment_series
+    from .sensors import cd_bins, segment_series
 
     t = d["time"]
+    n = len(cd_bins(d))
     for k, p in segment_series(d, segments).items():
-        ax.plot(t, p / 1e3, lw=0.9, label=f"segment {k}")
+        ax.plot(t, p / 1e3, lw=0.9, label=f"s = {(k - 0.5) / n:.2f} along C→D (segment {k})")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("normal wall pressure (kPa)")
     ax.legend(fontsize=8)
@@ -102,15 +136,13 @@ def plot_fill(d, outdir: Path, stem: str) -> list[Path]:
     t = d["time"]
     walls = (d["walls/a"], d["walls/b"])
     written = []
-    times = THESIS_FILL_TIMES if t[-1] >= THESIS_FILL_TIMES[-1] else tuple(
-        np.asarray(THESIS_FILL_TIMES) / 110.0 * t[-1])
     if "particles/position" in d:
         span = np.ptp(np.concatenate([walls[0], walls[1]]), axis=0)
         fig, axs = plt.subplots(1, 4, figsize=(12, 3.0 * span[1] / span[0] + 1.2), squeeze=False)
-        fill_pattern(axs[0], d, times, walls)
-        q = d["scene"].get("inlet", {}).get("rate_ml_s")
-        fig.suptitle(f"filling pattern{f' at Q = {q:g} ml/s' if q is not None else ''} "
-                     "(blue: 6 mm, red: 7.5 mm)")
+        fill_pattern(axs[0], d, snapshot_times(d), walls)
+        ic = d["scene"].get("inlet", {})
+        q = ic.get("rate", ic.get("rate_ml_s"))  # (older results files: rate_ml_s)
+        fig.suptitle(f"filling pattern{f' at Q = {q:g} ml/s' if q is not None else ''} (Figs 4.7–4.8)")
         written.append(save(fig, outdir / f"{stem}_fill_pattern.png"))
     from .sensors import cd_bins, cd_profile
 
@@ -144,7 +176,7 @@ def _label(d) -> str:
     if "silo" in sc and "angle" in sc["silo"]:
         parts.append(f"α = {sc['silo']['angle']:g}°")
     if "inlet" in sc:
-        parts.append(f"Q = {sc['inlet'].get('rate_ml_s', sc['inlet'].get('rate')):g} ml/s")
+        parts.append(f"Q = {sc['inlet'].get('rate', sc['inlet'].get('rate_ml_s')):g} ml/s")
     if "discharge" in sc:
         parts.append(f"D = {sc['silo']['outlet']:g} m, {sc['discharge']['mode']}")
     if "variant" in sc:
@@ -384,15 +416,16 @@ def plot_results(path, outdir=None) -> list[Path]:
     walls = (d["walls/a"], d["walls/b"]) if "walls/a" in d else None
     written = []
     if "particles/position" in d and len(t):
-        idx = np.unique(np.linspace(0, len(t) - 1, 4).round().astype(int))
+        idx = list(dict.fromkeys(_nearest(t, snapshot_times(d))))
         fig, axs = plt.subplots(1, len(idx), figsize=(3 * len(idx), 5), squeeze=False)
         for ax, i in zip(axs[0], idx):
             draw_particles(ax, d["particles/position"][i], d["particles/radius"][i],
-                           d["particles/active"][i], d["particles/species"][i], walls)
+                           d["particles/active"][i], species_colour(d["particles/species"][i]), walls)
             ax.set_title(f"t = {t[i]:.3g} s")
             ax.set_xlabel("x (m)")
         axs[0, 0].set_ylabel("y (m)")
-        fig.suptitle("particles coloured by species")
+        species_legend(axs[0, -1], d, idx[-1])
+        fig.suptitle("particles coloured by size")
         written.append(save(fig, outdir / f"{stem}_snapshots.png"))
     if "walls/pressure" in d and len(t):
         P = d["walls/pressure"]
@@ -407,11 +440,16 @@ def plot_results(path, outdir=None) -> list[Path]:
             axs[0].plot(s, P[half][:, sel].mean(0), "o-", label=label)
         axs[0].set_xlabel("normalised distance along the wall (start → end)")
         axs[0].set_ylabel("mean normal pressure, second half of run (Pa)")
-        axs[0].legend()
-        for b in range(P.shape[1]):
-            axs[1].plot(t, P[:, b], lw=0.7)
+        axs[0].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(4, len(bins)))
+        for w in range(len(bins)):  # one colour per wall, its bins' curves under one legend entry
+            for j, b in enumerate(np.flatnonzero(bw == w)):
+                axs[1].plot(t, P[:, b], lw=0.7, color=f"C{w % 10}", alpha=0.6,
+                            label=axs[0].get_lines()[w].get_label() if j == 0 else None)
         axs[1].set_xlabel("t (s)")
         axs[1].set_ylabel("pressure on each bin (Pa)")
+        axs[1].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(4, len(bins)))
+        axs[0].set_title("mean over the second half, along each wall")
+        axs[1].set_title("every sensor bin, coloured by its wall")
         written.append(save(fig, outdir / f"{stem}_wall_pressure.png"))
     if _is_discharge(d) and "walls/pressure" in d and len(t):
         written += plot_discharge(d, outdir, stem)

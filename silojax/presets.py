@@ -24,7 +24,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from . import engine, inlet, materials, silo, stability
+from . import engine, geometry, inlet, materials, silo, stability
 from .model import distinct_masses
 from .scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
 from .setup import Setup
@@ -175,7 +175,7 @@ def silo_fill(
     _check_range("band_height", band_height, 0.0, height)
     lower = (0.5 * (width - bw), height - band_height)
     upper = (0.5 * (width + bw), height)
-    every = max(1, int(round(inlet_interval / dt_used)))
+    every = stability.steps_per(inlet_interval, dt_used)
     band = inlet.check_band(rate, lower, upper, inlet_velocity, (0.0, -9.81), R, thickness,
                             mode=blocked, interval=every * dt_used, tries=inlet_tries)
     centre = np.tile([[0.5 * width, height - 0.5 * band_height]], (n, 1))
@@ -191,28 +191,22 @@ def silo_fill(
     state = engine.init_state(scene, params, centre, radius=R, density=SOYBEAN_DENSITY,
                               active=np.zeros(n, bool), species=species, park=park,
                               inlet_seed=seed, neighbor_slots=10)
-    fill_time = n * float(np.mean(np.pi * R**2 * thickness)) / inlet.from_ml_s(rate) if rate > 0 else math.inf
+    fill_time = n * float(np.mean(geometry.disc_volume(R, thickness))) / inlet.from_ml_s(rate) if rate > 0 else math.inf
     config = {
         "preset": "silo-fill", "variant": variant,
         "silo": {"width": width, "height": height, "angle": angle, "outlet": outlet, "gate": True},
-        "inlet": {"rate_ml_s": rate, "lower": list(lower), "upper": list(upper),
+        "inlet": {"rate": rate, "lower": list(lower), "upper": list(upper),  # the scene file's [inlet] keys
                   "velocity": list(inlet_velocity), "count": n, "t_stop": inlet_stop, "seed": seed, "blocked": blocked,
-                  "band_fill_fraction": band["fill_fraction"], "time_to_insert_all": fill_time},
+                  "estimate": band, "time_to_insert_all": fill_time},
         "scene": {"t_end": t_end, "dt_used": dt_used, "integrator": integrator, "dtype": dtype,
                   "thickness": thickness},
-        "contact": _law_dict(pp), "wall_contact": _law_dict(pw),
+        "contact": materials.scene_table(pp), "wall_contact": materials.scene_table(pw),
         "walls": [{"start": a[i].tolist(), "end": b[i].tolist(), "segments": bins[i],
                    "name": silo.WALL_NAMES[i]} for i in range(5)],
         "output": {"every": sample_every},
         "notes": notes,
     }
     return Setup(scene, params, state, t_end, sample_every, config, rep, notes)
-
-
-def _law_dict(law) -> dict:
-    d = {"kn": float(law.kn), "kt": float(law.kt), "friction": float(law.mu), "model": law.model}
-    d["damping_ratio" if law.damping_is_ratio else "damping"] = float(law.damping)
-    return d
 
 
 def thesis_fill(angle: float = 45.0, rate: float = 32.0, variant: str = "verbatim", **kw) -> Setup:
@@ -354,7 +348,7 @@ def silo_discharge(
     top = 1.5 * height
     pos = bed.lattice_in_silo(R, width, height, angle, outlet, a, b, top=top)
     y_cut = discharge.default_y_cut(max(radii))
-    every = max(1, int(round(outlet_interval / dt_used)))
+    every = stability.steps_per(outlet_interval, dt_used)
     scene, park = engine.make_scene(
         n, dt_used, radius=R, positions=pos, wall_a=a, wall_b=b, wall_bins=bins, neighbor=neighbor,
         skin=skin, domain=((0.0, y_cut - 4 * max(radii)), (width, top)), integrator=integrator,
@@ -372,7 +366,7 @@ def silo_discharge(
     bed_config = {"n": n, "seed": seed, "silo": [float(v) for v in (width, height, angle, outlet)],
                   "radii": list(radii),
                   "fractions": list(fractions), "thickness": thickness, "variant": variant,
-                  "contact": _law_dict(pp), "wall_contact": _law_dict(pw), "dt": dt_used,
+                  "contact": materials.scene_table(pp), "wall_contact": materials.scene_table(pw), "dt": dt_used,
                   "integrator": integrator, "dtype": dtype, "band": band, "v_settle": bed.V_SETTLE,
                   "lattice_gap": bed.LATTICE_GAP, "skin": skin}
     cache = Path(bed_cache) if bed_cache is not None else Path("results") / "beds"
@@ -384,7 +378,7 @@ def silo_discharge(
         "discharge": discharge.record(mode, y_cut, lower, upper, n, arch_window),
         "scene": {"t_end": t_end, "dt_used": dt_used, "integrator": integrator, "dtype": dtype,
                   "thickness": thickness, "density": SOYBEAN_DENSITY},
-        "contact": _law_dict(pp), "wall_contact": _law_dict(pw),
+        "contact": materials.scene_table(pp), "wall_contact": materials.scene_table(pw),
         "walls": [{"start": a[i].tolist(), "end": b[i].tolist(), "segments": bins[i],
                    "name": silo.WALL_NAMES[i]} for i in range(5)],
         "output": {"every": sample_every},
@@ -411,9 +405,10 @@ PRESETS = {
                     "rate": "inlet rate Q, ml/s of solid (thesis: 32, 172)",
                     "variant": "verbatim (Table 4.1 as printed, implicit dashpot, dt 5.27e-6 s) | "
                                "fast (k/10, restitution 0.3, velocity Verlet)",
-                    "outlet": "outlet (gate) width D, m (0.08)",
-                    "n": "particles to insert (7500)", "t_end": "end time, s (130)",
-                    "every": "output interval, s (0.2, as the thesis)"},
+                    "outlet": "outlet (gate) width D, m",
+                    "n": "particles to insert", "t_end": "end time, s",
+                    "every": "output interval, s (the thesis's)", "dtype": "float64 | float32",
+                    "seed": "random seed of the size mix and the inlet positions"},
     },
     "thesis-discharge": {
         "build": thesis_discharge,
@@ -424,16 +419,37 @@ PRESETS = {
                     "mode": "varied (what leaves is gone) | constant (it re-enters at the top)",
                     "outlet": "outlet width D, m (thesis: 0.06; 0.04 at 15 degrees for the arch)",
                     "variant": "verbatim | fast (as thesis-fill)",
-                    "n": "particles in the bed (7500)", "t_end": "end time, s (100)",
-                    "every": "output interval, s (0.2)"},
+                    "n": "particles in the bed", "t_end": "end time, s",
+                    "every": "output interval, s", "dtype": "float64 | float32",
+                    "seed": "random seed of the size mix"},
     },
 }
 
 
+def defaults(name: str) -> dict:
+    """Each command-line option's default for preset ``name``, read from the signatures of its
+    build function and of the silo builder it calls (``every`` is ``sample_every``)."""
+    import inspect
+
+    build = PRESETS[name]["build"]
+    under = silo_fill if name == "thesis-fill" else silo_discharge
+    out = {}
+    for fn in (under, build):  # the preset's own defaults win
+        for k, p in inspect.signature(fn).parameters.items():
+            if p.default is not inspect.Parameter.empty:
+                out[k] = p.default
+    out["every"] = out.pop("sample_every", None)
+    if out["every"] is None:
+        out["every"] = SAMPLE_EVERY
+    return {k: out[k] for k in PRESETS[name]["options"] if k in out}
+
+
 def describe() -> str:
+    """The presets, their options and each option's default (``silojax presets``)."""
     lines = []
     for name, p in PRESETS.items():
         lines.append(f"{name}: {p['summary']}")
+        dflt = defaults(name)
         for k, v in p["options"].items():
-            lines.append(f"    --{k.replace('_', '-'):10s} {v}")
+            lines.append(f"    --{k.replace('_', '-'):10s} {v}" + (f" [default {dflt[k]}]" if k in dflt else ""))
     return "\n".join(lines)

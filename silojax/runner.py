@@ -244,7 +244,9 @@ def rollout(scene: Scene, params: Params, st: State, n_steps: int, *, guard: boo
 
 def batched_step(scene: Scene, params_axis=0):
     """step(params, state_batch, hold=None) -> state_batch for states stacked on a leading
-    axis; params batched too (``params_axis=0``) or shared (``None``).
+    axis; params batched too (``params_axis=0``) or shared (``None``). A raw step, like
+    ``engine.make_step``: no stability guard, and overflow is only recorded; check the batch
+    with ``check_stable(..., batched=True)`` first, or use ``batched_rollout``.
 
     The rebuild is decided once for the whole batch (rebuild every member when any needs
     it), so it stays a real ``lax.cond``: vmapping jax-md's own update would turn its cond
@@ -586,7 +588,7 @@ def run(
             raise ValueError(f"checkpoint {checkpoint} belongs to another scene: it differs in {diff}")
         samples_done = meta["n_samples_written"]
     sample_every = sample_every or dt * max(1, chunk_steps)
-    sps = max(1, int(round(sample_every / dt)))
+    sps = stability.steps_per(sample_every, dt)
     if abs(sps * dt - sample_every) > 1e-6 * sample_every and log:
         log(f"note: output interval {sample_every:g} s is not a whole number of steps of {dt:g} s; "
             f"sampling every {sps} steps = {sps * dt:g} s")
@@ -741,7 +743,7 @@ def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_sa
     t = fail_step * scene.dt
     x = np.asarray(good.position[who])
     msg = (f"run stopped at t = {t:.6g} s (step {fail_step}): {FAIL_CODES[code]} "
-           f"[check {code}], particle {who} (last good position {x[0]:.6g}, {x[1]:.6g} m). "
+           f"(particle {who} last at {x[0]:.6g}, {x[1]:.6g} m). "
            f"The last good state (step {fail_step - 1}) is kept"
            + (f" in {checkpoint}" if checkpoint else "") + ". "
            "Likely causes: dt too large for the contact stiffness/damping (see `silojax info`), "

@@ -389,7 +389,7 @@ def _outlet_config(c: dict, silo_cfg: dict | None, has_inlet: bool) -> dict:
 
 def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
     """(scene keywords, the outlet's (mode, y_cut, lower, upper), the gate's wall index) of an ``[outlet]``."""
-    from . import discharge, silo
+    from . import discharge, silo, stability
 
     oc, g = cfg["outlet"], cfg["silo"]
     rmax = float(np.max(R))
@@ -400,7 +400,7 @@ def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
     y_cut = discharge.default_y_cut(rmax) if oc["depth"] is None else -oc["depth"]
     lower, upper = (0.0, g["height"] - oc["reentry_height"]), (g["width"], g["height"])
     top = max(g["height"], float(np.max(pos[:n_active, 1] + R[:n_active])) if n_active else 0.0)
-    kw = dict(outlet_every=max(1, int(round(oc["interval"] / dt))), outlet_tries=oc["tries"],
+    kw = dict(outlet_every=stability.steps_per(oc["interval"], dt), outlet_tries=oc["tries"],
               domain=((0.0, y_cut - 4 * rmax), (g["width"], top)))
     gate = [w["name"] for w in cfg["walls"]].index(silo.WALL_NAMES[2])
     return kw, (oc["mode"], y_cut, lower, upper), gate
@@ -438,7 +438,7 @@ def setup(cfg: dict) -> Setup:
     nb = cfg["neighbors"]
     inlet_kw = {}
     if ic is not None:
-        every = max(1, int(round(ic["interval"] / dt)))
+        every = stability.steps_per(ic["interval"], dt)
         inlet_kw = dict(inlet_every=every, inlet_tries=ic["tries"], inlet_blocked=ic["blocked"])
         try:
             band = inlet.check_band(ic["rate"], ic["lower"], ic["upper"], ic["velocity"], sc["gravity"],
@@ -488,6 +488,9 @@ def setup(cfg: dict) -> Setup:
             raise SceneError(f"particle {i} at ({pos[i][0]:.4g}, {pos[i][1]:.4g}) m is outside the silo, beyond "
                              f"its {wall} wall; the silo spans x in [0, {g['width']:g}] m above the hopper "
                              "walls and the gate (move it, or the silo)")
+    notes = []
+    if "silo" not in cfg and n_active:
+        notes += _outside_walls(cfg["walls"], pos[:n_active])
     try:
         state = engine.init_state(
             scene, params, pos, np.array([p["velocity"] for p in P]),
@@ -501,7 +504,41 @@ def setup(cfg: dict) -> Setup:
     cfg["scene"]["dt_used"] = dt
     if op is not None:
         return _discharge_setup(cfg, scene, params, state, gate, rep)
-    return Setup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg, rep, [], _run_options(cfg))
+    return Setup(scene, params, state, sc["t_end"], cfg["output"]["every"], cfg, rep, notes, _run_options(cfg))
+
+
+def _outside_walls(walls: list, pos: np.ndarray) -> list:
+    """Particles that start outside the region the ``[[walls]]`` enclose, where they form one
+    chain in file order (each wall starting where the one before ends). A closed chain: a
+    SceneError naming the first such particle and the wall nearest it. An open one (a bin, open
+    at the top): closed by the line joining its two free ends, and a note for the particles
+    outside it and below that line (beside the bin: they fall past it); particles above the
+    line may be meant to rain in. Walls that form no chain are not checked."""
+    from . import geometry
+    from .sensors import inside_polygon
+
+    if not walls:
+        return []
+    a = np.array([w["start"] for w in walls], float)
+    b = np.array([w["end"] for w in walls], float)
+    if len(walls) > 1 and not np.allclose(b[:-1], a[1:], atol=1e-9):
+        return []
+    poly = np.concatenate([a, b[-1:]])
+    closed = np.allclose(b[-1], a[0], atol=1e-9)
+    out = ~inside_polygon(pos, poly[:-1] if closed else poly)
+    if not closed:
+        ends = np.array([a[0], b[-1]])[np.argsort([a[0, 0], b[-1, 0]])]
+        out &= pos[:, 1] < np.interp(pos[:, 0], ends[:, 0], ends[:, 1])
+    if not out.any():
+        return []
+    i = int(np.flatnonzero(out)[0])
+    k = int(np.argmin(geometry.wall_distance(pos[i][None], a, b)[0]))
+    w = walls[k].get("name") or f"wall {k}"
+    where = f"particle {i} at ({pos[i][0]:.4g}, {pos[i][1]:.4g}) m is outside the walls, beyond '{w}'"
+    if closed:
+        raise SceneError(f"{where} (the [[walls]] close around the scene; move it inside)")
+    return [f"{where} and below the open side, so it falls past the walls "
+            f"({int(out.sum())} such particle{'s' if out.sum() > 1 else ''}); move it inside if that is not meant"]
 
 
 def _discharge_setup(cfg: dict, scene, params, state, gate: int, rep: dict):

@@ -62,7 +62,7 @@ class _OneDOF:
         return -self.K * q - c * u, carry, None
 
     def solve(self, aux, rhs, dt):
-        return rhs / (1.0 + dt * (self.C if self.implicit else 0.0))
+        return rhs / (1.0 + dt * (self.C if self.implicit else 0.0)), aux
 
 
 def spectral_radius(integrator: str, K: float, C: float, dt, c_of_dt=None, normal: bool = True):
@@ -138,14 +138,6 @@ class Mode:
     info: dict = field(default_factory=dict)
 
 
-def _law_numbers(law) -> dict:
-    return {
-        "kn": float(law.kn), "kt": float(law.kt), "damping": float(law.damping),
-        "damping_t": float(law.damping_t), "mu": float(law.mu), "model": law.model,
-        "damping_is_ratio": law.damping_is_ratio,
-    }
-
-
 def contact_modes(pp, pw, masses: list[float], has_walls: bool, has_pairs: bool) -> list[Mode]:
     """Oscillator modes for every species pair (pp) and species–wall contact (pw)."""
     modes = []
@@ -160,16 +152,16 @@ def contact_modes(pp, pw, masses: list[float], has_walls: bool, has_pairs: bool)
         for m in ms:
             combos.append(("particle-wall", pw, m, f"m={m:.3e} kg"))
     for kind, law, m_eff, label in combos:
-        num = _law_numbers(law)
-        d = describe(num, m_eff)
-        modes.append(Mode(f"{kind} normal ({label})", num["kn"] / m_eff, d["eta_n"] / m_eff,
+        d = describe(law, m_eff)
+        kt = float(law.kt)
+        modes.append(Mode(f"{kind} normal ({label})", float(law.kn) / m_eff, d["eta_n"] / m_eff,
                           info=dict(d, kind=kind)))
-        if num["model"] == "cundall-strack" and num["kt"] > 0:
-            modes.append(Mode(f"{kind} tangential ({label})", 3 * num["kt"] / m_eff,
-                              3 * num["damping_t"] / m_eff, info={"kind": kind}))
-        elif num["model"] == "thesis" and num["kt"] > 0:
+        if law.model == "cundall-strack" and kt > 0:
+            modes.append(Mode(f"{kind} tangential ({label})", 3 * kt / m_eff,
+                              3 * float(law.damping_t) / m_eff, info={"kind": kind}))
+        elif law.model == "thesis" and kt > 0:
             modes.append(Mode(f"{kind} tangential, thesis law ({label})", 0.0, 0.0,
-                              viscous_dt=3 * num["kt"] / m_eff, info={"kind": kind}))
+                              viscous_dt=3 * kt / m_eff, info={"kind": kind}))
     return modes
 
 
@@ -177,6 +169,12 @@ def snap_dt(dt: float, interval: float) -> float:
     """The largest Δt ≤ ``dt`` that divides ``interval`` into whole steps, s:
     Δt' = interval / ⌈interval / Δt⌉ (so an output interval is a whole number of steps)."""
     return interval / math.ceil(interval / dt - 1e-9)
+
+
+def steps_per(interval: float, dt: float) -> int:
+    """Whole steps in ``interval`` (s) at step ``dt`` (s): round(interval / Δt), at least 1. The
+    one rounding of every sample, inlet and outlet interval (``snap_dt`` makes it exact)."""
+    return max(1, int(round(float(interval) / float(dt))))
 
 
 def stability_report(integrator: str, dt, pp, pw, masses, has_walls=True, has_pairs=True) -> dict:

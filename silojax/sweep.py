@@ -329,7 +329,7 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
             i = int(re.search(r"batch member (\d+)", str(e)).group(1))
             raise stability.UnstableSetup(str(e).replace(f"batch member {i} of {size}", f"case {b.names[i]}")) from None
     dt = scene.dt
-    sps = max(1, int(round(b.sample_every / dt)))
+    sps = stability.steps_per(b.sample_every, dt)
     res = [CaseResult(n, v, str(out_dir / f"{n}.h5")) for n, v in zip(b.names, b.values)]
     pb, sb, pad, place = shard(b, devices)
     if pad and log:

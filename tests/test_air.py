@@ -310,6 +310,22 @@ def test_cli_air_runs_a_scene_and_refuses_a_bad_one(tmp_path):
     assert cli.main(["air", str(bad), "-o", str(tmp_path / "x.h5")]) == 2
 
 
+def test_cli_air_run_that_cannot_go_on_is_exit_3(tmp_path, monkeypatch, capsys):
+    """The coupled run's RuntimeError (a fresh mesh that cannot take a step) reaches the user
+    as its sentence and exit code 3, not a traceback."""
+    from silojax import cli
+    from silojax.fluid import scene as fscene
+
+    msg = "air: t = 0.0125 s: a fresh mesh cannot take one step of Δt = 1e-07 s"
+
+    def stuck(*a, **k):
+        raise RuntimeError(msg)
+
+    monkeypatch.setattr(fscene, "run_scene", stuck)
+    assert cli.main(["air", "air-quick", "-o", str(tmp_path / "a.h5"), "--no-progress"]) == 3
+    assert capsys.readouterr().err.strip() == f"error: {msg}"
+
+
 def test_air_particle_experiment_quick(tmp_path):
     """``experiments/air_particle.py --quick``: the chapter V figures and numbers are written;
     mass is conserved (∫div v = 0), no element went below the remesh limit, and the particles

@@ -26,6 +26,20 @@ def test_version(capsys):
     assert e.value.code == 0 and capsys.readouterr().out.startswith("silojax ")
 
 
+def test_presets_lists_each_option_with_its_default(capsys):
+    """The defaults printed are the builders' own (angle 45 and 30, verbatim, D 0.08 and 0.06),
+    and the bundled scene files follow."""
+    assert cli.main(["presets"]) == 0
+    out = capsys.readouterr().out
+    fill, dis = out.split("thesis-discharge:")[0], out.split("thesis-discharge:")[1].split("bundled")[0]
+    for text, want in ((fill, {"angle": "45.0", "rate": "32.0", "variant": "verbatim", "outlet": "0.08", "n": "7500"}),
+                       (dis, {"angle": "30.0", "mode": "varied", "outlet": "0.06", "t-end": "100.0", "every": "0.2"})):
+        lines = {ln.split()[0]: ln for ln in text.splitlines() if ln.strip().startswith("--")}
+        for k, v in want.items():
+            assert lines[f"--{k}"].endswith(f"[default {v}]"), lines[f"--{k}"]
+    assert "demo-bin" in out.split("bundled")[1]
+
+
 def test_plot_of_a_missing_or_wrong_file_is_exit_2(tmp_path, capsys):
     assert cli.main(["plot", str(tmp_path / "nothere.h5")]) == 2
     assert "not found" in capsys.readouterr().err
@@ -106,6 +120,36 @@ every = 0.002
     with pytest.raises(SceneError, match=r"particle 0 at \(0.15, 0.1\) m is outside the silo, beyond its right vertical"):
         load_scene(write(tmp_path, silo))
     load_scene(write(tmp_path, silo.replace("[0.15, 0.1]", "[0.05, 0.1]")))
+
+
+WALLS = """
+[[walls]]
+name = "left"
+start = [0.0, 0.1]
+end = [0.0, 0.0]
+[[walls]]
+name = "floor"
+start = [0.0, 0.0]
+end = [0.1, 0.0]
+[[walls]]
+name = "right"
+start = [0.1, 0.0]
+end = [0.1, 0.1]
+"""
+
+
+def test_a_particle_outside_the_walls_is_noted_or_refused(tmp_path):
+    """[[walls]] that form an open bin: a particle beside it gets a note naming it and the
+    wall; one above the open top does not (it may rain in). A closed box refuses it."""
+    head, tail = BASE.split("[[walls]]")[0], "[[particles]]" + BASE.split("[[particles]]", 1)[1].split("[[particles]]")[0]
+    one = lambda x, y: head + WALLS + tail.replace("[0.0, 0.0049994]", f"[{x}, {y}]")  # noqa: E731
+    assert load_scene(write(tmp_path, one(0.05, 0.05))).notes == []
+    assert load_scene(write(tmp_path, one(0.05, 0.15))).notes == []
+    notes = load_scene(write(tmp_path, one(0.15, 0.05))).notes
+    assert len(notes) == 1 and "particle 0 at (0.15, 0.05) m is outside the walls, beyond 'right'" in notes[0]
+    box = WALLS.replace("end = [0.1, 0.1]", "end = [0.1, 0.1]\n[[walls]]\nname = \"lid\"\nstart = [0.1, 0.1]\nend = [0.0, 0.1]")
+    with pytest.raises(SceneError, match=r"particle 0 at \(0.05, 0.15\) m is outside the walls, beyond 'lid'"):
+        load_scene(write(tmp_path, head + box + tail.replace("[0.0, 0.0049994]", "[0.05, 0.15]")))
 
 
 def test_last_sample_does_not_pass_t_end_at_an_awkward_dt(tmp_path):

@@ -83,7 +83,7 @@ def test_damping_conventions_agree():
     e = 0.5
     zeta = materials.zeta_from_restitution(e)
     eta = 2 * zeta * math.sqrt(KN * m_eff)
-    d = materials.describe({"kn": KN, "damping": eta, "damping_is_ratio": False}, m_eff)
+    d = materials.describe(materials.make_law(KN, model="frictionless", damping=eta), m_eff)
     assert d["zeta"] == pytest.approx(zeta, rel=1e-12)
     assert d["restitution"] == pytest.approx(e, rel=1e-12)
     pos = [[0.0, 0.0], [2 * R + 1e-5, 0.0]]

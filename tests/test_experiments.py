@@ -27,6 +27,17 @@ def test_fill_angle_rate_quick(tmp_path):
     assert len(rest) >= 3, [c["balance_final"] for c in s["cases"]]
     for c in rest:
         assert abs(c["balance_final"]["relative_error"]) < 1e-3, c
-    assert {f["finding"] for f in s["findings"]} >= {"higher Q -> higher base pressure",
-                                                      "larger angle -> higher base pressure"}
+    # the thesis's findings that 40 discs can show hold at both angles: a faster inlet presses
+    # harder on the gate (measured +12 % at both angles), and the pressure fluctuates early and
+    # settles as the bed rises (after/early 0.43 to 0.55)
+    by = {}
+    for f in s["findings"]:
+        by.setdefault(f["finding"], []).append(f)
+    assert len(by["higher Q -> higher base pressure"]) == 2 and len(by["fluctuates early, settles as the bed rises"]) >= 2
+    for name in ("higher Q -> higher base pressure", "fluctuates early, settles as the bed rises"):
+        assert all(f["holds"] for f in by[name]), by[name]
+    # "larger angle -> higher base pressure" is beyond the quick scale: with 40 discs it comes
+    # out the other way (measured 166 vs 151 Pa at 15 vs 45 degrees, 30 ml/s), within what one
+    # packing of so few discs moves; it is computed here and checked by the full run only
+    assert len(by["larger angle -> higher base pressure"]) == 2
     assert np.isfinite(summary["variant_effect"][0]["relative_difference_of_means"])

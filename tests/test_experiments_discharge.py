@@ -25,7 +25,11 @@ def test_discharge_experiments_quick(tmp_path):
         assert c["removed"] + c["in_silo"] == 150 and c["steady_rate"]["rate_kg_s"] > 0
         assert sum(c["zones"]["fractions"].values()) == pytest.approx(1.0)
     assert by[("constant", 30.0)]["in_silo"] == 150
-    assert {f["finding"] for f in s["findings"]} >= {"steeper angle -> faster discharge"}
+    # both findings the quick silo can show hold: a steeper hopper discharges faster (60 vs 30
+    # degrees, measured 0.077 vs 0.059 kg/s) and an outlet under two diameters arches
+    found = {f["finding"].split(" (")[0]: f for f in s["findings"]}
+    assert found["steeper angle -> faster discharge"]["holds"], found
+    assert found["stable arch at 15 deg, D = 0.04 m"]["holds"], found
 
     p = load_experiment("discharge_pressure").main(args)
     for f in ("fig4_20.png", "fig4_27.png", "fig4_19_26.png", "pressure_summary.md"):

@@ -1,6 +1,7 @@
 """The stability guard and the overflow check at every entry point, not only runner.run."""
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 from conftest import build
 
@@ -43,3 +44,18 @@ def test_rollout_under_grad_is_not_checked_but_runs():
 
     g = jax.grad(height)(params.pw.kn)
     assert jnp.isfinite(g) and g != 0  # a stiffer floor holds the disc higher
+
+
+def test_rollout_raises_when_the_neighbour_list_overflows():
+    """Nine discs allocated apart (no neighbour slots) converge and collide: the raw batched
+    step only records the overflow, rollout and batched_rollout raise, naming the fix."""
+    x = np.stack([np.linspace(-0.1, 0.1, 9), np.zeros(9)], 1)
+    law = materials.make_law(1e3, model="frictionless", damping_ratio=0.5)
+    scene, params, st = build(x, R, pp=law, velocity=np.stack([-10 * x[:, 0], np.zeros(9)], 1),
+                              neighbor="cell-list", dt=1e-5)
+    assert st.nbr_idx.shape[1] == 0
+    runner.rollout(scene, params, st, 2000)  # still apart at 20 ms: nothing dropped, no raise
+    with pytest.raises(RuntimeError, match="neighbour list overflowed.*neighbor_slots"):
+        runner.rollout(scene, params, st, 9000)  # all meet at x = 0 at 0.1 s
+    with pytest.raises(RuntimeError, match="neighbour list overflowed"):
+        runner.batched_rollout(scene, runner.stack([params] * 2), runner.stack([st] * 2), 9000)

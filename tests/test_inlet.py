@@ -100,6 +100,14 @@ def test_crowded_band_refused_or_warned():
         presets.silo_fill(45.0, 100.0, inlet_tries=1, inlet_interval=0.01, **dict(kw, band_height=0.05))
 
 
+def test_a_short_fill_needs_no_sample_interval():
+    """t_end below the thesis's 0.2 s interval: one sample at t_end, not an error."""
+    s = presets.silo_fill(45.0, 30.0, n=20, t_end=0.05, outlet=0.02, width=0.1, height=0.2, variant="fast")
+    assert s.sample_every == pytest.approx(0.05) and s.t_end == 0.05
+    assert presets.silo_fill(45.0, 30.0, n=20, t_end=1.0, outlet=0.02, width=0.1, height=0.2,
+                             variant="fast").sample_every == presets.SAMPLE_EVERY
+
+
 def test_runner_stops_when_asked():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -37,8 +37,24 @@ def test_hdf5_layout_and_xdmf(tmp_path, small_bin):
                                    f["walls/normal_force"][...] / (f["walls/bin_length"][...] * scene.thickness))
         np.testing.assert_allclose(f["particles/position"][-1], np.asarray(res.state.position))
     assert not (tmp_path / "r.h5.d").exists()
-    xdmf = (tmp_path / "r.xdmf").read_text()
-    assert xdmf.count("<Grid Name=\"t") == 4 and "r.h5:/particles/position" in xdmf
+    # the XDMF: per sample, the particles (velocity one 3-vector) and the walls' B bins as
+    # line cells carrying that sample's pressure row
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring((tmp_path / "r.xdmf").read_text())
+    steps = root.find("Domain/Grid").findall("Grid")
+    assert len(steps) == 4 and [float(g.find("Time").get("Value")) for g in steps] == pytest.approx(
+        [0.005, 0.01, 0.015, 0.02], rel=2e-3)
+    parts, walls = steps[2].findall("Grid")
+    vel = next(a for a in parts.findall("Attribute") if a.get("Name") == "velocity")
+    assert vel.get("AttributeType") == "Vector" and vel.find("DataItem").get("Dimensions") == f"{N} 3"
+    topo = walls.find("Topology")
+    assert topo.get("TopologyType") == "Polyline" and int(topo.get("NumberOfElements")) == B
+    xy = np.array(walls.find("Geometry/DataItem").text.split(), float).reshape(2 * B, 2)
+    with h5py.File(out) as f:
+        np.testing.assert_allclose(xy, np.concatenate([f["walls/bin_start"][...], f["walls/bin_end"][...]]))
+    p = next(a for a in walls.findall("Attribute") if a.get("Name") == "wall pressure")
+    assert p.get("Center") == "Cell" and p.find("DataItem/DataItem").text.split()[0] == "2"  # the sample's row
 
 
 def test_wall_force_is_mean_over_sample_interval(small_bin):
@@ -155,3 +171,15 @@ def test_guard_refuses_before_running():
 
     with pytest.raises(UnstableSetup, match="exceeds the stable bound"):
         runner.run(scene, params, st, 1.0, progress=False)
+
+
+def test_results_dir_finds_the_project_root(tmp_path, monkeypatch):
+    """Notebooks write under the project's results/, from any folder below it; the variable wins."""
+    (tmp_path / "proj" / "notebooks").mkdir(parents=True)
+    (tmp_path / "proj" / "pyproject.toml").write_text("")
+    monkeypatch.delenv("SILOJAX_RESULTS", raising=False)
+    monkeypatch.chdir(tmp_path / "proj" / "notebooks")
+    assert io.results_dir("notebooks/02") == (tmp_path / "proj" / "results" / "notebooks" / "02").resolve()
+    assert (tmp_path / "proj" / "results" / "notebooks" / "02").is_dir()
+    monkeypatch.setenv("SILOJAX_RESULTS", str(tmp_path / "elsewhere"))
+    assert io.results_dir("x") == tmp_path / "elsewhere" / "x"

@@ -5,6 +5,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -31,6 +32,34 @@ def test_readme_python_api_block(tmp_path, monkeypatch, capsys):
     assert [c.status for c in ns["fills"].cases] == ["done"] * 6
     assert (tmp_path / "bin.h5").exists() and (tmp_path / "fills" / "angle=60_rate=172.h5").exists()
     assert "floor" in capsys.readouterr().out
+
+
+def test_readme_command_lines_parse():
+    """Every ``silojax ...`` line of the README's shell blocks is a valid command line (the
+    CLI's own parser; nothing is run), and names a bundled scene or a preset where it runs one."""
+    import shlex
+
+    from silojax import cli, presets
+    from silojax.scenefile import bundled
+
+    lines = [ln.split("#")[0].strip() for b in blocks("sh") + blocks("bash") for ln in b.splitlines()]
+    lines = [ln for ln in lines if ln.startswith("silojax ")]
+    assert len(lines) >= 15, lines
+    checked = 0
+    for ln in lines:
+        if "..." in ln or "[" in ln:  # a pattern, not a command: `silojax plot OUT.h5 [MORE.h5 ...]`
+            continue
+        argv = shlex.split(ln)[1:]
+        if argv[0] in ("--help", "--version"):
+            with pytest.raises(SystemExit) as e:
+                cli.parser().parse_args(argv)
+            assert e.value.code == 0
+            continue
+        scene = getattr(cli.parser().parse_args(argv), "scene", None)
+        if scene and not scene.endswith(".toml"):
+            assert scene in presets.PRESETS or bundled(scene) is not None, ln
+        checked += 1
+    assert checked >= 12
 
 
 def test_readme_toml_blocks_are_valid():
