@@ -35,7 +35,7 @@ from silojax import inlet, plot, presets, sweep  # noqa: E402
 from silojax.io import read_results  # noqa: E402
 from silojax.model import disc_mass  # noqa: E402
 from silojax.scenes import SOYBEAN_DENSITY  # noqa: E402
-from silojax.sensors import cd_bins, cd_profile  # noqa: E402
+from silojax.sensors import cd_bins, cd_profile, walls_named  # noqa: E402
 
 QUICK = dict(outlet=0.02, width=0.1, height=0.15, band_height=0.03)
 
@@ -102,12 +102,10 @@ def analyse(outdir: Path) -> dict:
     figs = []
     summary = {"cases": []}
     for (variant, a, q), d in sorted(runs.items()):
-        idx = cd_bins(d)
-        nh = d["walls/bins"][1]
-        ng = d["walls/bins"][2]
-        P = d["walls/pressure"][:, idx]
+        P = d["walls/pressure"][:, cd_bins(d)]
         t = d["time"]
-        gate, hopper = P[:, nh:nh + ng], np.concatenate([P[:, :nh], P[:, nh + ng:]], 1)
+        w = _wall_slices(d)
+        gate, hopper = P[:, w["gate"]], np.concatenate([P[:, w["left hopper"]], P[:, w["right hopper"]]], 1)
         ins = d["inlet/inserted"]
         t_full = float(t[np.argmax(ins >= ins[-1])])
         hm = hopper.mean(1)
@@ -168,8 +166,12 @@ def analyse(outdir: Path) -> dict:
 
 
 def _wall_slices(d: dict) -> dict:
-    nh, ng = int(d["walls/bins"][1]), int(d["walls/bins"][2])
-    return {"left hopper": slice(0, nh), "gate": slice(nh, nh + ng), "right hopper": slice(nh + ng, 2 * nh + ng)}
+    """Each C→D wall's slice of a path-ordered array (``cd_bins``: left hopper, gate, right
+    hopper), from the bin counts of the walls looked up by name."""
+    names = ("left hopper", "gate", "right hopper")
+    counts = [int(d["walls/bins"][w]) for w in walls_named(d, names)]
+    ends = np.cumsum([0] + counts)
+    return {n: slice(int(a), int(b)) for n, a, b in zip(names, ends[:-1], ends[1:])}
 
 
 def mirror_noise(p, d) -> float:

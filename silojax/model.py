@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 import numpy as np
@@ -25,6 +26,11 @@ import numpy as np
 from . import integrate
 from ._pytree import pytree_dataclass
 from .materials import ContactLaw
+
+if TYPE_CHECKING:  # annotations only: these modules sit beside this one, not below it
+    from .discharge import OutletParams
+    from .drag import AirField
+    from .inlet import InletParams
 
 # in-run check codes (State.fail_code)
 FAIL_CODES = {
@@ -110,10 +116,10 @@ class Params:
     gravity: jnp.ndarray  # [2] m/s²
     wall_a: jnp.ndarray  # [W, 2] m
     wall_b: jnp.ndarray  # [W, 2] m
-    inlet: object = None  # silojax.inlet.InletParams when the scene has an inlet
-    outlet: object = None  # silojax.discharge.OutletParams when the scene has an open outlet
-    wall_on: object = None  # [W] bool: walls that take part (an open gate is off); None: all
-    air: object = None  # silojax.drag.AirField when the scene has air drag
+    inlet: InletParams | None = None  # when the scene has an inlet
+    outlet: OutletParams | None = None  # when the scene has an open outlet
+    wall_on: jnp.ndarray | None = None  # [W] bool: walls that take part (an open gate is off); None: all
+    air: AirField | None = None  # when the scene has air drag
 
 
 @pytree_dataclass

@@ -141,6 +141,16 @@ def sample_record(scene: Scene, params: Params, st: State, particles: bool = Tru
     return rec
 
 
+def even_chunks(n_samples: int, per_chunk: int) -> int:
+    """Samples per chunk: the largest divisor of ``n_samples`` up to ``per_chunk`` when it is at
+    least half of it, so that every chunk has one length and one compiled program (a shorter
+    last chunk is a second compile, 3-8 s); otherwise ``per_chunk`` and a shorter last one."""
+    if n_samples <= per_chunk:
+        return per_chunk
+    d = next(k for k in range(per_chunk, 0, -1) if n_samples % k == 0)
+    return d if 2 * d >= per_chunk else per_chunk
+
+
 @functools.lru_cache(maxsize=64)
 def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True):
     """jit(params, state) -> (state, samples) for ``n_samples`` samples of ``steps_per_sample``."""
@@ -596,7 +606,7 @@ def run(
     n_samples = samples_to(steps_left, sps)
     if n_samples <= 0:
         return RunResult(state=state, report=rep)
-    per_chunk = max(1, chunk_steps // sps)
+    per_chunk = even_chunks(n_samples, max(1, chunk_steps // sps))
     writer = None
     static = wall_static(scene, params)
     if out is not None:

@@ -362,7 +362,7 @@ def run(b: Batch, out_dir, *, chunk_steps: int = 2000, particles: bool = True, p
                for i, (r, c) in enumerate(zip(res, b.configs))]
     t0_step = int(np.max(np.asarray(sb.step)[:size][~hold])) if (~hold).any() else 0
     n_samples = runner.samples_to(int(round(b.t_end / dt)) - t0_step, sps)
-    per_chunk = max(1, chunk_steps // sps)
+    per_chunk = runner.even_chunks(n_samples, max(1, chunk_steps // sps))
     bar = None
     if progress:
         from tqdm.auto import tqdm

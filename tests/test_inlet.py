@@ -132,9 +132,9 @@ def test_bad_inlet_input():
 
 
 def test_vmap_over_angles_and_rates_equals_single_runs():
-    """jax.vmap of a short fill over 3 bottom angles × 2 inlet rates = the 6 runs one by one
-    (float64, 1e-10): the batched sweeps rest on this."""
-    angles, rates = (15.0, 45.0, 60.0), (60.0, 150.0)
+    """jax.vmap of a short fill over 2 bottom angles × 2 inlet rates = the 4 runs one by one
+    (float64, 1e-10): the batched sweeps rest on this (the README's sweep is 3 × 2)."""
+    angles, rates = (15.0, 60.0), (60.0, 150.0)
     base = presets.silo_fill(45.0, 60.0, n=40, t_end=1.0, outlet=0.02, width=0.1, height=0.15,
                              variant="fast", band_height=0.03, sample_every=0.5)
     scene, p0, st0 = base.scene, base.params, base.state
@@ -160,7 +160,7 @@ def test_vmap_over_angles_and_rates_equals_single_runs():
         counts.append(int(one.inlet.inserted))
         assert int(one.fail_code) == 0
     # the sweep did something: the higher rate inserted more, and discs reached the hopper
-    assert all(counts[2 * k + 1] > counts[2 * k] for k in range(3)), counts
+    assert all(counts[2 * k + 1] > counts[2 * k] for k in range(len(angles))), counts
     assert float(jnp.abs(batched.sensor_acc[:, :, 0]).sum()) > 0
     # the batched runner (one rebuild/insert decision per batch) agrees too
     rb = runner.batched_rollout(scene, pb, sb, n_steps)

@@ -183,3 +183,11 @@ def test_results_dir_finds_the_project_root(tmp_path, monkeypatch):
     assert (tmp_path / "proj" / "results" / "notebooks" / "02").is_dir()
     monkeypatch.setenv("SILOJAX_RESULTS", str(tmp_path / "elsewhere"))
     assert io.results_dir("x") == tmp_path / "elsewhere" / "x"
+
+
+def test_chunks_have_one_length_where_a_divisor_allows():
+    """One chunk length, so one compiled chunk program, where a divisor of the sample count is
+    at least half the wanted length; otherwise the wanted length and a shorter last chunk."""
+    assert runner.even_chunks(35, 2) == 1 and runner.even_chunks(34, 2) == 2
+    assert runner.even_chunks(36, 10) == 9 and runner.even_chunks(37, 12) == 12
+    assert runner.even_chunks(3, 10) == 10  # one chunk anyway
