@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from silojax import bed, presets, sweep  # noqa: E402
+from silojax import sweep  # noqa: E402
+from silojax.silo import bed, presets
 
 # A 0.1 m wide silo with 150 discs of the Table 4.1 mix: every quick case (any angle, outlet
 # or mode) is one compiled scene, since those are traced numbers.

@@ -239,9 +239,7 @@ def main(argv=None):
             summary, _ = fscene.run_scene(scene, h5, progress=not args.no_progress)
         except (RuntimeError, FloatingPointError) as e:  # figures from what was written
             print(f"run stopped: {e}")
-            import h5py
-            with h5py.File(h5, "r") as f:
-                summary = json.loads(f.attrs["summary"])
+            summary = fscene.read_run(h5)[2]
         if args.grad if args.grad is not None else not args.quick:
             print("gradient check …", flush=True)
             summary["gradient check"] = gradient_check(scene)

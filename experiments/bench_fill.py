@@ -45,7 +45,8 @@ def main(argv=None):
     import silojax
 
     silojax.configure()
-    from silojax import presets, runner
+    from silojax.dem import runner
+    from silojax.silo import presets
 
     s = presets.thesis_fill(45.0, a.rate, variant="fast", n=a.n, t_end=a.t_end, sample_every=a.t_end / a.points)
     st, rows = s.state, []

@@ -31,7 +31,8 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "bench"
 def bed_scene(n: int, dtype: str = "float64", friction: bool = True):
     """The benchmark's bin of ``n`` discs on a lattice (Table 4.1 stiffness, e = 0.5, with
     or without Cundall–Strack friction), jax-md cell list: (scene, params, state)."""
-    from silojax import materials, scenes
+    from silojax.dem import materials
+    from silojax.silo import scenes
 
     model = "cundall-strack" if friction else "frictionless"
     pp = materials.make_law(2.8322e4, 2.5740e4 if friction else 0.0, 0.33, restitution=0.5, model=model)
@@ -54,7 +55,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
 
     silojax.configure(x64=dtype == "float64")
 
-    from silojax import runner
+    from silojax.dem import runner
 
     scene, params, st = bed_scene(n, dtype, friction)
     fn = runner.chunk_function(scene, steps, 1, False)
@@ -121,7 +122,8 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     import jax.numpy as jnp
     import numpy as np
 
-    from silojax import engine, io, neighbors, runner, sensors
+    from silojax import io
+    from silojax.dem import engine, neighbors, runner, sensors
 
     fns = engine.make_step(scene)
     implicit = engine.integrate.implicit_damping(scene.integrator)
@@ -214,7 +216,8 @@ def phase_states(which: str, n: int):
     the table; ``fill`` the thesis fill (``fast``, 45°, 172 ml/s) 0.2 s in, discs raining
     into the empty silo; ``discharge`` the thesis discharge (``fast``, 45°, varied) 0.1 s
     after the gate opened (its bed is settled once and cached under results/beds)."""
-    from silojax import presets, runner
+    from silojax.dem import runner
+    from silojax.silo import presets
 
     if which == "static":
         scene, params, st = bed_scene(n)

@@ -36,8 +36,9 @@ from pathlib import Path
 import _discharge_common as C  # noqa: E402
 import numpy as np
 
-from silojax import flow, plot  # noqa: E402
+from silojax import plot  # noqa: E402
 from silojax.io import read_results  # noqa: E402
+from silojax.silo import flow
 
 
 def analyse(outdir: Path, at: float) -> dict:
@@ -131,7 +132,7 @@ def write_markdown(path: Path, s: dict):
                   + " / ".join(f"{z.get(k, float('nan')):.0%}" for k in ("pipe", "pipe-feed", "plug", "stagnant"))
                   + f" | {c['run'].get('wall_time_s', float('nan')):.0f} |")
     L += ["", f"V-depth: band that started at mid-height, mean height near the walls less near the centre, when "
-          f"{s['compare_at_fraction']:.0%} of the bed has left. Zones: the rule of silojax.flow.", "",
+          f"{s['compare_at_fraction']:.0%} of the bed has left. Zones: the rule of silojax.silo.flow.", "",
           "| thesis finding | ours | holds |", "|---|---|---|"]
     for f in s["findings"]:
         ours = ", ".join(f"{k} = {v}" for k, v in f.items() if k not in ("finding", "holds"))

@@ -26,8 +26,9 @@ from pathlib import Path
 import _discharge_common as C  # noqa: E402
 import numpy as np
 
-from silojax import plot, sensors  # noqa: E402
+from silojax import plot
 from silojax.io import read_results  # noqa: E402
+from silojax.silo import pressure  # noqa: E402
 
 THESIS_MEAN_HOPPER_KPA = {30.0: 3.3, 60.0: 2.5}  # Fig 4.20, first 90 s, varied mass-flow
 HORIZON = {"varied": 90.0, "constant": 100.0}  # Figs 4.20 and 4.27
@@ -43,7 +44,7 @@ def analyse(outdir: Path, angles, outlet: float) -> dict:
     for (mode, a), (f, d) in sorted(runs.items(), key=lambda x: (x[0][0], x[0][1])):
         t1 = min(HORIZON[mode], float(d["time"][-1]))
         cases.append({"mode": mode, "angle": a, "outlet": outlet, "file": f.name, "t_end": float(d["time"][-1]),
-                      "averaged_over_s": [0.0, t1], "mean_hopper_pressure_Pa": sensors.mean_pressure(d, t1=t1),
+                      "averaged_over_s": [0.0, t1], "mean_hopper_pressure_Pa": pressure.mean_pressure(d, t1=t1),
                       "thesis_mean_hopper_kPa": THESIS_MEAN_HOPPER_KPA.get(a) if mode == "varied" else None,
                       "removed": int(d["outlet/removed"][-1]), "run": C.run_info(f)})
     plt, _, _ = plot.pyplot()
@@ -65,7 +66,7 @@ def analyse(outdir: Path, angles, outlet: float) -> dict:
         fig, axs = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
         for ax, mode in zip(axs, ("varied", "constant")):
             d = runs[(mode, a)][1]
-            from silojax.sensors import cd_bins
+            from silojax.silo.pressure import cd_bins
 
             plot.segment_pressure(ax, d, [k for k in plot.THESIS_SEGMENTS if k <= len(cd_bins(d))])
             ax.set_title(f"{mode} mass-flow, α = {a:g}° (cf. Fig {'4.19' if mode == 'varied' else '4.26'})")

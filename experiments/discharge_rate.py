@@ -5,8 +5,8 @@
 
 One varied mass-flow run per outlet width D (``results/discharge/rate/varied_a<angle>_D<D>.h5``),
 each ended once ``--stop-at`` (65 %) of the bed has left. The steady rate W (kg/s) of each is
-the slope of the discharged mass over 10–60 % discharged (``silojax.flow.steady_rate``);
-then W/t = C ρ_b √g (D − k d)^{3/2} is fitted (``silojax.flow.beverloo_fit``) with ρ_b the
+the slope of the discharged mass over 10–60 % discharged (``silojax.silo.flow.steady_rate``);
+then W/t = C ρ_b √g (D − k d)^{3/2} is fitted (``silojax.silo.flow.beverloo_fit``) with ρ_b the
 settled bed's bulk density and d the mean diameter. The rate of a silo does not depend on
 the height of its fill once that is a few outlet widths (the Janssen screening the
 Beverloo law rests on), so a bed of 1,500 discs (about 0.3 m above a 45° hopper) gives the
@@ -24,8 +24,9 @@ from pathlib import Path
 import _discharge_common as C  # noqa: E402
 import numpy as np
 
-from silojax import flow, plot  # noqa: E402
+from silojax import plot  # noqa: E402
 from silojax.io import read_results  # noqa: E402
+from silojax.silo import flow
 
 
 def until_fraction(frac: float):

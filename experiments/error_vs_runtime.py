@@ -50,12 +50,21 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np
 
-from silojax import engine, materials, presets, runner, scenes, stability  # noqa: E402
-from silojax.model import disc_mass, distinct_masses  # noqa: E402
+from silojax.dem import engine, materials, runner, stability
+from silojax.dem.model import disc_mass, distinct_masses  # noqa: E402
+from silojax.silo import presets, scenes  # noqa: E402
 
 INTEGRATORS = ("velocity-verlet", "leapfrog", "centred", "implicit-dashpot")
 DTYPES = ("float64", "float32")
-FAST_PP, FAST_PW = presets.contact_laws("fast")
+
+
+def fast_kn() -> tuple[float, float]:
+    """k_n of the ``fast`` variant's pair and wall laws, N/m (built when asked, not at import:
+    a law is a JAX array, and the script configures JAX first)."""
+    pp, pw = presets.contact_laws("fast")
+    return float(pp.kn), float(pw.kn)
+
+
 R = 3.75e-3
 THICK = 7.5e-3
 
@@ -75,9 +84,9 @@ def _guard(integ, dt, pp, pw, masses, has_pairs=True, has_walls=True):
 class Collision:
     name = "collision"
     v0, gap = 0.5, 1e-4
-    law = materials.make_law(float(FAST_PW.kn), model="frictionless", restitution=0.3)
 
     def __init__(self, quick):
+        self.law = materials.make_law(fast_kn()[1], model="frictionless", restitution=0.3)
         self.m = disc_mass(scenes.SOYBEAN_DENSITY, R, THICK)
         d = materials.describe(self.law, self.m)
         self.zeta, self.w0, self.tc = d["zeta"], d["omega0"], d["collision_time"]
@@ -128,8 +137,9 @@ class Column:
     def __init__(self, quick, horizon=0.02):
         self.n = 40 if quick else 100
         self.width = 0.05
-        pp = materials.make_law(float(FAST_PP.kn), model="frictionless", restitution=0.3)
-        pw = materials.make_law(float(FAST_PW.kn), model="frictionless", restitution=0.3)
+        kn_p, kn_w = fast_kn()
+        pp = materials.make_law(kn_p, model="frictionless", restitution=0.3)
+        pw = materials.make_law(kn_w, model="frictionless", restitution=0.3)
         self.pp, self.pw = pp, pw
         pos, radius, species, _ = scenes.lattice_discs(self.n, (0.0, 0.0), (self.width, 1.0), seed=1, jitter=0.008)
         pos[:, 1] *= 1.3  # gaps between rows: the column falls, collides and compacts

@@ -40,9 +40,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np
 
-from silojax import engine, integrate, materials, runner, stability  # noqa: E402
-from silojax.model import disc_mass  # noqa: E402
-from silojax.scenes import SOYBEAN_DENSITY  # noqa: E402
+from silojax.dem import engine, integrate, materials, runner, stability  # noqa: E402
+from silojax.dem.model import disc_mass  # noqa: E402
+from silojax.silo.scenes import SOYBEAN_DENSITY  # noqa: E402
 
 R = 3.75e-3
 THICK = 7.5e-3

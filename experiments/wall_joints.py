@@ -23,7 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from silojax import engine, geometry, presets, silo
+from silojax.core import geometry
+from silojax.dem import engine
+from silojax.silo import geometry as silo
+from silojax.silo import presets
 
 
 def measure(angle: float, n: int, bed_cache: Path, progress: bool) -> dict:

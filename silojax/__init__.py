@@ -14,17 +14,17 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 _LAZY = {
-    "Scene": "silojax.model",
-    "Params": "silojax.model",
-    "State": "silojax.model",
-    "ContactLaw": "silojax.materials",
-    "init_state": "silojax.engine",
-    "make_step": "silojax.engine",
-    "run": "silojax.runner",
-    "RunResult": "silojax.runner",
-    "SimulationUnstable": "silojax.runner",
-    "load_scene": "silojax.scenefile",
-    "stability_report": "silojax.stability",
+    "Scene": "silojax.dem.model",
+    "Params": "silojax.dem.model",
+    "State": "silojax.dem.model",
+    "ContactLaw": "silojax.dem.materials",
+    "init_state": "silojax.dem.engine",
+    "make_step": "silojax.dem.engine",
+    "run": "silojax.dem.runner",
+    "RunResult": "silojax.dem.runner",
+    "SimulationUnstable": "silojax.dem.runner",
+    "load_scene": "silojax.config.scenefile",
+    "stability_report": "silojax.dem.stability",
 }
 
 

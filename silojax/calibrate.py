@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import engine, materials, runner, sensors, stability
+from silojax.dem import engine, materials, runner, sensors, stability
 
 OBSERVABLES = ("bin-mean", "cd-profile", "segments", "walls")
 OPTIMIZERS = ("adam", "lbfgs")
@@ -218,7 +218,7 @@ def read_target(path, n_bins: int | None = None) -> tuple[np.ndarray, np.ndarray
     if not path.exists():
         raise CalibrationError(f"target = '{path}': file not found")
     if path.suffix in (".h5", ".hdf5"):
-        from . import io
+        from silojax import io
 
         try:
             d = io.read_results(path)
@@ -464,7 +464,7 @@ def _check_diag(diag, theta, problem):
         raise NeighborOverflow()
     code = int(diag["fail_code"])
     if code:
-        from .model import FAIL_CODES
+        from silojax.dem.model import FAIL_CODES
 
         raise CalibrationError(f"the simulation failed at {problem.values(theta)}: {FAIL_CODES[code]}; "
                                "narrow the bounds or check the scene with `silojax run`")
@@ -736,7 +736,7 @@ def prepare(setup, start: float):
     if abs(k * every - start) > 1e-9 * max(start, every):
         raise CalibrationError(f"start = {start}: allowed a multiple of the sample interval {every:g} s "
                                f"(e.g. {k * every:g})")
-    from .inlet import InletBlocked
+    from silojax.dem.inlet import InletBlocked
 
     # one sample over the whole way (nothing is kept, and the window's rollout clears the wall
     # sensors at each of its samples): one compile, where sample-sized chunks end in a
@@ -946,7 +946,7 @@ def scene_factory(raw0: dict, base: Path = Path("."), every: float | None = None
     """make_setup(seed_offset, dt) for a scene given as a dict (a parsed TOML scene file):
     the particle blocks' and inlet's seeds shifted by ``seed_offset``, Δt and the output
     interval ``every`` set where given."""
-    from . import scenefile
+    from silojax.config import scenefile
 
     def make(seed, dt):
         if seed and not raw0.get("particle_blocks") and "inlet" not in raw0:
@@ -977,7 +977,7 @@ def setup_factory(c: dict, base: Path):
         raise CalibrationError("calibrate: give scene = \"FILE.toml\" or preset = \"NAME\" (one of them)")
     every = c.get("every")
     if "scene" in c:
-        from . import scenefile
+        from silojax.config import scenefile
 
         path = Path(c["scene"])
         if not path.is_absolute():
@@ -988,7 +988,7 @@ def setup_factory(c: dict, base: Path):
                 raise CalibrationError(f"calibrate.scene = '{c['scene']}': file not found")
         return scene_factory(scenefile.read_toml(path), path.parent, every, source=str(path))
 
-    from . import presets
+    from silojax.silo import presets
 
     name = c["preset"]
     if name not in presets.PRESETS:
@@ -1001,7 +1001,7 @@ def setup_factory(c: dict, base: Path):
 def preset_factory(name: str, opts: dict, every: float | None = None):
     """make_setup(seed_offset, dt) for a preset; a discharge starts from its settled bed
     (made once with the preset's own parameters, cached as ``silojax run`` caches it)."""
-    from . import presets
+    from silojax.silo import presets
 
     def make(seed, dt):
         kw = dict(opts)
@@ -1020,7 +1020,7 @@ def preset_factory(name: str, opts: dict, every: float | None = None):
 
 def load_config(path) -> dict:
     """The ``[calibrate]`` table of a TOML file, checked."""
-    from .scenefile import read_toml
+    from silojax.config.scenefile import read_toml
 
     path = Path(path)
     raw = read_toml(path, "calibration file")

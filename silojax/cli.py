@@ -16,8 +16,8 @@ COMMON_OPTIONS = ("dtype", "seed")
 def _check_preset_options(name, given: dict, args) -> None:
     """SceneError unless ``given`` (option -> value) are options of preset ``name``, and
     no --set was given (that is for scene files)."""
-    from . import presets
-    from .scenefile import SceneError
+    from silojax.config.scenefile import SceneError
+    from silojax.silo import presets
 
     allowed = set(presets.PRESETS[name]["options"]) | set(COMMON_OPTIONS)
     options = ", ".join("--" + k.replace("_", "-") for k in sorted(allowed))
@@ -32,8 +32,8 @@ def _check_preset_options(name, given: dict, args) -> None:
 def _scene_path(name) -> Path:
     """A scene file's path, or the bundled scene called ``name``; SceneError naming the
     presets and bundled scenes otherwise."""
-    from . import presets
-    from .scenefile import BUNDLED, SceneError, bundled
+    from silojax.config.scenefile import BUNDLED, SceneError, bundled
+    from silojax.silo import presets
 
     if Path(name).exists():
         return Path(name)
@@ -46,8 +46,8 @@ def _scene_path(name) -> Path:
 
 
 def _load(path, args=None):
-    from . import presets
-    from .scenefile import SceneError, load_scene
+    from silojax.config.scenefile import SceneError, load_scene
+    from silojax.silo import presets
 
     given = {k: getattr(args, k) for k in PRESET_OPTIONS if args is not None and getattr(args, k, None) is not None}
     if path in presets.PRESETS:
@@ -66,8 +66,8 @@ def _load(path, args=None):
 
 
 def cmd_presets(args) -> int:
-    from .presets import describe
-    from .scenefile import BUNDLED
+    from silojax.config.scenefile import BUNDLED
+    from silojax.silo.presets import describe
 
     print(describe())
     print("\nbundled scene files (silojax run NAME, silojax info NAME; silojax air for air-*):")
@@ -80,7 +80,7 @@ def cmd_presets(args) -> int:
 def cmd_info(args) -> int:
     import numpy as np
 
-    from .stability import format_report
+    from silojax.dem.stability import format_report
 
     s = _load(args.scene, args)
     st = s.state
@@ -109,7 +109,7 @@ def cmd_info(args) -> int:
     for note in s.notes:
         print("note: " + note)
     if not s.report["stable"]:
-        from .stability import refuse_message
+        from silojax.dem.stability import refuse_message
 
         print("\nREFUSED: " + refuse_message(s.report).splitlines()[0])
         print("  " + refuse_message(s.report).splitlines()[1])
@@ -120,7 +120,7 @@ def cmd_info(args) -> int:
 
 def _run_files(out: Path, ck: str, resume: bool, overwrite: bool) -> None:
     """Refuse to overwrite a run's files by accident, and to resume one that is not there."""
-    from .scenefile import SceneError
+    from silojax.config.scenefile import SceneError
 
     chunks = out.with_name(out.name + ".d")
     if resume:
@@ -135,9 +135,9 @@ def _run_files(out: Path, ck: str, resume: bool, overwrite: bool) -> None:
 
 
 def cmd_run(args) -> int:
-    from .inlet import InletBlocked
-    from .runner import SimulationUnstable
-    from .stability import format_report
+    from silojax.dem.inlet import InletBlocked
+    from silojax.dem.runner import SimulationUnstable
+    from silojax.dem.stability import format_report
 
     s = _load(args.scene, args)
     say = (lambda *a: None) if args.quiet else (lambda m: print(m, file=sys.stderr))  # noqa: E731
@@ -182,7 +182,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plot import compare_cd, plot_results
+    from silojax.plot import compare_cd, plot_results
 
     paths = []
     for r in args.results:
@@ -199,8 +199,8 @@ def cmd_air(args) -> int:
     """The air–particle ALE model (thesis chapter V) on an air scene file."""
     import json
 
-    from .fluid import scene as fscene
-    from .scenefile import bundled
+    from silojax.config.scenefile import bundled
+    from silojax.fluid import scene as fscene
 
     path = args.scene
     if not Path(path).exists():
@@ -233,8 +233,8 @@ def cmd_calibrate(args) -> int:
     import json
     import time
 
-    from . import calibrate as cal
-    from .plot import calibration_figure
+    from silojax import calibrate as cal
+    from silojax.plot import calibration_figure
 
     cfg_path = Path(args.config)
     c = cal.load_config(cfg_path)
@@ -281,9 +281,9 @@ def cmd_sweep(args) -> int:
     compare_cd.png and pressure.png."""
     import shutil
 
-    from . import presets
-    from . import sweep as sw
-    from .scenefile import SceneError
+    from silojax import sweep as sw
+    from silojax.config.scenefile import SceneError
+    from silojax.silo import presets
 
     out = Path(args.output)
     K, me = args.processes, args.process_id
@@ -355,7 +355,7 @@ def cmd_sweep(args) -> int:
     csv_path, md_path = sw.write_summary(out, rows)
     paths = [c.path for c in res.cases]
     figures = []
-    from .plot import compare_cd, sweep_pressure
+    from silojax.plot import compare_cd, sweep_pressure
 
     try:
         figures.append(compare_cd(paths, out / "compare_cd.png"))
@@ -463,10 +463,9 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     import silojax
-
-    from .io import ResultsError
-    from .scenefile import SceneError
-    from .stability import UnstableSetup
+    from silojax.config.scenefile import SceneError
+    from silojax.dem.stability import UnstableSetup
+    from silojax.io import ResultsError
 
     # float64, and synchronous CPU dispatch for the air model's host-callback solves
     # (silojax.configure); the DEM's compiled chunks run as fast either way.
@@ -477,11 +476,11 @@ def main(argv=None) -> int:
     silojax.configure(cpu_devices=devices if devices and devices > 1 else None)
     errors = (SceneError, UnstableSetup, ResultsError)
     if args.cmd == "sweep":
-        from .sweep import SweepError
+        from silojax.sweep import SweepError
 
         errors += (SweepError,)
     if args.cmd == "calibrate":
-        from .calibrate import CalibrationError
+        from silojax.calibrate import CalibrationError
 
         errors += (CalibrationError,)
     try:

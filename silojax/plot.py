@@ -102,7 +102,7 @@ def fill_pattern(ax_row, d, times, walls):
 
 def cd_pressure(ax, runs, t0=0.0, t1=np.inf, styles=("-", "--", ":", "-.")):
     """Average normal pressure along C→D for several runs: ``runs`` = [(label, data)]."""
-    from .sensors import cd_profile
+    from silojax.silo.pressure import cd_profile
 
     for k, (label, d) in enumerate(runs):
         s, p = cd_profile(d, t0, t1)
@@ -114,7 +114,7 @@ def cd_pressure(ax, runs, t0=0.0, t1=np.inf, styles=("-", "--", ":", "-.")):
 
 
 def segment_pressure(ax, d, segments=THESIS_SEGMENTS):
-    from .sensors import cd_bins, segment_series
+    from silojax.silo.pressure import cd_bins, segment_series
 
     t = d["time"]
     n = len(cd_bins(d))
@@ -130,6 +130,13 @@ def _is_silo(d) -> bool:
     return all(w in names for w in ("left hopper", "gate", "right hopper"))
 
 
+def inlet_rate(d) -> float | None:
+    """The inlet rate Q (ml/s) of a results file's scene record, or None without an inlet
+    (files written before the record took the scene file's key ``rate`` call it ``rate_ml_s``)."""
+    ic = d["scene"].get("inlet", {})
+    return ic.get("rate", ic.get("rate_ml_s"))
+
+
 def plot_fill(d, outdir: Path, stem: str) -> list[Path]:
     """The filling figures (thesis Figs 4.7–4.10) of one silo run."""
     plt, _, _ = pyplot()
@@ -140,11 +147,10 @@ def plot_fill(d, outdir: Path, stem: str) -> list[Path]:
         span = np.ptp(np.concatenate([walls[0], walls[1]]), axis=0)
         fig, axs = plt.subplots(1, 4, figsize=(12, 3.0 * span[1] / span[0] + 1.2), squeeze=False)
         fill_pattern(axs[0], d, snapshot_times(d), walls)
-        ic = d["scene"].get("inlet", {})
-        q = ic.get("rate", ic.get("rate_ml_s"))  # (older results files: rate_ml_s)
+        q = inlet_rate(d)
         fig.suptitle(f"filling pattern{f' at Q = {q:g} ml/s' if q is not None else ''} (Figs 4.7–4.8)")
         written.append(save(fig, outdir / f"{stem}_fill_pattern.png"))
-    from .sensors import cd_bins, cd_profile
+    from silojax.silo.pressure import cd_bins, cd_profile
 
     fig, axs = plt.subplots(1, 3, figsize=(16, 4.3))
     cd_pressure(axs[0], [("whole run", d)])
@@ -175,8 +181,8 @@ def _label(d) -> str:
     parts = []
     if "silo" in sc and "angle" in sc["silo"]:
         parts.append(f"α = {sc['silo']['angle']:g}°")
-    if "inlet" in sc:
-        parts.append(f"Q = {sc['inlet'].get('rate', sc['inlet'].get('rate_ml_s')):g} ml/s")
+    if inlet_rate(d) is not None:
+        parts.append(f"Q = {inlet_rate(d):g} ml/s")
     if "discharge" in sc:
         parts.append(f"D = {sc['silo']['outlet']:g} m, {sc['discharge']['mode']}")
     if "variant" in sc:
@@ -186,7 +192,7 @@ def _label(d) -> str:
 
 def compare_cd(paths, out: Path) -> Path:
     """Average pressure along C→D of several silo runs in one figure (as Fig 4.9)."""
-    from .io import read_results
+    from silojax.io import read_results
 
     plt, _, _ = pyplot()
     runs = []
@@ -203,8 +209,8 @@ def sweep_pressure(paths, out: Path, labels=None) -> Path:
     """Mean normal pressure against time, one line per run (a sweep's cases): for silos one
     panel for the hopper walls (mean of both) and one for the gate, otherwise one panel per
     wall (the first four)."""
-    from .io import read_results
-    from .sensors import wall_names
+    from silojax.io import read_results
+    from silojax.silo.pressure import wall_names
 
     plt, _, _ = pyplot()
     runs = [read_results(p) for p in paths]
@@ -291,7 +297,7 @@ def field_axes(axs, d, fields, zones, walls):
     """Velocity quiver (Fig 4.24), angular velocity (4.25) and flow zones (4.18)."""
     from matplotlib.colors import ListedColormap, LogNorm
 
-    from .flow import ZONES
+    from silojax.silo.flow import ZONES
 
     x, y, u, v = fields["x"], fields["y"], fields["u"], fields["v"]
     sp = np.hypot(u, v)
@@ -333,8 +339,8 @@ def field_axes(axs, d, fields, zones, walls):
 def plot_discharge(d, outdir: Path, stem: str) -> list[Path]:
     """The discharge figures of one run: band pattern (Figs 4.11–4.14, 4.21–4.23), rate,
     fields and zones (4.18, 4.24, 4.25), pressure (4.19/4.26, 4.20/4.27) and an arch (4.16)."""
-    from . import flow
-    from .sensors import cd_bins
+    from silojax.silo import flow
+    from silojax.silo.pressure import cd_bins
 
     plt, _, _ = pyplot()
     t = d["time"]
@@ -405,7 +411,7 @@ def field_cell(d) -> float:
 
 
 def plot_results(path, outdir=None) -> list[Path]:
-    from .io import read_results
+    from silojax.io import read_results
 
     plt, _, _ = pyplot()
     d = read_results(path)
@@ -433,18 +439,18 @@ def plot_results(path, outdir=None) -> list[Path]:
         bw, bins = d["walls/bin_wall"], d["walls/bins"]
         fig, axs = plt.subplots(1, 2, figsize=(11, 4))
         names = d["scene"].get("walls", [])
+        labels = [names[w].get("name") if w < len(names) and names[w].get("name") else f"wall {w}"
+                  for w in range(len(bins))]
         for w in range(len(bins)):
-            sel = bw == w
             s = (np.arange(bins[w]) + 0.5) / bins[w]
-            label = names[w].get("name") if w < len(names) and names[w].get("name") else f"wall {w}"
-            axs[0].plot(s, P[half][:, sel].mean(0), "o-", label=label)
+            axs[0].plot(s, P[half][:, bw == w].mean(0), "o-", color=f"C{w % 10}", label=labels[w])
         axs[0].set_xlabel("normalised distance along the wall (start → end)")
         axs[0].set_ylabel("mean normal pressure, second half of run (Pa)")
         axs[0].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(4, len(bins)))
         for w in range(len(bins)):  # one colour per wall, its bins' curves under one legend entry
             for j, b in enumerate(np.flatnonzero(bw == w)):
                 axs[1].plot(t, P[:, b], lw=0.7, color=f"C{w % 10}", alpha=0.6,
-                            label=axs[0].get_lines()[w].get_label() if j == 0 else None)
+                            label=labels[w] if j == 0 else None)
         axs[1].set_xlabel("t (s)")
         axs[1].set_ylabel("pressure on each bin (Pa)")
         axs[1].legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(4, len(bins)))

@@ -39,8 +39,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import flow, inlet, io, neighbors, runner, sensors, stability
-from .model import FAIL_CODES, Params, Scene, State
+from silojax import io
+from silojax.dem import inlet, neighbors, runner, sensors, stability
+from silojax.dem.model import FAIL_CODES, Params, Scene, State
+from silojax.silo import flow, pressure
 
 CHECKPOINT = "sweep.checkpoint.npz"
 
@@ -571,12 +573,12 @@ def case_row(r: CaseResult) -> dict:
     row["particles"] = int(d["counts/active"][-1])
     last = (float(t[-2]) if len(t) > 1 else -np.inf, float(t[-1]))  # the last sample only
     if "walls/pressure" in d:
-        for w, name in enumerate(sensors.wall_names(d)):
+        for w, name in enumerate(pressure.wall_names(d)):
             name = name or f"wall {w}"
             row[f"p_{re.sub(r'[^A-Za-z0-9]+', '_', name)}_Pa"] = float(
                 d["walls/pressure"][-1][d["walls/bin_wall"] == w].mean())
         try:
-            row["p_cd_mean_Pa"] = float(np.mean(sensors.cd_profile(d, *last)[1]))
+            row["p_cd_mean_Pa"] = float(np.mean(pressure.cd_profile(d, *last)[1]))
         except ValueError:  # not a silo
             pass
     if "outlet/removed_mass" in d:
@@ -619,7 +621,7 @@ def preset_cases(name: str, axes: dict, fixed: dict, zip_: bool = False) -> tupl
     """(setups, values) for a preset swept over ``axes`` (option -> values), with the
     options in ``fixed`` the same for every case. ValueError from the preset names the
     option and case."""
-    from . import presets
+    from silojax.silo import presets
 
     values = cases(axes, zip_)
     setups = []
@@ -657,7 +659,7 @@ def read_sweep_table(raw: dict) -> tuple[dict, bool]:
 def scene_file_cases(path, overrides=()) -> tuple[list, list]:
     """(setups, values) for a scene file with a ``[sweep]`` table: each case is the file
     with that case's values set (as ``--set`` would), checked like the file itself."""
-    from . import scenefile
+    from silojax.config import scenefile
 
     path = Path(path)
     raw = scenefile.read_toml(path)

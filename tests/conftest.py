@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import silojax  # noqa: E402
-from silojax import engine, materials  # noqa: E402
+from silojax.dem import engine, materials  # noqa: E402
 
 # Explicitly, as every entry point does: float64 and synchronous CPU dispatch (silojax.configure).
 silojax.configure()

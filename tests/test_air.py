@@ -261,8 +261,8 @@ def test_dem_scene_with_air_drags_particles_along_and_without_it_compiles_none(t
     silo's Stokes air field; its path matches an RK4 solution of m dv/dt = F_drag(x, v),
     dx/dt = v on the same field. The same scene without ``[air]`` has no air field, and its
     disc stays at rest."""
+    from silojax.config.scenefile import SceneError, load_scene
     from silojax.fluid import background as bg
-    from silojax.scenefile import SceneError, load_scene
 
     p = tmp_path / "air.toml"
     p.write_text(AIR_DEM.format(t_end=0.3, air='[air]\ninflow = 0.1092\nh = 0.04\ngrid = 0.01'))

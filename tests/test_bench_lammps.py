@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import load_experiment
 
-from silojax import materials
+from silojax.dem import materials
 
 
 def test_tsuji_restitution_gives_silojax_damping():

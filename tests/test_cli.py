@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from test_scenefile import BASE, write
 
-from silojax import cli, model, runner, scenefile
-from silojax.scenefile import SceneError, load_scene
+from silojax import cli
+from silojax.config import scenefile
+from silojax.config.scenefile import SceneError, load_scene
+from silojax.dem import model, runner
 
 
 def test_help_imports_no_jax():

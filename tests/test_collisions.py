@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax import engine, materials
+from silojax.dem import engine, materials
 
 R, RHO, T = 0.005, 1000.0, 7.5e-3
 KN = 1e4

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax import materials, runner
+from silojax.dem import materials, runner
 
 TH = math.radians(30)
 E = np.array([math.cos(TH), -math.sin(TH)])

@@ -8,7 +8,9 @@ the outlet width is a wall position and the mode a traced flag.
 import numpy as np
 import pytest
 
-from silojax import bed, discharge, flow, io, presets
+from silojax import io
+from silojax.dem import discharge
+from silojax.silo import bed, flow, presets
 
 SMALL = dict(width=0.1, height=0.3, n=150, variant="fast", radii=(0.003,), fractions=(1.0,),
              sample_every=0.05, settle_time=1.0, arch_window=0.3)

@@ -18,8 +18,12 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax import bed, engine, flow, inlet, io, materials, presets, runner, sensors, silo, stability
-from silojax.model import real_dtype
+from silojax import io
+from silojax.core import geometry
+from silojax.dem import engine, inlet, materials, runner, stability
+from silojax.dem.model import real_dtype
+from silojax.silo import bed, flow, presets
+from silojax.silo import geometry as silo
 
 R, RHO, T = 0.003, 1033.0, 7.5e-3
 M = RHO * math.pi * R**2 * T  # one 6 mm soybean, kg
@@ -82,7 +86,7 @@ def test_extreme_hopper_angles_hold_a_bed(alpha, width, height, outlet):
     assert int(end.fail_code) == 0 and float(end.max_overlap_seen) < 0.15
     x, v = np.asarray(end.position), np.asarray(end.velocity)
     poly = np.concatenate([a, b[-1:]])
-    assert sensors.inside_polygon(x, poly).all()
+    assert geometry.inside_polygon(x, poly).all()
     dist = flow.wall_distance(x, a, b)  # [N, 5]
     assert dist.min() > 0.95 * R  # nobody pushed into (or through) a wall
     weight = 12 * M * G
@@ -275,7 +279,7 @@ def test_inlet_without_gravity_needs_a_downward_velocity(tmp_path):
             inlet.check_band(*args, (0.0, 0.0), (0.0, 0.0), [R], T, mode=mode)
     rep = inlet.check_band(*args, (0.0, -0.5), (0.0, 0.0), [R], T)
     assert rep["fall_time"] == pytest.approx(0.05 / 0.5, rel=1e-12) and rep["fill_fraction"] < 0.3
-    from silojax.scenefile import SceneError, load_scene
+    from silojax.config.scenefile import SceneError, load_scene
 
     p = tmp_path / "zero_g.toml"
     p.write_text("[scene]\nt_end = 0.1\ngravity = [0.0, 0.0]\n[contact]\nkn = 1e4\nrestitution = 0.5\n"

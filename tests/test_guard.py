@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax import materials, runner, stability
+from silojax.dem import materials, runner, stability
 
 R = 5e-3
 

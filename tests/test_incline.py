@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax import engine, materials
+from silojax.dem import engine, materials
 
 R, RHO, G = 0.005, 1000.0, 9.81
 M = RHO * math.pi * R**2 * 7.5e-3

@@ -7,7 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from silojax import engine, inlet, presets, runner, sensors, silo
+from silojax.core import geometry
+from silojax.dem import engine, inlet, runner, sensors
+from silojax.silo import geometry as silo
+from silojax.silo import presets
 
 SMALL = dict(outlet=0.02, width=0.1, height=0.2, variant="fast", band_height=0.04)
 
@@ -47,7 +50,7 @@ def test_rate_accounting_and_containment():
     poly = np.concatenate([np.asarray(s.params.wall_a), np.asarray(s.params.wall_b)[-1:]])
     for k in range(len(t)):
         act = d["particles/active"][k]
-        inside = sensors.inside_polygon(d["particles/position"][k][act], poly)
+        inside = geometry.inside_polygon(d["particles/position"][k][act], poly)
         assert inside.all(), f"sample {k}: {np.sum(~inside)} particles outside the silo"
     # sum of inserted volumes equals the volumes of the active particles
     act = np.asarray(res.state.active)
@@ -246,7 +249,8 @@ def test_a_fill_on_its_active_prefix_equals_the_full_fill(tmp_path, monkeypatch)
     differs in the last bit (1e-16 m/s from 0.07 s), and the collisions in the band and on
     the hopper grow it (measured on 1,200 slots, 256 and 512 of them on the prefix:
     |Δx| = 0, 5e-16, 6e-13, 3.6e-12, 8.4e-12, 8.9e-10 m at 0.15 … 0.4 s)."""
-    from silojax import io, scenefile
+    from silojax import io
+    from silojax.config import scenefile
 
     monkeypatch.setattr(runner, "PREFIX_MIN", 128)  # (a small table, so that a test is quick)
     s = scenefile.load_scene(scenefile.bundled("silo-fill-small"), FILL_OVER)

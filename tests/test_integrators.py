@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax import engine, materials, runner, stability
+from silojax.dem import engine, materials, runner, stability
 
 R, RHO, KN = 0.005, 1000.0, 1e4
 M = RHO * math.pi * R**2 * 7.5e-3

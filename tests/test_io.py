@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax import io, materials, runner, scenes
+from silojax import io
+from silojax.dem import materials, runner
+from silojax.silo import scenes
 
 
 @pytest.fixture(scope="module")
@@ -167,7 +169,7 @@ def test_float32_cell_list_rebuilds_and_keeps_time(small_bin):
 def test_guard_refuses_before_running():
     law = materials.make_law(1e4, model="frictionless", damping=0.0)
     scene, params, st = build([[0.0, 0.0], [0.0099, 0.0]], 0.005, pp=law, dt=2e-3)
-    from silojax.stability import UnstableSetup
+    from silojax.dem.stability import UnstableSetup
 
     with pytest.raises(UnstableSetup, match="exceeds the stable bound"):
         runner.run(scene, params, st, 1.0, progress=False)

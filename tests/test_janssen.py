@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from scipy.optimize import curve_fit
 
-from silojax import engine, materials, runner, scenes
+from silojax.dem import engine, materials, runner
+from silojax.silo import scenes
 
 W, N, G, MU_W, NB = 0.05, 600, 9.81, 0.35, 40
 DT = 6.5e-6  # s: a collision lasts ~2e-4 s (k_w = 5.66e4 N/m, m = 2.2e-4 kg), 30 steps

@@ -4,8 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 from conftest import build
 
-from silojax import materials, runner, scenes
-from silojax.neighbors import all_pairs_idx, remap_history
+from silojax.dem import materials, runner
+from silojax.dem.neighbors import all_pairs_idx, remap_history
+from silojax.silo import scenes
 
 
 def falling_heap(neighbor, **kw):

@@ -6,7 +6,7 @@ import math
 import numpy as np
 from conftest import load_experiment
 
-from silojax import runner
+from silojax.dem import runner
 
 
 def test_time_scaling_identity(integrator="velocity-verlet"):

@@ -4,9 +4,10 @@ mode shares one bed and equals its single runs, and bad tables are refused by na
 import numpy as np
 import pytest
 
-from silojax import io, scenefile
+from silojax import io
 from silojax import sweep as sw
-from silojax.scenefile import SceneError
+from silojax.config import scenefile
+from silojax.config.scenefile import SceneError
 
 # a small silo (W = 0.1 m, D = 0.03 m) and 60 discs of the `fast` variant's soybeans
 SCENE = """

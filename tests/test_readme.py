@@ -39,8 +39,9 @@ def test_readme_command_lines_parse():
     CLI's own parser; nothing is run), and names a bundled scene or a preset where it runs one."""
     import shlex
 
-    from silojax import cli, presets
-    from silojax.scenefile import bundled
+    from silojax import cli
+    from silojax.config.scenefile import bundled
+    from silojax.silo import presets
 
     lines = [ln.split("#")[0].strip() for b in blocks("sh") + blocks("bash") for ln in b.splitlines()]
     lines = [ln for ln in lines if ln.startswith("silojax ")]

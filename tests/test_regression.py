@@ -21,7 +21,7 @@ CASES = ("fill", "discharge")
 
 
 def run_case(case: str, out: Path) -> Path:
-    from silojax import presets
+    from silojax.silo import presets
 
     if case == "fill":
         s = presets.silo_fill(45.0, 100.0, outlet=0.03, width=0.1, height=0.12, n=40, t_end=0.2,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from silojax import cli
-from silojax.scenefile import SceneError, load_scene, parse
+from silojax.config.scenefile import SceneError, load_scene, parse
 
 BASE = """
 [scene]
@@ -155,7 +155,7 @@ def test_inlet_section(tmp_path):
     bad = dict(raw, inlet=dict(raw["inlet"], fraction=[1.0]))
     with pytest.raises(SceneError, match="inlet.fraction"):
         parse(bad)
-    from silojax.scenefile import setup
+    from silojax.config.scenefile import setup
 
     crowded = dict(raw, inlet=dict(raw["inlet"], rate=400.0, upper=[0.1, 0.17], blocked="stop"))
     with pytest.raises(SceneError, match="area fraction"):

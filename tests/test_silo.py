@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from silojax import engine, materials, runner, silo
+from silojax.dem import engine, materials, runner
+from silojax.silo import geometry as silo
 
 
 @pytest.mark.parametrize("alpha,D", [(15, 0.08), (30, 0.06), (45, 0.08), (60, 0.04)])
@@ -116,7 +117,7 @@ every = 0.05
 def test_static_bed_in_silo_walls_carry_the_weight(tmp_path):
     """Filling issue groundwork: a bed at rest on a closed hopper — the vertical components
     of all wall forces (normal and friction) balance the particles' weight within 1 %."""
-    from silojax.scenefile import load_scene
+    from silojax.config.scenefile import load_scene
 
     p = tmp_path / "silo.toml"
     p.write_text(SILO_SCENE)
@@ -133,7 +134,7 @@ def test_static_bed_in_silo_walls_carry_the_weight(tmp_path):
 
 
 def test_silo_section_errors(tmp_path):
-    from silojax.scenefile import SceneError, load_scene
+    from silojax.config.scenefile import SceneError, load_scene
 
     p = tmp_path / "bad.toml"
     p.write_text(SILO_SCENE.replace("angle = 45.0", "angle = 95.0"))

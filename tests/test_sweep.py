@@ -8,8 +8,9 @@ import h5py
 import numpy as np
 import pytest
 
-from silojax import cli, io, scenefile
+from silojax import cli, io
 from silojax import sweep as sw
+from silojax.config import scenefile
 
 BIN = """
 [scene]
@@ -157,7 +158,7 @@ def test_sweep_table_errors(tmp_path):
 
 
 def test_sweep_refuses_an_unstable_case_before_it_starts(tmp_path):
-    from silojax import stability
+    from silojax.dem import stability
 
     setups, values = sw.scene_file_cases(scene_file(tmp_path, sweep='"contact.kn" = [2e4, 4e7]'))
     with pytest.raises(stability.UnstableSetup, match="case contact.kn=4e"):
@@ -306,7 +307,7 @@ def test_cases_of_different_particle_counts_are_padded(tmp_path, monkeypatch):
     slots, the smaller case padded with parked discs its inlet never inserts (20 % of the
     slots, said in the log). Its file has its own 15 particles, and equals its single run to
     1e-10. The batch runs its first chunks on the active prefix (16 slots here)."""
-    from silojax import runner
+    from silojax.dem import runner
 
     monkeypatch.setattr(runner, "PREFIX_MIN", 8)  # (so that 25 slots have a prefix)
     text = scenefile.bundled("silo-fill-small").read_text()

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax import contact, engine, materials, silo
+from silojax.dem import contact, engine, materials
+from silojax.silo import geometry as silo
 
 KN = 1e4
 R = 5e-3

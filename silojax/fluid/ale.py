@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
-from . import sparse
-from . import taylor_hood as th
+from silojax.fluid import sparse
+from silojax.fluid import taylor_hood as th
 
 
 @dataclass(frozen=True, eq=False)

@@ -6,7 +6,7 @@ the silo (``kind="stokes"``, or ``"navier-stokes"`` marched to a steady state by
 Euler), with the inflow through the top and the outlet open, then tabulated on a regular
 grid (zero outside the silo) so the DEM step reads it by bilinear interpolation.
 
-The field is a ``silojax.drag.AirField``; ``silojax.drag`` is the drag law the DEM step
+The field is a ``silojax.dem.drag.AirField``; ``silojax.dem.drag`` is the drag law the DEM step
 applies (re-exported here).
 """
 from __future__ import annotations
@@ -16,7 +16,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from ..drag import W_EPS, AirField, drag, drag_coefficient, velocity_at  # noqa: F401  (re-exported)
+from silojax.dem.drag import W_EPS, AirField, drag, drag_coefficient, velocity_at  # noqa: F401  (re-exported)
 
 
 def silo_field(width=0.4, height=1.2, angle=45.0, outlet=0.06, *, inflow=0.1092, density=1.184,
@@ -26,8 +26,8 @@ def silo_field(width=0.4, height=1.2, angle=45.0, outlet=0.06, *, inflow=0.1092,
     ``kind="navier-stokes"`` marches backward Euler (Δt = ``dt``) from the Stokes flow for
     up to ``steps`` steps, until the relative change per step is below ``tol``, and warns
     if it does not settle (at the thesis's Re ≈ 2,600 the outlet jet need not be steady)."""
-    from . import coupled
-    from . import mesh as fmesh
+    from silojax.fluid import coupled
+    from silojax.fluid import mesh as fmesh
 
     if kind not in ("stokes", "navier-stokes"):
         raise ValueError(f"air.field = {kind!r}: allowed 'stokes', 'navier-stokes'")

@@ -42,10 +42,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._pytree import pytree_dataclass
-from . import ale, particles
-from . import mesh as fmesh
-from . import taylor_hood as th
+from silojax.core.pytree import pytree_dataclass
+from silojax.fluid import ale, particles
+from silojax.fluid import mesh as fmesh
+from silojax.fluid import taylor_hood as th
 
 G = 9.81
 
@@ -462,7 +462,7 @@ def _remove_exited(prob, s, mesher, exit_gap, outlet_tag, log):
     k = d.tags.index(outlet_tag)
     a, b = d.outline[k], d.outline[(k + 1) % len(d.outline)]
     X = np.asarray(s.X)
-    from ..geometry import wall_distance
+    from silojax.core.geometry import wall_distance
     gap = wall_distance(X, a, b) - np.asarray(prob.radius)
     out = gap < exit_gap
     if not out.any():

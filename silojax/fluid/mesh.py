@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import taylor_hood as th
+from silojax.fluid import taylor_hood as th
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,7 +203,7 @@ def _check_holes(outline, holes):
 
 def silo_outline(width=0.4, height=1.2, alpha_deg=45.0, outlet=0.06):
     """Counter-clockwise polygon of the silo and its edge tags (``silojax.silo`` geometry)."""
-    from .. import silo as silo_geom
+    from silojax.silo import geometry as silo_geom
 
     silo_geom.check_geometry(width, height, alpha_deg, outlet)
     h = silo_geom.hopper_height(width, alpha_deg, outlet)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..geometry import closest_point_xy
+from silojax.core.geometry import closest_point_xy
 
 
 def mass(radius, density):

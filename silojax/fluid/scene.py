@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import silo as silo_geom
-from . import coupled
-from . import mesh as fmesh
+from silojax.fluid import coupled
+from silojax.fluid import mesh as fmesh
+from silojax.silo import geometry as silo_geom
 
 HOPPER_PATH = ("left hopper", "outlet", "right hopper")     # C → D of thesis Fig. 4.5
 

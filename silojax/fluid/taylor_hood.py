@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
-from . import sparse
+from silojax.fluid import sparse
 
 # Strang–Fix / Dunavant 6-point rule, exact for degree 4 on the reference triangle (area ½)
 _QA, _QB = 0.445948490915965, 0.091576213509771

@@ -24,8 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import contact, discharge, drag, geometry, inlet, integrate, neighbors
-from .model import Params, Scene, State, disc_mass, layout, real_dtype
+from silojax.core import geometry
+from silojax.dem import contact, discharge, drag, inlet, integrate, neighbors
+from silojax.dem.model import Params, Scene, State, disc_mass, layout, real_dtype
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
 # Largest initial overlap δ/min(R_i, R_j) (pairs) or δ/R_i (walls) ``init_state`` accepts.
@@ -229,7 +230,7 @@ class ForceAux(NamedTuple):
 
 
 class DEMDynamics:
-    """The ``Dynamics`` of ``silojax.integrate`` for a DEM state (built inside a trace)."""
+    """The ``Dynamics`` of ``silojax.dem.integrate`` for a DEM state (built inside a trace)."""
 
     def __init__(self, scene: Scene, params: Params, st: State):
         self.scene, self.params, self.st = scene, params, st
@@ -671,10 +672,10 @@ def make_scene(
 
 def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=None,
                 inlet_params=None, outlet_params=None, wall_on=None, air_field=None) -> Params:
-    """Traced parameters; ``inlet_params`` (``silojax.inlet.make_params``) when the scene
-    has an inlet, ``outlet_params`` (``silojax.discharge.make_params``) when it has an open
+    """Traced parameters; ``inlet_params`` (``silojax.dem.inlet.make_params``) when the scene
+    has an inlet, ``outlet_params`` (``silojax.dem.discharge.make_params``) when it has an open
     outlet; ``wall_on`` [W] bool marks the walls that take part (default all);
-    ``air_field`` (``silojax.drag.AirField``, built by ``silojax.fluid.background``) when the scene has air drag."""
+    ``air_field`` (``silojax.dem.drag.AirField``, built by ``silojax.fluid.background``) when the scene has air drag."""
     dt_ = real_dtype(scene)
     if scene.has_inlet != (inlet_params is not None):
         raise ValueError("inlet parameters are needed exactly when the scene has an inlet "

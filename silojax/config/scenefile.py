@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import integrate, materials, neighbors
-from .model import distinct_masses
-from .setup import Setup
+from silojax.dem import integrate, materials, neighbors
+from silojax.dem.model import distinct_masses
+from silojax.dem.setup import Setup
 
 
 class SceneError(ValueError):
@@ -111,7 +111,7 @@ def block_particles(i: int, c: dict) -> list[dict]:
     if not (lo[0] < hi[0] and lo[1] < hi[1]):
         raise SceneError(f"{key}: lower = {lo} must be below and left of upper = {hi}")
     radii, frac = size_mix_config(key, c)
-    from .scenes import lattice_discs
+    from silojax.silo.scenes import lattice_discs
 
     try:
         pos, R, kind, layer = lattice_discs(c["count"], c["lower"], c["upper"], radii, frac, c["seed"])
@@ -268,7 +268,7 @@ def read_particles_file(path: Path) -> list[dict]:
 
 def silo_walls_config(c: dict) -> dict:
     """``[silo]``: the walls of the thesis's silo (``silojax.silo``), appended to ``[[walls]]``."""
-    from . import silo
+    from silojax.silo import geometry as silo
 
     if c["angle"] is None:
         raise SceneError("silo.angle is missing: bottom angle from the horizontal in degrees, allowed (0, 90)")
@@ -389,7 +389,8 @@ def _outlet_config(c: dict, silo_cfg: dict | None, has_inlet: bool) -> dict:
 
 def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
     """(scene keywords, the outlet's (mode, y_cut, lower, upper), the gate's wall index) of an ``[outlet]``."""
-    from . import discharge, silo, stability
+    from silojax.dem import discharge, stability
+    from silojax.silo import geometry as silo
 
     oc, g = cfg["outlet"], cfg["silo"]
     rmax = float(np.max(R))
@@ -408,7 +409,7 @@ def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
 
 def setup(cfg: dict) -> Setup:
     """Scene, params and initial state from a normalised config (``parse``)."""
-    from . import engine, inlet, stability
+    from silojax.dem import engine, inlet, stability
 
     sc = cfg["scene"]
     P = list(cfg["particles"])
@@ -457,13 +458,13 @@ def setup(cfg: dict) -> Setup:
         **inlet_kw, **outlet_kw)
     ip = None
     if ic is not None:
-        from .model import real_dtype
+        from silojax.dem.model import real_dtype
 
         ip = inlet.make_params(ic["rate"], ic["lower"], ic["upper"], ic["velocity"], ic["t_start"],
                                ic["t_stop"], dtype=real_dtype(scene))
     air_field = None
     if "air" in cfg:
-        from .fluid import background
+        from silojax.fluid import background
 
         a, g = cfg["air"], cfg["silo"]
         air_field, info = background.silo_field(g["width"], g["height"], g["angle"], g["outlet"],
@@ -472,14 +473,14 @@ def setup(cfg: dict) -> Setup:
                                                 grid=a["grid"])
         cfg["air"]["computed"] = info
     if op is not None:
-        from . import discharge
-        from .model import real_dtype
+        from silojax.dem import discharge
+        from silojax.dem.model import real_dtype
 
         op = discharge.make_params(*op, dtype=real_dtype(scene))
     params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip, op, air_field=air_field)
     active = np.arange(n) < n_active
     if "silo" in cfg:  # a closed silo: every particle starts inside its walls
-        from . import silo
+        from silojax.silo import geometry as silo
 
         g = cfg["silo"]
         out = silo.first_outside(g["width"], g["angle"], g["outlet"], pos[:n_active], gate=g["gate"])
@@ -514,8 +515,8 @@ def _outside_walls(walls: list, pos: np.ndarray) -> list:
     at the top): closed by the line joining its two free ends, and a note for the particles
     outside it and below that line (beside the bin: they fall past it); particles above the
     line may be meant to rain in. Walls that form no chain are not checked."""
-    from . import geometry
-    from .sensors import inside_polygon
+    from silojax.core import geometry
+    from silojax.core.geometry import inside_polygon
 
     if not walls:
         return []
@@ -546,8 +547,10 @@ def _discharge_setup(cfg: dict, scene, params, state, gate: int, rep: dict):
     bed settled (gate closed: ``params_closed``) and cached, then discharged (gate open)."""
     import jax.numpy as jnp
 
-    from . import bed, discharge, silo
-    from .presets import DischargeSetup
+    from silojax.dem import discharge
+    from silojax.silo import bed
+    from silojax.silo import geometry as silo
+    from silojax.silo.presets import DischargeSetup
 
     oc, g = cfg["outlet"], cfg["silo"]
     g["hopper_height"] = float(silo.hopper_height(g["width"], g["angle"], g["outlet"]))
@@ -573,7 +576,7 @@ def _run_options(cfg: dict) -> dict:
     return {k: cfg["output"][k] for k in ("chunk_steps", "particles", "checkpoint")}
 
 
-BUNDLED = Path(__file__).parent / "scenes"
+BUNDLED = Path(__file__).parents[1] / "scenes"
 
 
 def bundled(name: str) -> Path | None:

@@ -38,3 +38,14 @@ def disc_volume(radius, thickness):
     """V = π r² t, m³: a disc of radius r (m), t (m) thick out of the plane (``Scene.thickness``);
     the one home of a disc's volume (its mass, the inlet's ml/s budget). NumPy or jnp arrays."""
     return np.pi * radius**2 * thickness
+
+
+def inside_polygon(points, poly) -> np.ndarray:
+    """Even–odd test of ``points`` [N, 2] against a closed polygon [M, 2] (NumPy)."""
+    x, y = points[:, 0:1], points[:, 1:2]
+    x0, y0 = poly[:, 0][None], poly[:, 1][None]
+    x1, y1 = np.roll(poly[:, 0], -1)[None], np.roll(poly[:, 1], -1)[None]
+    crosses = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return np.sum(crosses & (x < xc), axis=1) % 2 == 1

@@ -27,8 +27,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import inlet
-from ._pytree import pytree_dataclass
+from silojax.core.pytree import pytree_dataclass
+from silojax.dem import inlet
 
 MODES = ("varied", "constant")
 REENTERED = -1  # State.layer of a particle that came back in at the top

@@ -36,7 +36,7 @@ class Setup:
 
     def run(self, out=None, **kw):
         """``runner.run`` from ``make_bed()`` to ``t_end``; keywords override ``options``."""
-        from . import runner
+        from silojax.dem import runner
 
         st = self.make_bed(progress=kw.get("progress", True), log=kw.get("log", print))
         for k, v in self.options.items():

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from silojax.core.pytree import pytree_dataclass
 
 W_EPS = 1e-9
 

@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry
-from ._pytree import pytree_dataclass
+from silojax.core import geometry
+from silojax.core.pytree import pytree_dataclass
 
 BLOCKED_MODES = ("throttle", "stop")
 # Random sequential addition of equal discs jams at an area fraction of 0.547; well

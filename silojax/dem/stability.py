@@ -2,7 +2,7 @@
 
 Each contact is, to first order, a damped oscillator. For a mode of stiffness-per-mass
 K = k/m_eff (s⁻²) and damping-per-mass C = η/m_eff (s⁻¹) we apply the integrator's own
-step (``silojax.integrate.step``, the same code the simulation runs) to the scalar system
+step (``silojax.dem.integrate.step``, the same code the simulation runs) to the scalar system
 q'' = −K q − C q', read off its amplification matrix, and bisect for the largest Δt whose
 spectral radius does not exceed 1. For C = 0 and velocity Verlet this recovers the
 thesis's bound (3.20), Δt < 2/ω₀ = 2√(m_eff/k); with damping it is Δt < 2(√(ζ²+1) − ζ)/ω₀.
@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import integrate
-from .materials import describe
+from silojax.dem import integrate
+from silojax.dem.materials import describe
 
 BED_FACTOR_NORMAL = 3.0
 BED_FACTOR_TANGENTIAL = 4.0

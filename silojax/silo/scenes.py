@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import engine, materials
-from .model import distinct_masses
+from silojax.dem import engine, materials
+from silojax.dem.model import distinct_masses
 
 TABLE_4_1_RADII = (0.003, 0.00375)
 TABLE_4_1_FRACTIONS = (3500 / 7500, 4000 / 7500)
@@ -63,7 +63,7 @@ def vertical_bin(
     Defaults: Table 4.1 stiffness and friction with damping given as restitution 0.5 (the
     verbatim η is stiff, docs/model.md). Returns (scene, params, state).
     """
-    from .stability import stability_report
+    from silojax.dem.stability import stability_report
 
     pp = pp or materials.make_law(2.8322e4, 2.5740e4, 0.33, restitution=0.5)
     pw = pw or materials.make_law(5.6645e4, 4.5314e4, 0.35, restitution=0.5)

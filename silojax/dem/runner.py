@@ -23,8 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import engine, inlet, io, neighbors, sensors, stability
-from .model import FAIL_CODES, Params, Scene, State
+from silojax import io
+from silojax.dem import engine, inlet, neighbors, sensors, stability
+from silojax.dem.model import FAIL_CODES, Params, Scene, State
 
 MAX_REGROW = 4  # neighbour-list re-allocations tried on a chunk that failed while overflowing
 

@@ -23,8 +23,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import pytree_dataclass, static_field
-from .contact import TANGENTIAL
+from silojax.core.pytree import pytree_dataclass, static_field
+from silojax.dem.contact import TANGENTIAL
 
 DAMPING_KINDS = ("damping", "damping_ratio", "restitution")
 TANGENTIAL_MODELS = tuple(TANGENTIAL)  # the laws contact.tangential_force knows

@@ -30,7 +30,7 @@ Schemes
 """
 from __future__ import annotations
 
-from ._pytree import pytree_dataclass
+from silojax.core.pytree import pytree_dataclass
 
 INTEGRATORS = ("velocity-verlet", "leapfrog", "centred", "implicit-dashpot")
 

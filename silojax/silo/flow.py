@@ -38,8 +38,8 @@ import math
 
 import numpy as np
 
-from . import silo
-from .geometry import wall_distance
+from silojax.core.geometry import wall_distance
+from silojax.silo import geometry as silo
 
 ZONES = ("stagnant", "plug", "pipe-feed", "pipe")
 STAGNANT, PLUG, PIPE_FEED, PIPE = range(4)

@@ -23,14 +23,14 @@ from typing import TYPE_CHECKING
 import jax.numpy as jnp
 import numpy as np
 
-from . import integrate
-from ._pytree import pytree_dataclass
-from .materials import ContactLaw
+from silojax.core.pytree import pytree_dataclass
+from silojax.dem import integrate
+from silojax.dem.materials import ContactLaw
 
 if TYPE_CHECKING:  # annotations only: these modules sit beside this one, not below it
-    from .discharge import OutletParams
-    from .drag import AirField
-    from .inlet import InletParams
+    from silojax.dem.discharge import OutletParams
+    from silojax.dem.drag import AirField
+    from silojax.dem.inlet import InletParams
 
 # in-run check codes (State.fail_code)
 FAIL_CODES = {
@@ -64,16 +64,16 @@ class Scene:
     max_overlap: float = 0.5
     thickness: float = 7.5e-3
     dtype: str = "float64"
-    # inlet (silojax.inlet): an attempt block every ``inlet_every`` steps (0: no inlet),
+    # inlet (silojax.dem.inlet): an attempt block every ``inlet_every`` steps (0: no inlet),
     # at most ``inlet_tries`` insertions per block; what a crowded band does
     inlet_every: int = 0
     inlet_tries: int = 8
     inlet_blocked: str = "throttle"
-    # open outlet (silojax.discharge): a removal / re-entry block every ``outlet_every``
+    # open outlet (silojax.dem.discharge): a removal / re-entry block every ``outlet_every``
     # steps (0: no outlet), at most ``outlet_tries`` re-entries per block
     outlet_every: int = 0
     outlet_tries: int = 4
-    # drag from a fixed air field (silojax.drag, ``[air]``): False compiles none
+    # drag from a fixed air field (silojax.dem.drag, ``[air]``): False compiles none
     air: bool = False
 
     @property
@@ -148,8 +148,8 @@ class State:
     fail_code: jnp.ndarray
     fail_step: jnp.ndarray
     fail_particle: jnp.ndarray
-    inlet: object = None  # silojax.inlet.InletState when the scene has an inlet
-    outlet: object = None  # silojax.discharge.OutletState when the scene has an open outlet
+    inlet: object = None  # silojax.dem.inlet.InletState when the scene has an inlet
+    outlet: object = None  # silojax.dem.discharge.OutletState when the scene has an open outlet
 
     # Views of the integrator's generalised coordinates; ``...`` keeps a batch axis (a
     # ``batched_rollout``'s states are [B, N, ...]).

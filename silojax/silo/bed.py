@@ -29,8 +29,9 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from . import io, silo
-from .geometry import wall_distance
+from silojax import io
+from silojax.core.geometry import wall_distance
+from silojax.silo import geometry as silo
 
 LATTICE_GAP = 1.03  # lattice pitch / largest diameter
 BAND = 0.05  # m, height of one colour band (about 7 diameters)
@@ -85,7 +86,7 @@ def settle(scene, params, state, *, t_max: float, v_settle: float = V_SETTLE, t_
     """Run the closed silo until the rms speed is below ``v_settle`` (after ``t_min``) or
     ``t_max``; returns (state, report). With the discharge's ``sample_every`` and
     ``chunk_steps`` the settling reuses the discharge's compiled chunk."""
-    from . import runner
+    from silojax.dem import runner
 
     def settled(st):
         if float(st.time) < t_min:
@@ -104,7 +105,7 @@ def settle(scene, params, state, *, t_max: float, v_settle: float = V_SETTLE, t_
 
 def save(path, scene, st, meta: dict) -> Path:
     """The settled state (all of it) and its particles, in one HDF5 file, atomically."""
-    from . import runner
+    from silojax.dem import runner
 
     path = Path(path)
     leaves = runner.state_leaves(st)
@@ -118,7 +119,7 @@ def save(path, scene, st, meta: dict) -> Path:
 
 def load(path, template):
     """(state, meta) of a bed saved by ``save``; ``template`` gives the state's structure."""
-    from . import runner
+    from silojax.dem import runner
 
     return runner.load_checkpoint(path, template)
 

@@ -24,10 +24,12 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from . import engine, geometry, inlet, materials, silo, stability
-from .model import distinct_masses
-from .scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
-from .setup import Setup
+from silojax.core import geometry
+from silojax.dem import engine, inlet, materials, stability
+from silojax.dem.model import distinct_masses
+from silojax.dem.setup import Setup
+from silojax.silo import geometry as silo
+from silojax.silo.scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
 
 THESIS_DT = 5.2711e-6
 SAMPLE_EVERY = 0.2  # s: the thesis's input file, 5 samples per second
@@ -184,7 +186,7 @@ def silo_fill(
         neighbor=neighbor, skin=skin, domain=((0.0, 0.0), (width, height)), integrator=integrator,
         dtype=dtype, thickness=thickness, inlet_every=every, inlet_tries=inlet_tries,
         inlet_blocked=blocked)
-    from .model import real_dtype
+    from silojax.dem.model import real_dtype
 
     ip = inlet.make_params(rate, lower, upper, inlet_velocity, t_stop=inlet_stop, dtype=real_dtype(scene))
     params = engine.make_params(scene, pp, pw, (0.0, -9.81), a, b, ip)
@@ -232,7 +234,8 @@ class DischargeSetup(Setup):
         """The settled, colour-banded bed at t = 0 (from the cache when it is there)."""
         if self.bed_state is not None:
             return self.bed_state
-        from . import bed, runner
+        from silojax.dem import runner
+        from silojax.silo import bed
 
         path = Path(self.bed_path)
         band = self.bed_config["band"]
@@ -327,11 +330,12 @@ def silo_discharge(
     laws=None,
 ) -> DischargeSetup:
     """Discharge of a settled bed of ``n`` discs through the outlet D = ``outlet`` (thesis
-    §4.3.2; see ``silojax.discharge`` and ``silojax.bed``). ``mode`` varied: what leaves is
+    §4.3.2; see ``silojax.dem.discharge`` and ``silojax.silo.bed``). ``mode`` varied: what leaves is
     gone; constant: it re-enters through a band ``reentry_height`` high at the top. A
     particle has left when its centre is two largest diameters below the outlet. The bed is
     cached under ``bed_cache`` (default ``results/beds``)."""
-    from . import bed, discharge
+    from silojax.dem import discharge
+    from silojax.silo import bed
 
     _check_range("band", band, 0.0, height)
     if mode not in discharge.MODES:
@@ -353,7 +357,7 @@ def silo_discharge(
         n, dt_used, radius=R, positions=pos, wall_a=a, wall_b=b, wall_bins=bins, neighbor=neighbor,
         skin=skin, domain=((0.0, y_cut - 4 * max(radii)), (width, top)), integrator=integrator,
         dtype=dtype, thickness=thickness, outlet_every=every, outlet_tries=outlet_tries)
-    from .model import real_dtype
+    from silojax.dem.model import real_dtype
 
     lower, upper = (0.0, height - reentry_height), (width, height)
     op = discharge.make_params(mode, y_cut, lower, upper, dtype=real_dtype(scene))

@@ -1,0 +1,23 @@
+"""The discrete element method, for any scene of discs and wall segments.
+
+From the records up:
+
+- ``model``: ``Scene`` (static choices: sizes, integrator, neighbour strategy; compiled
+  in), ``Params`` (traced numbers: contact laws, gravity, walls) and ``State`` (the
+  particles and everything a step carries forward);
+- ``materials`` (``ContactLaw``: k, η from a restitution, μ), ``contact`` (pair and wall
+  force laws), ``neighbors`` (jax-md's neighbour lists, the tangential springs' remap),
+  ``integrate`` (velocity Verlet, the implicit dashpot's CG solve), ``drag`` (air drag from
+  a tabulated field);
+- ``inlet`` and ``discharge``: the inlet that inserts discs and the outlet that removes
+  them, as blocks of the step;
+- ``engine``: ``make_scene``, ``make_params``, ``init_state``, ``make_step``;
+- ``stability``: the guard that refuses an unstable Δt before a run starts;
+- ``runner``: ``run`` (``lax.scan`` chunks driven from Python: samples, checkpoints,
+  overflow), ``rollout`` and ``batched_rollout`` (pure, differentiable, vmappable);
+- ``sensors``: in-run observables (bed height, the mean force on a wall);
+- ``setup``: ``Setup``, a built run (scene, params, state and its record) as the command
+  line runs it.
+
+It imports ``silojax.core`` and ``silojax.io`` only.
+"""
