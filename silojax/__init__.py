@@ -31,8 +31,27 @@ _LAZY = {
 _CLASSIC_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 
 
+def default_compile_cache():
+    """Where the command line keeps its persistent XLA compilation cache, or None for none.
+
+    ``SILOJAX_COMPILE_CACHE`` names the folder (``0``, ``off`` or empty: no cache); without
+    it, ``$XDG_CACHE_HOME/silojax/xla`` (``~/.cache/silojax/xla``). None as well when
+    ``JAX_COMPILATION_CACHE_DIR`` is set, since JAX then uses that folder itself.
+    """
+    import os
+    from pathlib import Path
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return None
+    v = os.environ.get("SILOJAX_COMPILE_CACHE")
+    if v is not None:
+        return None if v.strip().lower() in ("", "0", "off", "no", "false") else Path(v).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "silojax" / "xla"
+
+
 def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devices: int | None = None,
-              fast_compile: bool = False) -> None:
+              fast_compile: bool = False, compile_cache=None) -> None:
     """Set JAX's process-wide options for silojax; call before any array exists.
 
     ``x64``: 64-bit floats (``jax_enable_x64``), which scenes use unless they ask for
@@ -50,7 +69,11 @@ def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devi
     about 35 % less time at the same step speed (docs/performance.md, Start-up). Not the
     default: it changes the last bits of the arithmetic, so a chaotic bed packs differently,
     and the tests are checked with XLA's default; ``False`` leaves ``XLA_FLAGS`` alone. Read
-    when JAX makes its CPU client, so also fixed then.
+    when JAX makes its CPU client, so also fixed then. ``compile_cache``: a folder for JAX's
+    persistent compilation cache, so that a program compiled once (a chunk of a scene, its
+    gradient) is read back in a later process instead of compiled again; every compile is
+    kept, the small eager ones of a scene's set-up too. The command line passes
+    ``default_compile_cache()``; None leaves JAX's setting alone.
     """
     import os
 
@@ -65,6 +88,9 @@ def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devi
         os.environ["XLA_FLAGS"] = (flags + " " + _CLASSIC_EMITTERS).strip()
 
     jax.config.update("jax_enable_x64", bool(x64))
+    if compile_cache is not None:
+        jax.config.update("jax_compilation_cache_dir", str(compile_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     if cpu_devices is not None:
         if xla_bridge.backends_are_initialized():
             if len(jax.devices("cpu")) != int(cpu_devices):

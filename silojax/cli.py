@@ -473,7 +473,8 @@ def main(argv=None) -> int:
     if devices is not None and devices < 1:
         print(f"error: --devices {devices}: allowed integers >= 1", file=sys.stderr)
         return 2
-    silojax.configure(cpu_devices=devices if devices and devices > 1 else None)
+    silojax.configure(cpu_devices=devices if devices and devices > 1 else None,
+                      compile_cache=silojax.default_compile_cache())
     errors = (SceneError, UnstableSetup, ResultsError)
     if args.cmd == "sweep":
         from silojax.sweep import SweepError

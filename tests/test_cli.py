@@ -3,6 +3,7 @@ overwrite guard, --resume, Ctrl-C, --version/--quiet, bundled names, CSV message
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -208,3 +209,34 @@ def test_configure_sets_compile_flag_once_and_leaves_a_users_own():
     env.pop("XLA_FLAGS")
     plain = "import os, silojax; silojax.configure(); print(repr(os.environ.get('XLA_FLAGS')))"
     assert subprocess.run([sys.executable, "-c", plain], capture_output=True, text=True, env=env).stdout.strip() == "None"
+
+
+def test_the_command_line_keeps_compiles_for_the_next_run(tmp_path, monkeypatch):
+    """The CLI keeps XLA's compiles in a persistent cache (``SILOJAX_COMPILE_CACHE``, default
+    ``~/.cache/silojax/xla``): a second ``silojax info`` reads what the first compiled, and
+    gives the same report. ``SILOJAX_COMPILE_CACHE=0`` and a ``JAX_COMPILATION_CACHE_DIR`` of
+    the user's own turn it off."""
+    import silojax
+
+    cache = tmp_path / "xla"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["SILOJAX_COMPILE_CACHE"] = str(cache)
+    info = [sys.executable, "-m", "silojax.cli", "info", "demo-bin"]
+    first = subprocess.run(info, capture_output=True, text=True, env=env)
+    assert first.returncode == 0, first.stderr
+    entries = sorted(p.name for p in cache.iterdir())
+    assert len(entries) > 10  # init_state's eager operations and its first force
+    second = subprocess.run(info, capture_output=True, text=True, env=env)
+    assert second.stdout == first.stdout and sorted(p.name for p in cache.iterdir()) == entries
+
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "home-cache"))
+    monkeypatch.delenv("SILOJAX_COMPILE_CACHE", raising=False)
+    assert silojax.default_compile_cache() == tmp_path / "home-cache" / "silojax" / "xla"
+    for off in ("0", "off", ""):
+        monkeypatch.setenv("SILOJAX_COMPILE_CACHE", off)
+        assert silojax.default_compile_cache() is None
+    monkeypatch.setenv("SILOJAX_COMPILE_CACHE", "~/x")
+    assert silojax.default_compile_cache() == Path("~/x").expanduser()
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "users"))
+    assert silojax.default_compile_cache() is None
