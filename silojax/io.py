@@ -235,7 +235,10 @@ def write_xdmf(h5path) -> Path | None:
     """An XDMF (v3) file beside ``h5path`` so that ParaView opens the run: at each sample a
     particle grid (points with radius, species, ..., and velocity as one 3-vector with z = 0)
     and the walls' sensor bins as line cells carrying that sample's pressure and shear stress
-    (Pa). The arrays stay in the HDF5 file; the XDMF only points at them."""
+    (Pa); with ``contacts/...`` (``runner.run(contacts=True)``) a line cell from disc i to disc
+    j per contact, carrying its normal and tangential force (N): the force chains (the
+    unused rows are the degenerate line (0, 0) with zero force). The arrays stay in the HDF5
+    file; the XDMF only points at them."""
     h5path = Path(h5path)
     with h5py.File(h5path, "r") as f:
         if "particles/position" not in f:
@@ -247,6 +250,9 @@ def write_xdmf(h5path) -> Path | None:
         if "walls/bin_start" in f and "walls/pressure" in f:
             bins = (f["walls/bin_start"][...], f["walls/bin_end"][...],
                     [k for k in ("pressure", "shear_stress") if k in f["walls"]], f["walls/pressure"].dtype)
+        contacts = None
+        if "contacts/pair" in f:
+            contacts = (f["contacts/pair"].shape[1], f["contacts/pair"].dtype, f["contacts/normal_force"].dtype)
     name = h5path.name
 
     def hdf(path, dims, dt):
@@ -289,6 +295,17 @@ def write_xdmf(h5path) -> Path | None:
                 f'<Geometry GeometryType="XY"><DataItem Format="XML" Dimensions="{2 * B} 2">{xy}</DataItem>'
                 f'</Geometry>{attrs}</Grid>')
 
+    def contact_lines(t):  # force chains: a line from disc i to disc j per contact
+        M, it, ft = contacts
+        conn = (f'<DataItem ItemType="HyperSlab" Dimensions="{M} 2">'
+                f'<DataItem Dimensions="3 3" Format="XML">{t} 0 0 1 1 1 1 {M} 2</DataItem>'
+                f'{hdf("/contacts/pair", (T, M, 2), it)}</DataItem>')
+        attrs = "".join(f'<Attribute Name="contact {k.replace("_", " ")}" AttributeType="Scalar" Center="Cell">'
+                        f'{row(f"/contacts/{k}", t, M, ft)}</Attribute>' for k in ("normal_force", "tangential_force"))
+        return (f'<Grid Name="contacts" GridType="Uniform">'
+                f'<Topology TopologyType="Polyline" NodesPerElement="2" NumberOfElements="{M}">{conn}</Topology>'
+                f'<Geometry GeometryType="XY">{points(t)}</Geometry>{attrs}</Grid>')
+
     grids = []
     for t in range(T):
         attrs = "".join(
@@ -300,7 +317,8 @@ def write_xdmf(h5path) -> Path | None:
                      f'<Topology TopologyType="Polyvertex" NumberOfElements="{N}"/>'
                      f'<Geometry GeometryType="XY">{points(t)}</Geometry>{attrs}</Grid>')
         grids.append(f'<Grid Name="t{t}" GridType="Collection" CollectionType="Spatial">'
-                     f'<Time Value="{times[t]:.9g}"/>{particles}{walls(t) if bins else ""}</Grid>')
+                     f'<Time Value="{times[t]:.9g}"/>{particles}{walls(t) if bins else ""}'
+                     f'{contact_lines(t) if contacts else ""}</Grid>')
     xml = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
            '<Grid Name="run" GridType="Collection" CollectionType="Temporal">'
            + "\n".join(grids) + "</Grid></Domain></Xdmf>\n")

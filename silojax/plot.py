@@ -35,6 +35,24 @@ def draw_particles(ax, pos, rad, active, colour, walls=None, cmap="tab10"):
     return pc
 
 
+def force_chains(ax, d, i: int, walls=None):
+    """The particles of sample ``i`` in grey and, over them, a line from centre to centre for
+    each contact (``contacts/...``), its width and colour by the normal force: the force
+    chains. Returns the line collection (for a colour bar)."""
+    from matplotlib.collections import LineCollection
+
+    pos = d["particles/position"][i]
+    draw_particles(ax, pos, d["particles/radius"][i], d["particles/active"][i],
+                   np.full(len(pos), 7), walls)  # tab10's 7: grey
+    c = min(int(d["contacts/count"][i]), len(d["contacts/pair"][i]))
+    pair, fn = d["contacts/pair"][i][:c], d["contacts/normal_force"][i][:c]
+    scale = max(float(np.max(fn, initial=0.0)), 1e-300)
+    lc = LineCollection(pos[pair], linewidths=0.3 + 3.0 * np.clip(fn, 0, None) / scale, cmap="inferno_r")
+    lc.set_array(fn)
+    ax.add_collection(lc)
+    return lc
+
+
 def save(fig, path: Path) -> Path:
     """Write ``fig`` to ``path`` (PNG, 120 dpi, tight layout), close it, return the path."""
     import matplotlib.pyplot as plt
@@ -461,6 +479,26 @@ def plot_results(path, outdir=None) -> list[Path]:
         written += plot_discharge(d, outdir, stem)
     elif _is_silo(d) and "walls/pressure" in d and len(t):
         written += plot_fill(d, outdir, stem)
+    if "contacts/pair" in d and "particles/position" in d and len(t):
+        i = len(t) - 1
+        act = d["particles/active"][i].astype(bool)
+        x, r = d["particles/position"][i][act], d["particles/radius"][i][act]
+        lo, hi = (x - r[:, None]).min(0), (x + r[:, None]).max(0)  # the bed, not the empty box above
+        if walls is not None:
+            ends = np.concatenate(walls)
+            lo[0], hi[0] = min(lo[0], ends[:, 0].min()), max(hi[0], ends[:, 0].max())
+            lo[1] = min(lo[1], ends[:, 1].min())
+        span = np.maximum(hi - lo, 1e-9)
+        fig, ax = plt.subplots(figsize=(7, min(9.0, max(3.0, 6.0 * span[1] / span[0])) + 0.8))
+        lc = force_chains(ax, d, i, walls)
+        pad = 0.03 * span.max()
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        fig.colorbar(lc, ax=ax, label="contact normal force (N)", shrink=0.8)
+        ax.set_title(f"force chains at t = {t[-1]:.3g} s\n(line width and colour: the contact's normal force)")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        written.append(save(fig, outdir / f"{stem}_force_chains.png"))
     if "energy/kinetic_translational" in d and len(t):
         fig, ax = plt.subplots(figsize=(6, 4))
         for k in ("kinetic_translational", "kinetic_rotational", "elastic"):

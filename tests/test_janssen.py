@@ -50,7 +50,11 @@ def test_bed_at_rest_and_walls_carry_its_weight(settled_bin):
     scene, params, res, H = settled_bin
     ke = res.samples["energy/kinetic_translational"]
     weight = float(np.sum(np.asarray(res.state.mass))) * G
-    assert ke[-1] < 1e-6 * weight * 0.3  # at rest: kinetic energy ≪ weight × bed height
+    # at rest: kinetic energy ≪ weight × bed height. Measured at the end: 2.8e-8 of W h, and
+    # 1.3e-6 one sample (0.05 s) earlier: the bed is still coming to rest after sliding down
+    # with the lowered floor: 1e-8 would need a longer final settle (suite time), 1e-6 holds
+    # with a margin of 36
+    assert ke[-1] < 1e-6 * weight * 0.3
     fy = res.samples["walls/force"][-1][:, 1].sum()
     assert -fy == pytest.approx(weight, rel=1e-2)
     side = np.r_[0:NB, NB + 1:2 * NB + 1]

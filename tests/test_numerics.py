@@ -55,12 +55,15 @@ def test_error_vs_runtime_quick(tmp_path):
         assert (out / f).stat().st_size > 0
     ok = [r for r in rows if r["status"] == "ok"]
     assert all(r["status"] == "refused" for r in rows if r["integrator"] == "centred")
-    # collision: errors fall with Δt at about first order (the dashpot's jump at contact onset)
+    # collision: errors fall with Δt at first order (the dashpot's jump at contact onset), for
+    # both schemes; measured over the quick ladder's two steps (8x apart): 1.12 velocity
+    # Verlet, 0.86 implicit dashpot. The band tells first order from second (the schemes'
+    # order on a smooth force, test_integrators) and from half.
     for integ in ("velocity-verlet", "implicit-dashpot"):
         c = sorted([r for r in ok if r["scene"] == "collision" and r["integrator"] == integ
                     and r["dtype"] == "float64"], key=lambda r: r["dt"])
         order = math.log(c[1]["position_error"] / c[0]["position_error"]) / math.log(c[1]["dt"] / c[0]["dt"])
-        assert 0.8 < order < 2.2, (integ, order)
+        assert 0.7 < order < 1.4, (integ, order)
         assert c[0]["pressure_error"] < c[1]["pressure_error"] < 0.1
     # column: the finest Δt is near diffrax's solution, and closer than the coarsest
     col = sorted([r for r in ok if r["scene"] == "column" and r["dtype"] == "float64"], key=lambda r: r["dt"])

@@ -55,7 +55,7 @@ _PARTICLE = {"position": ("vec2", -INF, INF, None), "velocity": ("vec2", -INF, I
              "layer": ("int", 0, 1 << 30, 0)}
 _NEIGHBORS = {"strategy": ("str", neighbors.STRATEGIES, None, "auto"),
               "skin": ("num", 0.0, INF, 1e-3), "capacity_multiplier": ("num", 1.0, 10.0, 1.5)}
-_OUTPUT = {"every": ("num", 0.0, INF, None), "particles": ("bool", None, None, True),
+_OUTPUT = {"every": ("num", 0.0, INF, None), "particles": ("bool", None, None, True), "contacts": ("bool", None, None, False),
            "chunk_steps": ("int", 1, 10**9, 4000), "checkpoint": ("path", None, None, None)}
 _BLOCK = {"lower": ("vec2", -INF, INF, None), "upper": ("vec2", -INF, INF, None),
           "radius": ("any", None, None, None), "fraction": ("any", None, None, None),
@@ -573,7 +573,7 @@ def _discharge_setup(cfg: dict, scene, params, state, gate: int, rep: dict):
 
 def _run_options(cfg: dict) -> dict:
     """The ``runner.run`` keywords a scene file's ``[output]`` sets."""
-    return {k: cfg["output"][k] for k in ("chunk_steps", "particles", "checkpoint")}
+    return {k: cfg["output"][k] for k in ("chunk_steps", "particles", "contacts", "checkpoint")}
 
 
 BUNDLED = Path(__file__).parents[1] / "scenes"

@@ -173,11 +173,9 @@ def wall_contacts(scene: Scene, params: Params, st: State):
     return delta, touch
 
 
-def pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
-    """Particle–particle contacts over the slots [N, K] (component-wise arrays).
-
-    Returns (force N, torque N·m, tangential springs [N, K] m, δ/R, damping terms): the pair
-    half of ``DEMDynamics.force``, public so that benchmarks can time it alone."""
+def _pair_kinematics(params: Params, st: State, q, u):
+    """Normal, overlap, contact mask, normal and tangential relative speeds and the normal
+    dashpot η of every slot [N, K], from positions q and velocities u ([N, 3] each)."""
     x, y, vx, vy, w = q[:, 0], q[:, 1], u[:, 0], u[:, 1], u[:, 2]
     R, m = st.radius, st.mass
     xj, yj, vxj, vyj, wj, Rj, mj = _gather(
@@ -187,9 +185,44 @@ def pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit:
     vn = dvx * nx + dvy * ny
     vt = dvy * nx - dvx * ny - (R[:, None] * w[:, None] + Rj * wj)
     m_eff = m[:, None] * mj / (m[:, None] + mj)
-    eta = params.pp.eta_n(m_eff)
+    return nx, ny, delta, touch, vn, vt, params.pp.eta_n(m_eff)
+
+
+def pair_contacts(scene: Scene, params: Params, st: State, capacity: int) -> dict:
+    """The particle–particle contacts of ``st``, each pair once, for drawing force chains:
+    ``contacts/pair`` [capacity, 2] (i, j), ``contacts/normal_force`` and
+    ``contacts/tangential_force`` [capacity] (N), ``contacts/count`` (the touching pairs;
+    more than ``capacity`` means the list is cut short). Unused rows are the pair (0, 0)
+    with zero force.
+
+    The forces are the contact law's at the state, as the next step applies them:
+    F_n = k_n δ − η_n v_n (spring and dashpot, capped at zero with ``limit_damping``) and
+    F_t from the tangential law and the contact's spring (``_apply_law``, the force's own
+    code). A pair sits in both discs' slot lists; the row of i < j is kept.
+    """
+    nx, ny, delta, touch, vn, vt, eta = _pair_kinematics(params, st, st.integ.q, st.integ.u)
+    _, _, fn, ft, _, _ = _apply_law(scene, params.pp, delta, vn, vt, eta, st.hist_pp, touch, nx, ny,
+                                    st.radius, False)
+    n, k = st.nbr_idx.shape
+    once = touch & (st.nbr_idx > jnp.arange(n, dtype=st.nbr_idx.dtype)[:, None])
+    count = jnp.sum(once.astype(jnp.int32))
+    (slot,) = jnp.nonzero(once.ravel(), size=capacity, fill_value=0)
+    used = jnp.arange(capacity) < count
+    i = jnp.where(used, slot // k, 0).astype(jnp.int32)
+    j = jnp.where(used, st.nbr_idx.ravel()[slot], 0).astype(jnp.int32)
+    return {"contacts/pair": jnp.stack([i, j], 1), "contacts/count": count,
+            "contacts/normal_force": jnp.where(used, fn.ravel()[slot], 0.0),
+            "contacts/tangential_force": jnp.where(used, ft.ravel()[slot], 0.0)}
+
+
+def pair_terms(scene: Scene, params: Params, st: State, q, u, hist_pp, implicit: bool):
+    """Particle–particle contacts over the slots [N, K] (component-wise arrays).
+
+    Returns (force N, torque N·m, tangential springs [N, K] m, δ/R, damping terms): the pair
+    half of ``DEMDynamics.force``, public so that benchmarks can time it alone."""
+    nx, ny, delta, touch, vn, vt, eta = _pair_kinematics(params, st, q, u)
     F, tau, fn, ft, xi, ratio = _apply_law(scene, params.pp, delta, vn, vt, eta, hist_pp, touch,
-                                           nx, ny, R, implicit)
+                                           nx, ny, st.radius, implicit)
     # (each pair sits in both discs' lists, so δ/R_i over i's slots covers δ/min(R_i, R_j))
     damp = (nx, ny, jnp.where(touch, eta, 0.0))
     return F, tau, xi, ratio, damp

@@ -112,11 +112,21 @@ def particle_record(st: State) -> dict:
             "particles/layer": st.layer, "particles/active": st.active}
 
 
-def sample_record(scene: Scene, params: Params, st: State, particles: bool = True) -> dict:
+def contact_capacity(scene: Scene) -> int:
+    """Rows of a sample's contact list (``engine.pair_contacts``): 3 N, the pairs of a 2D
+    packing whose discs touch six others each on average (a jammed one touches about four)."""
+    return 3 * scene.n
+
+
+def sample_record(scene: Scene, params: Params, st: State, particles: bool = True, contacts: int = 0) -> dict:
+    """The datasets of one sample; ``contacts`` > 0: also the particle–particle contacts, a
+    list of that many rows (``engine.pair_contacts``)."""
     rec = {"time": st.time, "counts/active": jnp.sum(st.active.astype(jnp.int32)),
            "counts/step": st.step, "counts/rebuilds": st.n_rebuilds}
     if particles:
         rec.update(particle_record(st))
+    if contacts and scene.n > 1 and st.nbr_idx.shape[1] > 0:
+        rec.update(engine.pair_contacts(scene, params, st, contacts))
     if scene.n_walls:
         mean = st.sensor_acc / jnp.maximum(st.sensor_steps, 1).astype(st.sensor_acc.dtype)
         rec.update({"walls/normal_force": mean[:, 0], "walls/tangential_force": mean[:, 1],
@@ -153,14 +163,14 @@ def even_chunks(n_samples: int, per_chunk: int) -> int:
 
 
 @functools.lru_cache(maxsize=64)
-def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True):
+def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True, contacts: int = 0):
     """jit(params, state) -> (state, samples) for ``n_samples`` samples of ``steps_per_sample``."""
     step = engine.make_step(scene)[3]
 
     def one_sample(params, st):
         st = sensors.cleared(st)
         st = jax.lax.fori_loop(0, steps_per_sample, lambda i, s: step(params, s), st)
-        return st, sample_record(scene, params, st, particles)
+        return st, sample_record(scene, params, st, particles, contacts)
 
     def chunk(params, st):
         return jax.lax.scan(lambda s, _: one_sample(params, s), st, None, length=n_samples)
@@ -563,6 +573,7 @@ def run(
     progress: bool = True,
     guard: bool = True,
     particles: bool = True,
+    contacts: bool = False,
     keep_samples: bool = True,
     scene_json: str | None = None,
     until=None,
@@ -579,11 +590,14 @@ def run(
     (``RunResult.stopped``), e.g. a settled bed or an arch over the outlet. With
     ``record_start`` the start state is the first sample (its wall forces: those the state
     carries from its last interval). ``prefix``: during a fill, run each chunk on the
-    slots it can reach (``prefix_slots``; the same trajectory, less work).
+    slots it can reach (``prefix_slots``; the same trajectory, less work). ``contacts``: each
+    sample also lists the particle–particle contacts and their forces (``contacts/...``, up
+    to ``contact_capacity`` pairs), for force chains; a warning says when a sample had more.
     """
     rep = guard_report(scene, params, state)
     if guard:
         stability.check(rep)
+    n_contacts = contact_capacity(scene) if contacts else 0
     # every run starts here: say when the dtype cannot resolve the contacts (float32)
     rep["precision"] = stability.warn_if_imprecise(scene.dtype, *precision_inputs(scene, params, state),
                                                    stacklevel=3)
@@ -629,8 +643,8 @@ def run(
     steps_done = 0
     done = 0
     if record_start and not resume:
-        rec0 = jax.jit(functools.partial(sample_record, scene), static_argnames="particles")(
-            params, state, particles=particles)
+        rec0 = jax.jit(functools.partial(sample_record, scene), static_argnames=("particles", "contacts"))(
+            params, state, particles=particles, contacts=n_contacts)
         rec0 = add_stresses({k: np.asarray(v)[None] for k, v in rec0.items()}, static, scene.thickness)
         if writer is not None:
             writer.append(rec0)
@@ -646,10 +660,10 @@ def run(
                 p = prefix_slots(scene, params, start, ns * sps) if prefix else None
                 t0 = _time.perf_counter()
                 if p is None:
-                    new, rec = chunk_function(scene, sps, ns, particles)(params, start)
+                    new, rec = chunk_function(scene, sps, ns, particles, n_contacts)(params, start)
                 else:  # a fill: only the first p slots can be active in this chunk
-                    new, rec = chunk_on_prefix(lambda sc, st: chunk_function(sc, sps, ns, particles)(params, st),
-                                               scene, start, p)
+                    new, rec = chunk_on_prefix(
+                        lambda sc, st: chunk_function(sc, sps, ns, particles, n_contacts)(params, st), scene, start, p)
                 jax.block_until_ready(new)
                 t_wall += _time.perf_counter() - t0
                 # An overflow drops contacts, which can itself make the chunk fail: grow and
@@ -673,6 +687,9 @@ def run(
                     continue
                 break
             rec = add_stresses({k: np.asarray(v) for k, v in rec.items()}, static, scene.thickness)
+            if n_contacts and log and "contacts/count" in rec and rec["contacts/count"].max() > n_contacts:
+                log(f"warning: a sample had {int(rec['contacts/count'].max())} contacts; its contact list "
+                    f"holds the first {n_contacts}")
             if p is not None:
                 rec = pad_record(rec, start, p, False)
             if int(new.fail_code) != 0:
