@@ -154,7 +154,8 @@ def cmd_run(args) -> int:
     ck = args.checkpoint or opts.get("checkpoint") or str(out.with_suffix(".checkpoint.npz"))
     _run_files(out, ck, args.resume, args.overwrite)
     try:
-        res = s.run(out=out, checkpoint=ck, resume=args.resume, progress=not (args.no_progress or args.quiet))
+        res = s.run(out=out, checkpoint=ck, resume=args.resume, progress=not (args.no_progress or args.quiet),
+                    **({"log": None} if args.quiet else {}))
     except (SimulationUnstable, InletBlocked) as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
