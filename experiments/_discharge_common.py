@@ -9,10 +9,8 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from silojax import sweep  # noqa: E402
-from silojax.silo import bed, presets
+from silojax.silo import presets
 
 # A 0.1 m wide silo with 150 discs of the Table 4.1 mix: every quick case (any angle, outlet
 # or mode) is one compiled scene, since those are traced numbers.
@@ -110,27 +108,3 @@ def run_cases(outdir: Path, args, geometry: dict, cases, until=None, **kw) -> li
 def run_info(path: Path) -> dict:
     p = path.with_suffix(".run.json")
     return json.loads(p.read_text()) if p.exists() else {}
-
-
-def v_depth(d: dict, fraction: float = 0.3, band: float = bed.BAND):
-    """How V-shaped the bands' interfaces are when ``fraction`` of the mass has left: for the
-    band that started at mid-height of the bed, the mean height of its discs near the walls
-    (outer 20 % of the width) less that of its discs near the centre line (middle 20 %), m.
-    Returns (depth, time) or (nan, nan) if the run never got there."""
-    m = d["outlet/removed_mass"]
-    m0 = m[0] + d["outlet/mass_in_silo"][0]
-    k = np.flatnonzero(m >= fraction * m0)
-    if not len(k):
-        return float("nan"), float("nan")
-    i = int(k[0])
-    W = d["scene"]["silo"]["width"]
-    act0 = d["particles/active"][0]
-    b0 = np.floor(d["particles/position"][0][:, 1] / band).astype(int)
-    mid = int(np.median(b0[act0]))
-    act = d["particles/active"][i] & act0 & (b0 == mid)
-    x, y = d["particles/position"][i][act].T
-    off = np.abs(x - W / 2)
-    wall, centre = off > 0.3 * W, off < 0.1 * W
-    if wall.sum() < 2 or centre.sum() < 2:
-        return float("nan"), float(d["time"][i])
-    return float(y[wall].mean() - y[centre].mean()), float(d["time"][i])

@@ -53,7 +53,7 @@ def analyse(outdir: Path, at: float) -> dict:
         plot.plot_discharge(d, figs, f.stem)
         sr = flow.steady_rate_or_none(d)
         arch = flow.arch_report(d)
-        depth, t_depth = C.v_depth(d, at)
+        depth, t_depth = flow.v_depth(d, at)
         c = dict(key, file=f.name, t_end=float(d["time"][-1]), removed=int(d["outlet/removed"][-1]),
                  in_silo=int(d["counts/active"][-1]), steady_rate=sr, v_depth_m=depth, v_depth_time_s=t_depth,
                  arched=arch["arched"], t_arch_s=arch["t_arch"], arch_discs=len(arch["chain"]) if arch["arched"] else 0,

@@ -34,7 +34,7 @@ def test_a_stack_at_rest_carries_the_weight_above_each_contact(tmp_path):
                                                        d["contacts/tangential_force"][-1], range(3 * n))
             if k < d["contacts/count"][-1]}
     assert sorted(last) == [(0, 1), (1, 2), (2, 3)]  # i < j, each pair once
-    for (i, j), (fn, ft) in last.items():
+    for (_i, j), (fn, ft) in last.items():
         assert fn == pytest.approx((n - j) * m * G, rel=1e-6) and ft == 0.0
     unused = np.arange(3 * n) >= d["contacts/count"][-1]
     assert np.all(d["contacts/pair"][-1][unused] == 0) and np.all(d["contacts/normal_force"][-1][unused] == 0)

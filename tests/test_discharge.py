@@ -189,3 +189,20 @@ def test_cli_knows_the_discharge_preset(capsys, tmp, monkeypatch):
     assert "takes no --rate" in capsys.readouterr().err
     assert cli.main(["info", "thesis-discharge", "--mode", "sideways", "-n", "500"]) == 2
     assert "mode = 'sideways'" in capsys.readouterr().err
+
+
+def test_v_depth_of_a_band_that_sags_in_the_middle():
+    """``flow.v_depth``: the band that started at mid-height, once 30 % of the mass has left,
+    its discs near the walls 2 cm above those near the centre line (a V), gives 0.02 m at
+    that sample's time; before that fraction has left, nothing."""
+    W, band = 0.1, 0.05
+    x = np.array([0.005, 0.015, 0.095, 0.085, 0.045, 0.055, 0.05, 0.03])
+    y0 = np.array([0.07, 0.08, 0.07, 0.08, 0.07, 0.08, 0.02, 0.12])  # six in band 1 (the median one)
+    y1 = y0 - np.array([0.01, 0.01, 0.01, 0.01, 0.03, 0.03, 0.0, 0.0])
+    d = {"scene": {"silo": {"width": W}}, "time": np.array([0.0, 0.5, 1.0]),
+         "particles/active": np.ones((3, 8), bool), "particles/position": np.stack([np.stack([x, y], 1)
+                                                                                   for y in (y0, y0, y1)]),
+         "outlet/removed_mass": np.array([0.0, 0.1, 0.4]), "outlet/mass_in_silo": np.array([1.0, 0.9, 0.6])}
+    depth, t = flow.v_depth(d, 0.3, band)
+    assert depth == pytest.approx(0.02) and t == 1.0
+    assert np.isnan(flow.v_depth(d, 0.5, band)[0])

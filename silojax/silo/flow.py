@@ -284,3 +284,30 @@ def bulk_density(d: dict, sample: int = 0, density: float | None = None) -> floa
     inside = p[:, 1] <= top
     area = 0.5 * (W + D) * min(top, h) + W * max(top - h, 0.0)
     return float(rho * np.sum(np.pi * r[inside] ** 2) / area)
+
+
+def v_depth(d: dict, fraction: float = 0.3, band: float | None = None):
+    """How V-shaped the bands' interfaces are when ``fraction`` of the mass has left: for the
+    band that started at mid-height of the bed, the mean height of its discs near the walls
+    (outer 20 % of the width) less that of its discs near the centre line (middle 20 %), m.
+    Returns (depth, time) or (nan, nan) if the run never got there. ``band``: the colour
+    bands' height, m (default ``bed.BAND``, the discharge bed's)."""
+    if band is None:
+        from silojax.silo.bed import BAND as band
+    m = d["outlet/removed_mass"]
+    m0 = m[0] + d["outlet/mass_in_silo"][0]
+    k = np.flatnonzero(m >= fraction * m0)
+    if not len(k):
+        return float("nan"), float("nan")
+    i = int(k[0])
+    W = d["scene"]["silo"]["width"]
+    act0 = d["particles/active"][0]
+    b0 = np.floor(d["particles/position"][0][:, 1] / band).astype(int)
+    mid = int(np.median(b0[act0]))
+    act = d["particles/active"][i] & act0 & (b0 == mid)
+    x, y = d["particles/position"][i][act].T
+    off = np.abs(x - W / 2)
+    wall, centre = off > 0.3 * W, off < 0.1 * W
+    if wall.sum() < 2 or centre.sum() < 2:
+        return float("nan"), float(d["time"][i])
+    return float(y[wall].mean() - y[centre].mean()), float(d["time"][i])
