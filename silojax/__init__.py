@@ -35,19 +35,32 @@ def default_compile_cache():
     """Where the command line keeps its persistent XLA compilation cache, or None for none.
 
     ``SILOJAX_COMPILE_CACHE`` names the folder (``0``, ``off`` or empty: no cache); without
-    it, ``$XDG_CACHE_HOME/silojax/xla`` (``~/.cache/silojax/xla``). None as well when
-    ``JAX_COMPILATION_CACHE_DIR`` is set, since JAX then uses that folder itself.
+    it, ``$XDG_CACHE_HOME/silojax/xla`` (``~/.cache/silojax/xla``; a relative
+    ``XDG_CACHE_HOME`` is ignored, as the XDG rules say). None as well when
+    ``JAX_COMPILATION_CACHE_DIR`` is set (JAX then uses that folder itself), and when the
+    folder cannot be made or written (a read-only home): a run then compiles as without a
+    cache, with no warning per compile. The folder is not pruned: it grows by a few MB per
+    distinct scene; delete it, or turn it off, to reclaim the space.
     """
     import os
     from pathlib import Path
 
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
         return None
     v = os.environ.get("SILOJAX_COMPILE_CACHE")
-    if v is not None:
-        return None if v.strip().lower() in ("", "0", "off", "no", "false") else Path(v).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "silojax" / "xla"
+    try:
+        if v is not None:
+            if v.strip().lower() in ("", "0", "off", "no", "false"):
+                return None
+            path = Path(v).expanduser()
+        else:
+            xdg = os.environ.get("XDG_CACHE_HOME", "")
+            base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".cache"
+            path = base / "silojax" / "xla"
+        path.mkdir(parents=True, exist_ok=True)
+    except (OSError, RuntimeError):  # no home directory, a ~user that does not exist, no permission
+        return None
+    return path if os.access(path, os.W_OK) else None
 
 
 def configure(*, x64: bool = True, async_dispatch: bool | None = False, cpu_devices: int | None = None,

@@ -329,6 +329,8 @@ def cmd_sweep(args) -> int:
                           progress=not (args.no_progress or args.quiet), log=say)
     if K == 1 and not args.resume and out.exists():
         shutil.rmtree(out)  # --overwrite (checked above)
+    if setups[0].options.get("contacts"):
+        say("note: a sweep writes no contact lists ([output] contacts); run a case alone with silojax run for them")
     r = setups[mine[0]].report
     say(f"{len(mine)} cases of {b.scene.n} particles in one batch" + (f" ({len(values)} in the sweep)" if K > 1 else "")
         + f"; dt = {r['dt']:.4g} s (stable up to {r['dt_stable']:.4g} s for case {b.names[0]}; every case is checked)")

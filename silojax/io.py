@@ -138,9 +138,16 @@ class ResultWriter:
         return sum(s[0] for s in self.shapes.get("time", []))
 
     def _write_chunk(self, samples: dict):
+        arrays = {k: np.asarray(v) for k, v in samples.items()}
+        if self.shapes and set(arrays) != set(self.shapes):
+            new, gone = sorted(set(arrays) - set(self.shapes)), sorted(set(self.shapes) - set(arrays))
+            raise ResultsError(
+                f"{self.path}: this run writes other datasets than the samples already there "
+                f"({'new: ' + ', '.join(new) if new else ''}{'; ' if new and gone else ''}"
+                f"{'missing: ' + ', '.join(gone) if gone else ''}); was [output] particles or contacts "
+                "changed since the run began? Resume with the same output settings, or start again with --overwrite")
         c = self.dir / f"chunk_{len(self.chunks):05d}.h5"
         tmp, f = _atomic_h5(c)
-        arrays = {k: np.asarray(v) for k, v in samples.items()}
         with f:
             for k, v in arrays.items():
                 f.create_dataset(k, data=v)
@@ -227,7 +234,7 @@ def _series(f) -> dict:
     return out
 
 
-SERIES_GROUPS = ("particles", "energy", "counts", "inlet", "bed", "outlet")  # per-sample groups
+SERIES_GROUPS = ("particles", "energy", "counts", "inlet", "bed", "outlet", "contacts")  # per-sample groups
 SERIES_WALL_KEYS = ("normal_force", "tangential_force", "force", "pressure", "shear_stress")
 
 
@@ -369,7 +376,7 @@ def load_checkpoint(path):
 
 
 class ResultsError(ValueError):
-    """A path that is not a silojax results file."""
+    """A path that is not a silojax results file, or results a run cannot continue."""
 
 
 def check_results(path) -> Path:

@@ -479,7 +479,7 @@ def plot_results(path, outdir=None) -> list[Path]:
         written += plot_discharge(d, outdir, stem)
     elif _is_silo(d) and "walls/pressure" in d and len(t):
         written += plot_fill(d, outdir, stem)
-    if "contacts/pair" in d and "particles/position" in d and len(t):
+    if "contacts/pair" in d and "particles/position" in d and len(t) and d["particles/active"][-1].any():
         i = len(t) - 1
         act = d["particles/active"][i].astype(bool)
         x, r = d["particles/position"][i][act], d["particles/radius"][i][act]

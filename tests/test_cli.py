@@ -3,7 +3,6 @@ overwrite guard, --resume, Ctrl-C, --version/--quiet, bundled names, CSV message
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -236,7 +235,14 @@ def test_the_command_line_keeps_compiles_for_the_next_run(tmp_path, monkeypatch)
     for off in ("0", "off", ""):
         monkeypatch.setenv("SILOJAX_COMPILE_CACHE", off)
         assert silojax.default_compile_cache() is None
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
     monkeypatch.setenv("SILOJAX_COMPILE_CACHE", "~/x")
-    assert silojax.default_compile_cache() == Path("~/x").expanduser()
+    assert silojax.default_compile_cache() == tmp_path / "home" / "x"
+    monkeypatch.delenv("SILOJAX_COMPILE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/cache")  # ignored: ~/.cache
+    assert silojax.default_compile_cache() == tmp_path / "home" / ".cache" / "silojax" / "xla"
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("SILOJAX_COMPILE_CACHE", str(tmp_path / "file" / "xla"))  # cannot be made: no cache
+    assert silojax.default_compile_cache() is None
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "users"))
     assert silojax.default_compile_cache() is None

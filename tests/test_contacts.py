@@ -95,3 +95,36 @@ def test_a_scene_file_asks_for_contacts_in_its_output_table(tmp_path):
     hit = d["contacts/count"] > 0
     assert hit.any() and not hit[0]
     assert np.all(d["contacts/pair"][hit][:, 0] == [0, 1]) and np.all(d["contacts/normal_force"][hit][:, 0] > 0)
+
+
+def test_a_resumed_run_keeps_its_contacts_and_refuses_other_outputs(tmp_path):
+    """A run with contacts, finished and then continued with ``resume`` (what ``--resume``
+    does after Ctrl-C), has a contact list for every sample; continuing it without contacts
+    is refused with a sentence (exit 2 at the CLI), not a half-written file."""
+    law = materials.make_law(2e4, model="frictionless", restitution=0.2)
+    pos = np.array([[0.0, R], [0.0, 3 * R + 1e-4]])
+    scene, params, st = build(pos, R, density=RHO, pp=law, pw=law, walls=[((-0.05, 0.0), (0.05, 0.0))],
+                              gravity=(0.0, -G), dt=2e-5, thickness=7.5e-3)
+    out, ck = tmp_path / "r.h5", tmp_path / "r.checkpoint.npz"
+    kw = dict(sample_every=0.02, out=out, checkpoint=ck, progress=False, log=None)
+    runner.run(scene, params, st, 0.06, contacts=True, **kw)
+    runner.run(scene, params, st, 0.12, contacts=True, resume=True, **kw)
+    d = io.read_results(out)
+    assert len(d["time"]) == 6 and d["contacts/pair"].shape == (6, 6, 2) and d["contacts/count"].shape == (6,)
+    assert d["contacts/count"][-1] == 1 and d["contacts/normal_force"][-1][0] == pytest.approx(m_g(), rel=1e-3)
+    with pytest.raises(io.ResultsError, match="contacts/pair"):
+        runner.run(scene, params, st, 0.18, contacts=False, resume=True, **kw)
+
+
+def m_g():
+    return RHO * np.pi * R**2 * 7.5e-3 * G
+
+
+def test_contacts_without_particles_are_refused(tmp_path):
+    from test_scenefile import BASE
+
+    from silojax.config.scenefile import SceneError, load_scene
+
+    (tmp_path / "s.toml").write_text(BASE.replace("every = 0.002", "every = 0.002\ncontacts = true\nparticles = false"))
+    with pytest.raises(SceneError, match="output.contacts = true with output.particles = false"):
+        load_scene(tmp_path / "s.toml")

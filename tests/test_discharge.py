@@ -11,6 +11,7 @@ import pytest
 from silojax import io
 from silojax.dem import discharge
 from silojax.silo import bed, flow, presets
+from silojax.silo import geometry as silo
 
 SMALL = dict(width=0.1, height=0.3, n=150, variant="fast", radii=(0.003,), fractions=(1.0,),
              sample_every=0.05, settle_time=1.0, arch_window=0.3)
@@ -115,7 +116,7 @@ def test_bed_is_cached_and_banded(runs):
     st = again.make_bed(progress=False, log=None)  # from the cache: no settling
     np.testing.assert_array_equal(np.asarray(st.position), d["particles/position"][0])
     layer, y = d["particles/layer"][0], d["particles/position"][0][:, 1]
-    np.testing.assert_array_equal(layer, np.floor(y / bed.BAND).astype(int) % 2)
+    np.testing.assert_array_equal(layer, np.floor(y / silo.BAND).astype(int) % 2)
     assert s.bed_report["settled"] and s.bed_report["rms_speed"] < bed.V_SETTLE
 
 

@@ -57,3 +57,32 @@ def test_the_dem_step_imports_no_air_model_parser_or_plotting():
             "'silojax.silo', 'matplotlib', 'gmsh'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", out
+
+
+def graph_lines() -> list[str]:
+    """Each module's line of the import graph: its layer, its name, the silojax modules it imports."""
+    mods = {}
+    for f in sorted(ROOT.rglob("*.py")):
+        if f.name == "__init__.py":
+            continue
+        name = ".".join(f.relative_to(ROOT.parent).with_suffix("").parts)
+        deps = set()
+        for _, m in imports(f):
+            parts = m.split(".")
+            for k in range(len(parts), 1, -1):  # the module a name belongs to
+                p = ".".join(parts[:k])
+                if (ROOT.parent / (p.replace(".", "/") + ".py")).exists():
+                    deps |= {p} - {name}
+                    break
+        mods[name] = sorted(deps)
+    short = lambda x: x.removeprefix("silojax.")  # noqa: E731
+    order = sorted(mods, key=lambda m: (LAYERS.index(layer_of(m)), m))
+    return [f"{layer_of(m):7s} {short(m):22s} <- " + ", ".join(map(short, mods[m])) for m in order]
+
+
+def test_the_documented_import_graph_is_the_code_s():
+    """docs/architecture.md draws the graph these imports make (regenerate it with
+    ``graph_lines()`` when a module's imports change)."""
+    doc = (ROOT.parent / "docs" / "architecture.md").read_text()
+    block = doc.split("## The import graph")[1].split("```")[1].strip().splitlines()
+    assert [ln.rstrip() for ln in block] == [ln.rstrip() for ln in graph_lines()]

@@ -16,6 +16,7 @@ import numpy as np
 from silojax.dem import integrate, materials, neighbors
 from silojax.dem.model import distinct_masses
 from silojax.dem.setup import Setup
+from silojax.silo import geometry as silo_geometry
 
 
 class SceneError(ValueError):
@@ -75,7 +76,7 @@ _INLET = {"rate": ("num0", 0.0, INF, None), "lower": ("vec2", -INF, INF, None),
           "interval": ("num", 0.0, INF, 1e-4), "tries": ("int", 1, 1000, 8)}
 _OUTLET = {"mode": ("str", ("varied", "constant"), None, "varied"),
            "depth": ("num", 0.0, INF, None), "reentry_height": ("num", 0.0, INF, 0.05),
-           "settle": ("num0", 0.0, INF, 3.0), "bands": ("num0", 0.0, INF, 0.05),
+           "settle": ("num0", 0.0, INF, 3.0), "bands": ("num0", 0.0, INF, silo_geometry.BAND),
            "arch_window": ("num0", 0.0, INF, 1.0), "interval": ("num", 0.0, INF, 1e-4),
            "tries": ("int", 1, 1000, 4), "bed_cache": ("path", None, None, "results/beds")}
 _AIR = {"inflow": ("num", 0.0, INF, 0.1092), "density": ("num", 0.0, INF, 1.184),
@@ -267,7 +268,7 @@ def read_particles_file(path: Path) -> list[dict]:
 
 
 def silo_walls_config(c: dict) -> dict:
-    """``[silo]``: the walls of the thesis's silo (``silojax.silo``), appended to ``[[walls]]``."""
+    """``[silo]``: the walls of the thesis's silo (``silojax.silo.geometry.silo_walls``), appended to ``[[walls]]``."""
     from silojax.silo import geometry as silo
 
     if c["angle"] is None:
@@ -349,6 +350,9 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
     if cfg["output"]["every"] > t_end:
         raise SceneError(f"output.every = {cfg['output']['every']} is longer than scene.t_end = {t_end}; "
                          f"allowed (0, {t_end}]")
+    if cfg["output"]["contacts"] and not cfg["output"]["particles"]:
+        raise SceneError("output.contacts = true with output.particles = false: a contact is a line between "
+                         "two particles' positions, so it needs particles = true")
     return cfg
 
 

@@ -8,8 +8,8 @@ polygons of straight edges (the midpoints lie on the chords, not on the circle),
 elements keep affine maps; the circle's area is missed by ≈ (π/n)²/3 with n segments.
 
 ``silo`` is the thesis's domain: width W, height H above the outlet, hopper at the bottom
-angle α from the horizontal ending at the open outlet of width D (``silojax.silo``'s
-geometry), the inlet along the top. ``channel`` is a rectangle with holes (the benchmarks).
+angle α from the horizontal ending at the open outlet of width D (``silojax.silo.geometry``),
+the inlet along the top. ``channel`` is a rectangle with holes (the benchmarks).
 """
 from __future__ import annotations
 
@@ -202,7 +202,7 @@ def _check_holes(outline, holes):
 
 
 def silo_outline(width=0.4, height=1.2, alpha_deg=45.0, outlet=0.06):
-    """Counter-clockwise polygon of the silo and its edge tags (``silojax.silo`` geometry)."""
+    """Counter-clockwise polygon of the silo and its edge tags (``silojax.silo.geometry``)."""
     from silojax.silo import geometry as silo_geom
 
     silo_geom.check_geometry(width, height, alpha_deg, outlet)

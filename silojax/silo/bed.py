@@ -34,7 +34,6 @@ from silojax.core.geometry import wall_distance
 from silojax.silo import geometry as silo
 
 LATTICE_GAP = 1.03  # lattice pitch / largest diameter
-BAND = 0.05  # m, height of one colour band (about 7 diameters)
 V_SETTLE = 5e-3  # m/s, rms speed of a settled bed
 
 
@@ -65,7 +64,7 @@ def lattice_in_silo(radius, width, height, angle, outlet, wall_a, wall_b, top=No
     return p[order[:n]]
 
 
-def colour_bands(position, active, band: float = BAND):
+def colour_bands(position, active, band: float = silo.BAND):
     """Alternating colours 0/1 in horizontal bands of ``band`` m from y = 0 (thesis: grey, green)."""
     y = np.asarray(position)[:, 1]
     return np.where(np.asarray(active), np.floor(y / band).astype(np.int32) % 2, 0).astype(np.int32)

@@ -286,14 +286,12 @@ def bulk_density(d: dict, sample: int = 0, density: float | None = None) -> floa
     return float(rho * np.sum(np.pi * r[inside] ** 2) / area)
 
 
-def v_depth(d: dict, fraction: float = 0.3, band: float | None = None):
+def v_depth(d: dict, fraction: float = 0.3, band: float = silo.BAND):
     """How V-shaped the bands' interfaces are when ``fraction`` of the mass has left: for the
     band that started at mid-height of the bed, the mean height of its discs near the walls
     (outer 20 % of the width) less that of its discs near the centre line (middle 20 %), m.
     Returns (depth, time) or (nan, nan) if the run never got there. ``band``: the colour
-    bands' height, m (default ``bed.BAND``, the discharge bed's)."""
-    if band is None:
-        from silojax.silo.bed import BAND as band
+    bands' height, m (the discharge bed's by default)."""
     m = d["outlet/removed_mass"]
     m0 = m[0] + d["outlet/mass_in_silo"][0]
     k = np.flatnonzero(m >= fraction * m0)

@@ -25,6 +25,7 @@ import warnings
 import jax.numpy as jnp
 
 WALL_NAMES = ("left vertical", "left hopper", "gate", "right hopper", "right vertical")
+BAND = 0.05  # m, height of one colour band of a discharge's bed (about 7 diameters; thesis: grey, green)
 
 
 class GeometryError(ValueError):

@@ -318,7 +318,7 @@ def silo_discharge(
     dtype: str = "float64",
     seed: int = 0,
     skin: float = 1.5e-3,
-    band: float = 0.05,
+    band: float = silo.BAND,
     reentry_height: float = 0.05,
     outlet_interval: float = 1e-4,
     outlet_tries: int = 4,

@@ -25,7 +25,7 @@ def _cd_walls(d: dict):
 
 
 def wall_names(d: dict) -> list[str]:
-    """The names of a results file's walls ("" where unnamed; ``silojax.silo``'s names for a
+    """The names of a results file's walls ("" where unnamed; ``silojax.silo.geometry.WALL_NAMES`` for a
     five-wall silo file without names)."""
     have = [w.get("name", "") for w in d["scene"].get("walls", [])]
     if not any(have) and len(d.get("walls/bins", ())) == 5:
@@ -36,7 +36,7 @@ def wall_names(d: dict) -> list[str]:
 
 
 def walls_named(d: dict, names) -> list[int]:
-    """Indices of the walls called ``names`` in a results file (``silojax.silo`` order for a
+    """Indices of the walls called ``names`` in a results file (``silojax.silo.geometry.WALL_NAMES`` order for a
     five-wall silo file without names); ValueError naming what is there otherwise."""
     have = wall_names(d)
     missing = [n for n in names if n not in have]
