@@ -947,6 +947,7 @@ def scene_factory(raw0: dict, base: Path = Path("."), every: float | None = None
     the particle blocks' and inlet's seeds shifted by ``seed_offset``, Δt and the output
     interval ``every`` set where given."""
     from silojax.config import scenefile
+    from silojax.config.build import build
 
     def make(seed, dt):
         if seed and not raw0.get("particle_blocks") and "inlet" not in raw0:
@@ -965,7 +966,7 @@ def scene_factory(raw0: dict, base: Path = Path("."), every: float | None = None
         if dt is not None:
             raw["scene"]["dt"] = dt
         try:
-            return scenefile.setup(scenefile.parse(raw, base=base))
+            return build(raw, base=base)
         except scenefile.SceneError as e:
             raise CalibrationError(f"{source}: {e}") from None
     return make
@@ -1001,7 +1002,8 @@ def setup_factory(c: dict, base: Path):
 def preset_factory(name: str, opts: dict, every: float | None = None):
     """make_setup(seed_offset, dt) for a preset; a discharge starts from its settled bed
     (made once with the preset's own parameters, cached as ``silojax run`` caches it)."""
-    from silojax.silo import presets
+    from silojax.config.build import build
+    from silojax.config.scenefile import SceneError
 
     def make(seed, dt):
         kw = dict(opts)
@@ -1011,10 +1013,10 @@ def preset_factory(name: str, opts: dict, every: float | None = None):
         if dt is not None:
             kw["dt"] = dt
         try:
-            s = presets.PRESETS[name]["build"](**kw)
+            s = build(name, kw)
             return dataclasses.replace(s, state=s.make_bed(progress=False, log=None))
-        except (TypeError, ValueError) as e:
-            raise CalibrationError(f"preset {name}: {e}") from None
+        except (SceneError, ValueError) as e:
+            raise CalibrationError(str(e) if str(e).startswith("preset ") else f"preset {name}: {e}") from None
     return make
 
 

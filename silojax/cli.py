@@ -31,38 +31,33 @@ def _check_preset_options(name, given: dict, args) -> None:
 
 def _scene_path(name) -> Path:
     """A scene file's path, or the bundled scene called ``name``; SceneError naming the
-    presets and bundled scenes otherwise."""
-    from silojax.config.scenefile import BUNDLED, SceneError, bundled
-    from silojax.silo import presets
+    presets and bundled scenes otherwise (``config.build.kind``)."""
+    from silojax.config.build import kind
+    from silojax.config.scenefile import SceneError, bundled
 
-    if Path(name).exists():
-        return Path(name)
-    found = bundled(name)
-    if found is None:
-        names = sorted(f.stem for f in BUNDLED.glob("*.toml"))
-        raise SceneError(f"'{name}' is neither a scene file nor a preset; presets: {', '.join(presets.PRESETS)}; "
-                         f"bundled scenes: {', '.join(names)}")
-    return found
+    if kind(name) != "scene file":
+        raise SceneError(f"'{name}' is a preset, not a scene file")
+    return Path(name) if Path(name).exists() else bundled(name)
 
 
 def _load(path, args=None):
-    from silojax.config.scenefile import SceneError, load_scene
+    """The Setup of ``silojax run/info PATH``: ``config.build`` with the command line's preset
+    options (``--angle`` ...) or ``--set`` overrides, each refused where it does not belong."""
+    from silojax.config.build import build, kind
+    from silojax.config.scenefile import SceneError
     from silojax.silo import presets
 
     given = {k: getattr(args, k) for k in PRESET_OPTIONS if args is not None and getattr(args, k, None) is not None}
-    if path in presets.PRESETS:
+    if kind(path) == "preset":
         _check_preset_options(path, given, args)
         if "every" in given:
             given["sample_every"] = given.pop("every")
-        try:
-            return presets.PRESETS[path]["build"](**given)
-        except ValueError as e:
-            raise SceneError(f"preset {path}: {e}") from None
+        return build(path, given)
     if given:
         raise SceneError(f"options {', '.join('--' + k.replace('_', '-') for k in given)} belong to presets "
                          f"({', '.join(presets.PRESETS)}); '{path}' is a scene file — set them in it, "
                          "or with --set SECTION.KEY=VALUE")
-    return load_scene(_scene_path(path), getattr(args, "set", None) or ())
+    return build(path, overrides=getattr(args, "set", None) or ())
 
 
 def cmd_presets(args) -> int:

@@ -621,15 +621,16 @@ def preset_cases(name: str, axes: dict, fixed: dict, zip_: bool = False) -> tupl
     """(setups, values) for a preset swept over ``axes`` (option -> values), with the
     options in ``fixed`` the same for every case. ValueError from the preset names the
     option and case."""
-    from silojax.silo import presets
+    from silojax.config.build import build
+    from silojax.config.scenefile import SceneError
 
     values = cases(axes, zip_)
     setups = []
     for v in values:
         try:
-            setups.append(presets.PRESETS[name]["build"](**fixed, **v))
-        except ValueError as e:
-            raise SweepError(f"case {case_name(v)}: {e}") from None
+            setups.append(build(name, {**fixed, **v}))
+        except SceneError as e:
+            raise SweepError(f"case {case_name(v)}: {str(e).removeprefix(f'preset {name}: ')}") from None
     return setups, values
 
 
@@ -660,6 +661,7 @@ def scene_file_cases(path, overrides=()) -> tuple[list, list]:
     """(setups, values) for a scene file with a ``[sweep]`` table: each case is the file
     with that case's values set (as ``--set`` would), checked like the file itself."""
     from silojax.config import scenefile
+    from silojax.config.build import build
 
     path = Path(path)
     raw = scenefile.read_toml(path)
@@ -670,8 +672,7 @@ def scene_file_cases(path, overrides=()) -> tuple[list, list]:
     for v in values:
         assigned = [f"{k}={json.dumps(x)}" for k, x in v.items()]
         try:
-            setups.append(scenefile.setup(scenefile.parse(scenefile.override(base, list(overrides) + assigned),
-                                                          base=path.parent)))
+            setups.append(build(base, overrides=list(overrides) + assigned, base=path.parent))
         except scenefile.SceneError as e:
             raise SweepError(f"case {case_name(v)}: {e}") from None
     return setups, values

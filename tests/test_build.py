@@ -1,0 +1,39 @@
+"""``silojax.config.build``: one way to build a run from a preset, a scene file (path or
+bundled name) or the scene file's tables as a dict, and the errors that say which is which."""
+import numpy as np
+import pytest
+from test_scenefile import BASE
+
+from silojax.config import scenefile
+from silojax.config.build import build, kind
+from silojax.config.scenefile import SceneError
+from silojax.dem.setup import Setup
+
+
+def test_a_file_its_tables_and_its_bundled_name_build_the_same_run(tmp_path):
+    (tmp_path / "s.toml").write_text(BASE)
+    by_path = build(tmp_path / "s.toml", overrides=["scene.t_end=0.02"])
+    by_dict = build(scenefile.read_toml(tmp_path / "s.toml"), overrides=["scene.t_end=0.02"], base=tmp_path)
+    for s in (by_path, by_dict):
+        assert isinstance(s, Setup) and s.t_end == 0.02
+    assert by_path.scene == by_dict.scene
+    np.testing.assert_array_equal(np.asarray(by_path.state.position), np.asarray(by_dict.state.position))
+    assert float(by_dict.params.pp.kn) == 1e4
+    bundled = build("calibrate-bin")
+    assert bundled.scene == build(scenefile.bundled("calibrate-bin")).scene
+    assert kind("calibrate-bin") == kind(tmp_path / "s.toml") == "scene file" and kind({}) == "tables"
+
+
+def test_a_preset_with_its_options_and_the_errors_that_name_what_belongs_where(tmp_path):
+    s = build("thesis-fill", {"angle": 30.0, "n": 40, "t_end": 0.05, "variant": "fast"})
+    assert s.config["silo"]["angle"] == 30.0 and s.scene.n == 40 and kind("thesis-fill") == "preset"
+    with pytest.raises(SceneError, match="preset thesis-fill: .*angle"):
+        build("thesis-fill", {"angle": 95.0, "n": 40})
+    with pytest.raises(SceneError, match="preset thesis-fill: .*wobble"):
+        build("thesis-fill", {"wobble": 1})
+    with pytest.raises(SceneError, match="overrides .* are for scene files"):
+        build("thesis-fill", overrides=["scene.t_end=1"])
+    with pytest.raises(SceneError, match="options .* are for presets"):
+        build("demo-bin", {"angle": 30.0})
+    with pytest.raises(SceneError, match="neither a scene file nor a preset; presets: thesis-fill"):
+        build("no-such-thing")
