@@ -23,9 +23,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from silojax.core import geometry
 from silojax.dem import contact, discharge, drag, inlet, integrate, neighbors
+from silojax.dem.discharge import OutletParams
+from silojax.dem.drag import AirField
+from silojax.dem.inlet import InletParams
+from silojax.dem.materials import ContactLaw
 from silojax.dem.model import Params, Scene, State, disc_mass, layout, real_dtype
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
@@ -165,7 +170,7 @@ def _wall_overlap(params: Params, st: State, x, y, joints: tuple = ()):
     return s, nx, ny, dist, delta, touch
 
 
-def wall_contacts(scene: Scene, params: Params, st: State):
+def wall_contacts(scene: Scene, params: Params, st: State) -> tuple[jax.Array, jax.Array]:
     """Overlap δ (m) and contact mask of every particle–wall pair, [N, W] each, as the force
     counts them (a disc at a joint once)."""
     x = st.position
@@ -387,7 +392,7 @@ def wall_sums(scene: Scene, aux, u_new, implicit: bool):
 
 
 # --------------------------------------------------------------------------- step
-def kinetic_energy_per_particle(st: State, u=None):
+def kinetic_energy_per_particle(st: State, u: jax.Array | None = None) -> jax.Array:
     u = st.integ.u if u is None else u
     ke = 0.5 * st.mass * jnp.sum(u[:, :2] ** 2, -1) + 0.5 * st.inertia * u[:, 2] ** 2
     return jnp.where(st.active, ke, 0.0)
@@ -576,17 +581,17 @@ def check_initial_overlaps(rep: dict, limit: float = MAX_INITIAL_OVERLAP) -> Non
 def init_state(
     scene: Scene,
     params: Params,
-    position,
-    velocity=None,
-    omega=None,
-    radius=None,
-    density=1000.0,
-    active=None,
-    species=None,
-    layer=None,
-    angle=None,
-    park=None,
-    ke_limit=None,
+    position: ArrayLike,
+    velocity: ArrayLike | None = None,
+    omega: ArrayLike | None = None,
+    radius: ArrayLike | None = None,
+    density: ArrayLike = 1000.0,
+    active: ArrayLike | None = None,
+    species: ArrayLike | None = None,
+    layer: ArrayLike | None = None,
+    angle: ArrayLike | None = None,
+    park: ArrayLike | None = None,
+    ke_limit: float | None = None,
     inlet_seed: int = 0,
     neighbor_slots: int = 0,
     allow_overlap: bool = False,
@@ -678,16 +683,16 @@ def make_scene(
     n: int,
     dt: float,
     *,
-    radius,
-    positions,
-    wall_a=None,
-    wall_b=None,
-    wall_bins=None,
+    radius: ArrayLike,
+    positions: ArrayLike,
+    wall_a: ArrayLike | None = None,
+    wall_b: ArrayLike | None = None,
+    wall_bins: tuple[int, ...] | None = None,
     neighbor: str = "auto",
     skin: float = 1e-3,
-    domain=None,
+    domain: tuple | None = None,
     **kw,
-):
+) -> tuple[Scene, np.ndarray]:
     """A Scene plus the parking spots for it, from plain arrays (positions [N, 2] m)."""
     strategy = neighbors.choose(neighbor, n)
     wa = np.zeros((0, 2)) if wall_a is None else np.asarray(wall_a, float).reshape(-1, 2)
@@ -703,8 +708,10 @@ def make_scene(
     return scene, park
 
 
-def make_params(scene: Scene, pp, pw, gravity=(0.0, -9.81), wall_a=None, wall_b=None,
-                inlet_params=None, outlet_params=None, wall_on=None, air_field=None) -> Params:
+def make_params(scene: Scene, pp: ContactLaw, pw: ContactLaw, gravity: ArrayLike = (0.0, -9.81),
+                wall_a: ArrayLike | None = None, wall_b: ArrayLike | None = None,
+                inlet_params: InletParams | None = None, outlet_params: OutletParams | None = None,
+                wall_on: ArrayLike | None = None, air_field: AirField | None = None) -> Params:
     """Traced parameters; ``inlet_params`` (``silojax.dem.inlet.make_params``) when the scene
     has an inlet, ``outlet_params`` (``silojax.dem.discharge.make_params``) when it has an open
     outlet; ``wall_on`` [W] bool marks the walls that take part (default all);

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from silojax.core.pytree import pytree_dataclass
 from silojax.dem import integrate
@@ -178,7 +179,7 @@ class PrecisionModeError(RuntimeError):
     """A float64 scene while JAX computes in 32 bits (it would silently run in float32)."""
 
 
-def real_dtype(scene: Scene):
+def real_dtype(scene: Scene) -> type:
     """The scene's float type; a float64 scene needs JAX's 64-bit mode (``silojax.configure``)."""
     if scene.dtype != "float64":
         return jnp.float32
@@ -191,14 +192,14 @@ def real_dtype(scene: Scene):
     return jnp.float64
 
 
-def disc_mass(density, radius, thickness):
+def disc_mass(density: ArrayLike, radius: ArrayLike, thickness: ArrayLike) -> ArrayLike:
     """m = ρ π r² t, kg: a disc of radius r (m) and density ρ (kg/m³), t (m) thick out of the
     plane (``Scene.thickness``). NumPy or jnp arrays, or numbers."""
     # ρ·π·r²·t from the left, not ρ·disc_volume: the same bits as the stored regression runs
     return density * np.pi * radius**2 * thickness
 
 
-def distinct_masses(density, radius, thickness) -> np.ndarray:
+def distinct_masses(density: ArrayLike, radius: ArrayLike, thickness: float) -> np.ndarray:
     """The distinct disc masses of a size mix (kg, rounded at 1e-15 kg), as the stability
     guard takes them."""
     return np.unique(np.round(np.asarray(disc_mass(np.asarray(density, float), np.asarray(radius, float),

@@ -16,8 +16,11 @@ import dataclasses
 import functools
 import json
 import math
+import os
 import time as _time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +29,8 @@ import numpy as np
 from silojax import io
 from silojax.dem import engine, inlet, neighbors, sensors, stability
 from silojax.dem.model import FAIL_CODES, Params, Scene, State
+
+T = TypeVar("T")  # a pytree: stack(trees) has the same structure with a leading axis
 
 MAX_REGROW = 4  # neighbour-list re-allocations tried on a chunk that failed while overflowing
 
@@ -163,7 +168,8 @@ def even_chunks(n_samples: int, per_chunk: int) -> int:
 
 
 @functools.lru_cache(maxsize=64)
-def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True, contacts: int = 0):
+def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True,
+                   contacts: int = 0) -> Callable[[Params, State], tuple[State, dict]]:
     """jit(params, state) -> (state, samples) for ``n_samples`` samples of ``steps_per_sample``."""
     step = engine.make_step(scene)[3]
 
@@ -179,7 +185,7 @@ def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particle
 
 
 @functools.lru_cache(maxsize=16)
-def steps_function(scene: Scene, n_steps: int):
+def steps_function(scene: Scene, n_steps: int) -> Callable[[Params, State], State]:
     step = engine.make_step(scene)[3]
     return jax.jit(lambda params, st: jax.lax.fori_loop(0, n_steps, lambda i, s: step(params, s), st))
 
@@ -263,7 +269,7 @@ def rollout(scene: Scene, params: Params, st: State, n_steps: int, *, guard: boo
     return check_overflow(steps_function(scene, n_steps)(params, st), "rollout")
 
 
-def batched_step(scene: Scene, params_axis=0):
+def batched_step(scene: Scene, params_axis: int | None = 0) -> Callable[[Params, State], State]:
     """step(params, state_batch, hold=None) -> state_batch for states stacked on a leading
     axis; params batched too (``params_axis=0``) or shared (``None``). A raw step, like
     ``engine.make_step``: no stability guard, and overflow is only recorded; check the batch
@@ -306,7 +312,7 @@ def batched_step(scene: Scene, params_axis=0):
 
 
 @functools.lru_cache(maxsize=16)
-def batched_steps_function(scene: Scene, n_steps: int):
+def batched_steps_function(scene: Scene, n_steps: int) -> Callable[[Params, State], State]:
     """jit(params_batch, state_batch) -> state_batch: ``n_steps`` steps of a vmapped batch
     (``batched_step``: one rebuild decision for the whole batch)."""
     step = batched_step(scene)
@@ -323,7 +329,7 @@ def batched_rollout(scene: Scene, params_batch: Params, states_batch: State, n_s
                           "batched_rollout")
 
 
-def stack(trees):
+def stack(trees: Sequence[T]) -> T:
     """Stack a list of pytrees (params or states of one scene) on a new leading axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
@@ -537,11 +543,11 @@ def checkpoint_meta(scene: Scene, st: State, n_samples: int) -> dict:
     return meta
 
 
-def save_checkpoint(path, scene: Scene, st: State, n_samples: int = 0):
+def save_checkpoint(path: str | os.PathLike, scene: Scene, st: State, n_samples: int = 0) -> None:
     io.save_checkpoint(path, state_leaves(st), checkpoint_meta(scene, st, n_samples))
 
 
-def load_checkpoint(path, template: State) -> tuple[State, dict]:
+def load_checkpoint(path: str | os.PathLike, template: State) -> tuple[State, dict]:
     """Restore a State saved by ``save_checkpoint``; ``template`` gives its structure."""
     leaves, meta = io.load_checkpoint(path)
     if template.nbrs is not None and "nbrs" in meta:
@@ -566,8 +572,8 @@ def run(
     t_end: float,
     *,
     sample_every: float | None = None,
-    out=None,
-    checkpoint=None,
+    out: str | os.PathLike | None = None,
+    checkpoint: str | os.PathLike | None = None,
     resume: bool = False,
     chunk_steps: int = 4000,
     progress: bool = True,
@@ -576,10 +582,10 @@ def run(
     contacts: bool = False,
     keep_samples: bool = True,
     scene_json: str | None = None,
-    until=None,
+    until: Callable[[State], str | None] | None = None,
     record_start: bool = False,
     prefix: bool = True,
-    log=print,
+    log: Callable[[str], object] | None = print,
 ) -> RunResult:
     """Advance ``state`` to time ``t_end`` (s); see the module docstring.
 

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+from silojax.dem.model import Scene, State
 
 V_REST = 0.1  # m/s: a disc slower than this counts as part of the bed
 
@@ -14,7 +17,7 @@ V_REST = 0.1  # m/s: a disc slower than this counts as part of the bed
 BED_RANK = 5  # the bed top is the 5th-highest resting disc: one at the apex of a bounce is not the bed
 
 
-def bed_height(st, below=jnp.inf, v_rest: float = V_REST, rank: int = BED_RANK):
+def bed_height(st: State, below: ArrayLike = jnp.inf, v_rest: float = V_REST, rank: int = BED_RANK) -> jax.Array:
     """Top of the bed, m: the ``rank``-th highest y + r among active discs slower than
     ``v_rest`` and lower than ``below`` (the inlet band, where new discs start at rest);
     0 with fewer such discs."""
@@ -26,12 +29,12 @@ def bed_height(st, below=jnp.inf, v_rest: float = V_REST, rank: int = BED_RANK):
     return jax.lax.top_k(top, k)[0][k - 1]
 
 
-def cleared(st):
+def cleared(st: State) -> State:
     """``st`` with its wall-bin accumulators at zero: the start of a sample interval."""
     return st.replace(sensor_acc=jnp.zeros_like(st.sensor_acc), sensor_steps=jnp.zeros_like(st.sensor_steps))
 
 
-def wall_force(scene, st, wall: int):
+def wall_force(scene: Scene, st: State, wall: int) -> jax.Array:
     """Mean force on wall ``wall`` (an index into the scene's walls) over the steps in the
     state's accumulators since they were last cleared: (F_n, F_t along a→b, F_x, F_y), N.
 

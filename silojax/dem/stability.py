@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from silojax.dem import integrate
-from silojax.dem.materials import describe
+from silojax.dem.materials import ContactLaw, describe
 
 BED_FACTOR_NORMAL = 3.0
 BED_FACTOR_TANGENTIAL = 4.0
@@ -177,7 +177,8 @@ def steps_per(interval: float, dt: float) -> int:
     return max(1, int(round(float(interval) / float(dt))))
 
 
-def stability_report(integrator: str, dt, pp, pw, masses, has_walls=True, has_pairs=True) -> dict:
+def stability_report(integrator: str, dt: float, pp: ContactLaw, pw: ContactLaw, masses, has_walls: bool = True,
+                     has_pairs: bool = True) -> dict:
     """Bounds of every mode for ``integrator``; the enforced bound is the bed one."""
     integrate.raise_if_unknown(integrator)
     rows = []
