@@ -1013,10 +1013,13 @@ def preset_factory(name: str, opts: dict, every: float | None = None):
         if dt is not None:
             kw["dt"] = dt
         try:
-            s = build(name, kw)
-            return dataclasses.replace(s, state=s.make_bed(progress=False, log=None))
+            s = build(name, kw)  # its messages name the preset
         except (SceneError, ValueError) as e:
-            raise CalibrationError(str(e) if str(e).startswith("preset ") else f"preset {name}: {e}") from None
+            raise CalibrationError(str(e)) from None
+        try:
+            return dataclasses.replace(s, state=s.make_bed(progress=False, log=None))
+        except ValueError as e:
+            raise CalibrationError(f"preset {name}: {e}") from None
     return make
 
 

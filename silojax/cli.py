@@ -43,15 +43,13 @@ def _scene_path(name) -> Path:
 def _load(path, args=None):
     """The Setup of ``silojax run/info PATH``: ``config.build`` with the command line's preset
     options (``--angle`` ...) or ``--set`` overrides, each refused where it does not belong."""
-    from silojax.config.build import build, kind
+    from silojax.config.build import build
     from silojax.config.scenefile import SceneError
     from silojax.silo import presets
 
     given = {k: getattr(args, k) for k in PRESET_OPTIONS if args is not None and getattr(args, k, None) is not None}
-    if kind(path) == "preset":
+    if path in presets.PRESETS:
         _check_preset_options(path, given, args)
-        if "every" in given:
-            given["sample_every"] = given.pop("every")
         return build(path, given)
     if given:
         raise SceneError(f"options {', '.join('--' + k.replace('_', '-') for k in given)} belong to presets "

@@ -619,10 +619,16 @@ def write_summary(out_dir, rows: list[dict]) -> tuple[Path, Path]:
 # --------------------------------------------------------------------------- building cases
 def preset_cases(name: str, axes: dict, fixed: dict, zip_: bool = False) -> tuple[list, list]:
     """(setups, values) for a preset swept over ``axes`` (option -> values), with the
-    options in ``fixed`` the same for every case. ValueError from the preset names the
-    option and case."""
-    from silojax.config.build import build
+    options in ``fixed`` the same for every case (``config.build``). A SweepError names the
+    case where the preset refuses an option or a value."""
+    from silojax.config.build import build, kind
     from silojax.config.scenefile import SceneError
+
+    if kind(name) != "preset":
+        raise SweepError(f"'{name}' is not a preset (a scene file sweeps the keys of its [sweep] table)")
+    overlap = sorted(set(axes) & set(fixed))
+    if overlap:
+        raise SweepError(f"{', '.join(overlap)}: given both as a swept axis and as a fixed option")
 
     values = cases(axes, zip_)
     setups = []

@@ -1,5 +1,7 @@
 """``silojax.config.build``: one way to build a run from a preset, a scene file (path or
 bundled name) or the scene file's tables as a dict, and the errors that say which is which."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 from test_scenefile import BASE
@@ -29,8 +31,15 @@ def test_a_preset_with_its_options_and_the_errors_that_name_what_belongs_where(t
     assert s.config["silo"]["angle"] == 30.0 and s.scene.n == 40 and kind("thesis-fill") == "preset"
     with pytest.raises(SceneError, match="preset thesis-fill: .*angle"):
         build("thesis-fill", {"angle": 95.0, "n": 40})
-    with pytest.raises(SceneError, match="preset thesis-fill: .*wobble"):
+    with pytest.raises(SceneError, match="preset thesis-fill takes no option 'wobble'; its options: angle"):
         build("thesis-fill", {"wobble": 1})
+    assert build("thesis-fill", {"n": 40, "t_end": 0.05, "every": 0.01, "variant": "fast"}).sample_every == 0.01
+    with pytest.raises(SceneError, match="is a preset: give its name as a str"):
+        kind(Path("thesis-fill"))
+    with pytest.raises(SceneError, match="is not a file"):
+        kind(tmp_path)
+    with pytest.raises(SceneError, match="not int 3"):
+        kind(3)
     with pytest.raises(SceneError, match="overrides .* are for scene files"):
         build("thesis-fill", overrides=["scene.t_end=1"])
     with pytest.raises(SceneError, match="options .* are for presets"):

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.typing import ArrayLike
+from numpy.typing import ArrayLike
 
 from silojax.core import geometry
 from silojax.dem import contact, discharge, drag, inlet, integrate, neighbors

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 import numpy as np
-from jax.typing import ArrayLike
+from numpy.typing import ArrayLike
 
 from silojax.core.pytree import pytree_dataclass
 from silojax.dem import integrate

@@ -269,7 +269,7 @@ def rollout(scene: Scene, params: Params, st: State, n_steps: int, *, guard: boo
     return check_overflow(steps_function(scene, n_steps)(params, st), "rollout")
 
 
-def batched_step(scene: Scene, params_axis: int | None = 0) -> Callable[[Params, State], State]:
+def batched_step(scene: Scene, params_axis: int | None = 0) -> Callable[..., State]:
     """step(params, state_batch, hold=None) -> state_batch for states stacked on a leading
     axis; params batched too (``params_axis=0``) or shared (``None``). A raw step, like
     ``engine.make_step``: no stability guard, and overflow is only recorded; check the batch

@@ -177,7 +177,7 @@ def steps_per(interval: float, dt: float) -> int:
     return max(1, int(round(float(interval) / float(dt))))
 
 
-def stability_report(integrator: str, dt: float, pp: ContactLaw, pw: ContactLaw, masses, has_walls: bool = True,
+def stability_report(integrator: str, dt: float | str, pp: ContactLaw, pw: ContactLaw, masses, has_walls: bool = True,
                      has_pairs: bool = True) -> dict:
     """Bounds of every mode for ``integrator``; the enforced bound is the bed one."""
     integrate.raise_if_unknown(integrator)

@@ -430,15 +430,26 @@ PRESETS = {
 }
 
 
+def _builders(name: str) -> tuple:
+    """The silo builder preset ``name`` passes its keywords on to, and its own build function."""
+    return (silo_fill if name == "thesis-fill" else silo_discharge, PRESETS[name]["build"])
+
+
+def keywords(name: str) -> set[str]:
+    """The keywords preset ``name``'s build function takes (its own and those it passes on)."""
+    import inspect
+
+    return {k for fn in _builders(name) for k, p in inspect.signature(fn).parameters.items()
+            if p.kind is not inspect.Parameter.VAR_KEYWORD}
+
+
 def defaults(name: str) -> dict:
     """Each command-line option's default for preset ``name``, read from the signatures of its
     build function and of the silo builder it calls (``every`` is ``sample_every``)."""
     import inspect
 
-    build = PRESETS[name]["build"]
-    under = silo_fill if name == "thesis-fill" else silo_discharge
     out = {}
-    for fn in (under, build):  # the preset's own defaults win
+    for fn in _builders(name):  # the preset's own defaults win
         for k, p in inspect.signature(fn).parameters.items():
             if p.default is not inspect.Parameter.empty:
                 out[k] = p.default
