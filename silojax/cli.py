@@ -32,12 +32,12 @@ def _check_preset_options(name, given: dict, args) -> None:
 def _scene_path(name) -> Path:
     """A scene file's path, or the bundled scene called ``name``; SceneError naming the
     presets and bundled scenes otherwise (``config.build.kind``)."""
-    from silojax.config.build import kind
-    from silojax.config.scenefile import SceneError, bundled
+    from silojax.config.build import kind, scene_path
+    from silojax.config.scenefile import SceneError
 
     if kind(name) != "scene file":
         raise SceneError(f"'{name}' is a preset, not a scene file")
-    return Path(name) if Path(name).exists() else bundled(name)
+    return scene_path(name)
 
 
 def _load(path, args=None):

@@ -9,8 +9,10 @@ from conftest import build
 
 from silojax import io
 from silojax.dem import materials, runner
+from silojax.dem.model import disc_mass
 
-G, R, RHO = 9.81, 0.005, 1000.0
+G, R, RHO, THICK = 9.81, 0.005, 1000.0, 7.5e-3
+M = disc_mass(RHO, R, THICK)  # kg, each disc
 
 
 def test_a_stack_at_rest_carries_the_weight_above_each_contact(tmp_path):
@@ -19,13 +21,12 @@ def test_a_stack_at_rest_carries_the_weight_above_each_contact(tmp_path):
     list holds the three pairs once each, and the XDMF draws them as lines."""
     n = 4
     law = materials.make_law(2e4, model="frictionless", restitution=0.2)
-    m = RHO * np.pi * R**2 * 7.5e-3
-    delta = np.array([(n - k) * m * G / 2e4 for k in range(n)])  # each contact's static overlap
+    delta = np.array([(n - k) * M * G / 2e4 for k in range(n)])  # each contact's static overlap
     y = np.cumsum(2 * R - np.r_[delta[0] / 2, delta[1:]])  # near rest from the start
     y[0] = R - delta[0]
     pos = np.stack([np.zeros(n), y], 1)
     scene, params, st = build(pos, R, density=RHO, pp=law, pw=law, walls=[((-0.05, 0.0), (0.05, 0.0))],
-                              gravity=(0.0, -G), dt=2e-5, allow_overlap=True, thickness=7.5e-3)
+                              gravity=(0.0, -G), dt=2e-5, allow_overlap=True, thickness=THICK)
     res = runner.run(scene, params, st, 0.3, sample_every=0.05, out=tmp_path / "stack.h5", progress=False,
                      log=None, contacts=True)
     d = io.read_results(tmp_path / "stack.h5")
@@ -35,7 +36,7 @@ def test_a_stack_at_rest_carries_the_weight_above_each_contact(tmp_path):
             if k < d["contacts/count"][-1]}
     assert sorted(last) == [(0, 1), (1, 2), (2, 3)]  # i < j, each pair once
     for (_i, j), (fn, ft) in last.items():
-        assert fn == pytest.approx((n - j) * m * G, rel=1e-6) and ft == 0.0
+        assert fn == pytest.approx((n - j) * M * G, rel=1e-6) and ft == 0.0
     unused = np.arange(3 * n) >= d["contacts/count"][-1]
     assert np.all(d["contacts/pair"][-1][unused] == 0) and np.all(d["contacts/normal_force"][-1][unused] == 0)
     assert res.samples["contacts/count"][-1] == 3
@@ -64,7 +65,7 @@ def test_friction_and_a_bed_list_every_touching_pair_once(tmp_path):
     law = materials.make_law(2e4, 1.6e4, 0.4, restitution=0.3)
     walls = [((0.0, 0.2), (0.0, 0.0)), ((0.0, 0.0), (0.1, 0.0)), ((0.1, 0.0), (0.1, 0.2))]
     scene, params, st = build(pos, R, density=RHO, pp=law, pw=law, walls=walls, gravity=(0.0, -G), dt=2e-5,
-                              thickness=7.5e-3)
+                              thickness=THICK)
     res = runner.run(scene, params, st, 0.1, sample_every=0.05, progress=False, log=None, contacts=True)
     s = res.samples
     for k in range(len(s["time"])):
@@ -104,20 +105,17 @@ def test_a_resumed_run_keeps_its_contacts_and_refuses_other_outputs(tmp_path):
     law = materials.make_law(2e4, model="frictionless", restitution=0.2)
     pos = np.array([[0.0, R], [0.0, 3 * R + 1e-4]])
     scene, params, st = build(pos, R, density=RHO, pp=law, pw=law, walls=[((-0.05, 0.0), (0.05, 0.0))],
-                              gravity=(0.0, -G), dt=2e-5, thickness=7.5e-3)
+                              gravity=(0.0, -G), dt=2e-5, thickness=THICK)
     out, ck = tmp_path / "r.h5", tmp_path / "r.checkpoint.npz"
     kw = dict(sample_every=0.02, out=out, checkpoint=ck, progress=False, log=None)
     runner.run(scene, params, st, 0.06, contacts=True, **kw)
     runner.run(scene, params, st, 0.12, contacts=True, resume=True, **kw)
     d = io.read_results(out)
     assert len(d["time"]) == 6 and d["contacts/pair"].shape == (6, 6, 2) and d["contacts/count"].shape == (6,)
-    assert d["contacts/count"][-1] == 1 and d["contacts/normal_force"][-1][0] == pytest.approx(m_g(), rel=1e-3)
+    assert d["contacts/count"][-1] == 1 and d["contacts/normal_force"][-1][0] == pytest.approx(M * G, rel=1e-3)
     with pytest.raises(io.ResultsError, match="contacts/pair"):
         runner.run(scene, params, st, 0.18, contacts=False, resume=True, **kw)
 
-
-def m_g():
-    return RHO * np.pi * R**2 * 7.5e-3 * G
 
 
 def test_contacts_without_particles_are_refused(tmp_path):

@@ -43,6 +43,12 @@ def kind(spec) -> str:
     raise SceneError(f"'{os.fspath(spec)}' is neither a scene file nor a preset; {_names()}")
 
 
+def scene_path(spec) -> Path:
+    """The file a scene-file ``spec`` names: the path itself, or the bundled scene of that
+    name (``kind(spec)`` must be "scene file")."""
+    return Path(spec) if Path(spec).is_file() else scenefile.bundled(str(spec))
+
+
 def build(spec, options: dict | None = None, overrides=(), base: Path | str = ".") -> Setup:
     """The run ``spec`` describes.
 
@@ -81,5 +87,4 @@ def build(spec, options: dict | None = None, overrides=(), base: Path | str = ".
                          f"a scene file sets its keys in its tables, or with overrides 'section.key=value'")
     if what == "tables":
         return scenefile.setup(scenefile.parse(scenefile.override(spec, list(overrides)), base=Path(base)))
-    path = Path(spec) if Path(spec).is_file() else scenefile.bundled(str(spec))
-    return scenefile.load_scene(path, overrides)
+    return scenefile.load_scene(scene_path(spec), overrides)

@@ -118,8 +118,10 @@ def particle_record(st: State) -> dict:
 
 
 def contact_capacity(scene: Scene) -> int:
-    """Rows of a sample's contact list (``engine.pair_contacts``): 3 N, the pairs of a 2D
-    packing whose discs touch six others each on average (a jammed one touches about four)."""
+    """Rows of a sample's contact list (``engine.pair_contacts``): 3 N. Discs that barely
+    overlap make a planar contact graph, which has at most 3 N − 6 edges, so only deep
+    overlaps can fill the list (a jammed 2D packing has about 2 N contacts); ``run`` warns
+    when a sample has more."""
     return 3 * scene.n
 
 
