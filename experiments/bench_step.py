@@ -86,7 +86,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
         st2, _ = compiled(params, st)
         jax.block_until_ready(st2)
         times.append(time.perf_counter() - t0)
-        if st2.nbrs is not None and bool(st2.nbrs.did_buffer_overflow):
+        if st2.contacts.nbrs is not None and bool(st2.contacts.nbrs.did_buffer_overflow):
             st = runner.grow_neighbor_list(scene, st)
             compiled = runner.chunk_function(scene, steps, 1, False).lower(params, st).compile()
             times.pop()  # that chunk was run again with more slots: neither its time nor its steps count
@@ -99,7 +99,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
         "compile_s": t_compile, "best_chunk_s": best, "median_chunk_s": sorted(times)[len(times) // 2],
         "particle_steps_per_s": n * steps / best,
         "particle_steps_per_s_median": n * steps / sorted(times)[len(times) // 2],
-        "steps_advanced": advanced, "neighbor_slots": int(st.nbr_idx.shape[1]), "rebuilds": int(st.n_rebuilds),
+        "steps_advanced": advanced, "neighbor_slots": int(st.contacts.idx.shape[1]), "rebuilds": int(st.contacts.n_rebuilds),
         "y_centre_of_mass": float(np.sum(np.asarray(st.mass) * np.asarray(st.position)[:, 1]) / np.sum(np.asarray(st.mass))),
         "dt": scene.dt,
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -133,23 +133,25 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     # every output a step uses is kept (forces, new springs, overlap ratios), so that XLA
     # cannot drop part of the work as unused
     def force(p, s):
-        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.hist_pp, s.hist_pw))
-        return nudge(s, f).replace(hist_pp=hp, hist_pw=hw, checks=s.checks.replace(max_overlap_seen=jnp.max(aux.overlap_ratio)))
+        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.contacts.hist_pp, s.contacts.hist_pw))
+        return nudge(s, f).replace(contacts=s.contacts.replace(hist_pp=hp, hist_pw=hw),
+                                   checks=s.checks.replace(max_overlap_seen=jnp.max(aux.overlap_ratio)))
 
     def pairs(p, s):
-        F, tau, hp, ratio, _ = engine.pair_terms(scene, p, s, s.integ.q, s.integ.u, s.hist_pp, implicit)
+        F, tau, hp, ratio, _ = engine.pair_terms(scene, p, s, s.integ.q, s.integ.u, s.contacts.hist_pp, implicit)
         return nudge(s, jnp.concatenate([F, tau[:, None]], 1)).replace(
-            hist_pp=hp, checks=s.checks.replace(max_overlap_seen=jnp.max(ratio)))
+            contacts=s.contacts.replace(hist_pp=hp), checks=s.checks.replace(max_overlap_seen=jnp.max(ratio)))
 
     def walls(p, s):
-        F, tau, hw, ratio, _ = engine.wall_terms(scene, p, s, s.integ.q, s.integ.u, s.hist_pw, implicit)
+        F, tau, hw, ratio, _ = engine.wall_terms(scene, p, s, s.integ.q, s.integ.u, s.contacts.hist_pw, implicit)
         return nudge(s, jnp.concatenate([F, tau[:, None]], 1)).replace(
-            hist_pw=hw, checks=s.checks.replace(max_overlap_seen=jnp.max(ratio)))
+            contacts=s.contacts.replace(hist_pw=hw), checks=s.checks.replace(max_overlap_seen=jnp.max(ratio)))
 
     def force_and_sums(p, s):
-        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.hist_pp, s.hist_pw))
+        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.contacts.hist_pp, s.contacts.hist_pw))
         acc = s.sensors.acc + engine.wall_sums(scene, aux, s.integ.u, implicit)
-        return nudge(s, f).replace(hist_pp=hp, hist_pw=hw, checks=s.checks.replace(max_overlap_seen=jnp.max(aux.overlap_ratio)),
+        return nudge(s, f).replace(contacts=s.contacts.replace(hist_pp=hp, hist_pw=hw),
+                                   checks=s.checks.replace(max_overlap_seen=jnp.max(aux.overlap_ratio)),
                                    sensors=s.sensors.replace(acc=acc))
 
     # name -> (function, arguments, calls per timing)
@@ -164,9 +166,9 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
                                (params, st), steps)
     if scene.neighbor == "cell-list":
         origin = jnp.asarray(scene.origin, st.position.dtype)
-        upd = jax.jit(lambda s: s.nbrs.update(s.position - origin))
+        upd = jax.jit(lambda s: s.contacts.nbrs.update(s.position - origin))
         pieces["jaxmd_update"] = (upd, (st,), 1)
-        remap = jax.jit(lambda s, idx: neighbors.remap_history(s.nbr_idx, s.hist_pp, idx, scene.n))
+        remap = jax.jit(lambda s, idx: neighbors.remap_history(s.contacts.idx, s.contacts.hist_pp, idx, scene.n))
         pieces["history_remap"] = (remap, (st, upd(st).idx), 1)
     if scene.has_inlet:
         pieces["inlet_block"] = (jax.jit(fns.insert), (params, st), 1)
@@ -182,7 +184,7 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
             t0 = time.perf_counter()
             jax.block_until_ready(f(*args))
             best[k] = min(best[k], (time.perf_counter() - t0) / calls)
-    row = {"n": scene.n, "active": int(np.sum(np.asarray(st.active))), "K": int(st.nbr_idx.shape[1])}
+    row = {"n": scene.n, "active": int(np.sum(np.asarray(st.active))), "K": int(st.contacts.idx.shape[1])}
     row.update({f"{k}_ms": 1e3 * v for k, v in best.items()})
     if scene.n_walls:
         row["wall_sums_ms"] = row.pop("force_and_wall_sums_ms") - row["force_ms"]
@@ -190,7 +192,7 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     row["integration_and_checks_ms"] = row["advance_ms"] - row["force_ms"] - row.get("wall_sums_ms", 0.0)
     row["chunk_ms_per_step"] = row.pop("chunk_ms")
     end = runner.steps_function(scene, steps)(params, st)
-    row["rebuilds_per_step"] = (int(end.n_rebuilds) - int(st.n_rebuilds)) / steps
+    row["rebuilds_per_step"] = (int(end.contacts.n_rebuilds) - int(st.contacts.n_rebuilds)) / steps
     if scene.has_inlet:
         row["inlet_blocks_per_step"] = 1.0 / scene.inlet_every
     if scene.has_outlet:

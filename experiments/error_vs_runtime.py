@@ -173,7 +173,7 @@ class Column:
 
         scene, params, st, _, _ = self.build("velocity-verlet", self.ladder[0], "float64")
         dyn = engine.DEMDynamics(scene, params, st)
-        carry = (st.hist_pp, st.hist_pw)
+        carry = (st.contacts.hist_pp, st.contacts.hist_pw)
 
         # in scaled variables (q/R, u in m/s, J in mN·s) so that one atol = rtol suits all
         def rhs(t, y, args):
@@ -264,7 +264,7 @@ def run_one(sc, integ, dt, dtype, repeats=3):
         best = min(best, time.perf_counter() - t0)
         if best > 0.5:
             break
-    overflow = bool(end.nbrs.did_buffer_overflow) if end.nbrs is not None else False
+    overflow = bool(end.contacts.nbrs.did_buffer_overflow) if end.contacts.nbrs is not None else False
     return {"position": np.asarray(end.position, float), "active": np.asarray(end.active),
             "wall_force": np.asarray(rec["walls/normal_force"], float), "wall_time_s": best,
             "compile_s": t_compile, "steps": sps * ns, "dt": float(scene.dt),

@@ -382,8 +382,8 @@ def pressure_series(problem: Problem, params: Any, state: Any) -> tuple[jax.Arra
 
 def _diagnostics(scene, st) -> dict:
     over = jnp.asarray(False)
-    if st.nbrs is not None:
-        over = jnp.any(st.nbrs.did_buffer_overflow)
+    if st.contacts.nbrs is not None:
+        over = jnp.any(st.contacts.nbrs.did_buffer_overflow)
     return {"fail_code": jnp.max(st.checks.fail_code), "overflow": over, "max_overlap": jnp.max(st.checks.max_overlap_seen)}
 
 

@@ -125,16 +125,18 @@ def pad_particles(scene: Scene, st: State, like: State) -> State:
     zero3 = jnp.zeros_like(q)
     integ = st.integ.replace(q=cat(st.integ.q, q), u=cat(st.integ.u, zero3), f=cat(st.integ.f, zero3),
                              q_prev=cat(st.integ.q_prev, q), u_prev=cat(st.integ.u_prev, zero3))
-    K = st.nbr_idx.shape[1]
-    idx = cat(jnp.where(st.nbr_idx >= n0, n, st.nbr_idx), jnp.full((k, K), n))
+    c = st.contacts
+    K = c.idx.shape[1]
+    contacts = c.replace(idx=cat(jnp.where(c.idx >= n0, n, c.idx), jnp.full((k, K), n)), ref_pos=cat(c.ref_pos, park),
+                         hist_pp=cat(c.hist_pp, jnp.zeros((k, K))),
+                         hist_pw=cat(c.hist_pw, jnp.zeros((k,) + c.hist_pw.shape[1:])))
     out = st.replace(
         integ=integ, radius=cat(st.radius, like.radius[n0:]), mass=cat(st.mass, like.mass[n0:]),
         inertia=cat(st.inertia, like.inertia[n0:]), species=cat(st.species, like.species[n0:]),
         layer=cat(st.layer, jnp.zeros(k, jnp.int32)), active=cat(st.active, jnp.zeros(k, bool)),
-        park=cat(st.park, park), ref_pos=cat(st.ref_pos, park), hist_pw=cat(st.hist_pw, jnp.zeros((k,) + st.hist_pw.shape[1:])),
-        nbr_idx=idx, hist_pp=cat(st.hist_pp, jnp.zeros((k, K))),
+        park=cat(st.park, park), contacts=contacts,
         outlet=None if st.outlet is None else st.outlet.replace(waiting=cat(st.outlet.waiting, jnp.zeros(k, bool))))
-    cap = int(like.nbrs.cell_list_capacity or 0) if like.nbrs is not None else 0
+    cap = int(like.contacts.nbrs.cell_list_capacity or 0) if like.contacts.nbrs is not None else 0
     return runner.remade_neighbor_list(scene, out, K, cap)
 
 
@@ -266,8 +268,8 @@ def _fail_reason(code: int, step: int, who: int, dt: float) -> str:
 def _grow(scene: Scene, sb: State, overflowed: State, size: int) -> State:
     """``sb`` with every case's neighbour list grown in what overflowed in any case of
     ``overflowed`` (the chunk's end): more slots, or a larger cell capacity."""
-    over = np.asarray(overflowed.nbrs.did_buffer_overflow).reshape(size).astype(bool)
-    codes = np.asarray(overflowed.nbrs.error.code).reshape(size)
+    over = np.asarray(overflowed.contacts.nbrs.did_buffer_overflow).reshape(size).astype(bool)
+    codes = np.asarray(overflowed.contacts.nbrs.error.code).reshape(size)
     PEC = neighbors.jax_md_partition().PartitionErrorCode
 
     slots = bool(np.any(codes[over] & PEC.NEIGHBOR_LIST_OVERFLOW))
@@ -281,9 +283,9 @@ def _save(path: Path, b: Batch, sb: State, res: list, written: list, pad: int) -
     meta = {"scene": json.loads(json.dumps(dataclasses.asdict(b.scene))), "names": list(b.names), "padding": pad,
             "cases": [{"status": r.status, "reason": r.reason, "time": r.time, "notes": r.notes} for r in res],
             "n_samples_written": written, "time": float(np.max(np.asarray(sb.time)))}
-    if sb.nbrs is not None:
-        meta["nbrs"] = {"max_occupancy": int(sb.nbrs.max_occupancy),
-                        "cell_list_capacity": sb.nbrs.cell_list_capacity}
+    if sb.contacts.nbrs is not None:
+        meta["nbrs"] = {"max_occupancy": int(sb.contacts.nbrs.max_occupancy),
+                        "cell_list_capacity": sb.contacts.nbrs.cell_list_capacity}
     io.save_checkpoint(path, runner.state_leaves(sb), meta)
 
 
@@ -404,13 +406,13 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
                         lambda sc, st: chunk_function(sc, sps, ns, particles)(pb, st, held), scene, start, p, hold_all)
                 jax.block_until_ready(new)
                 out.wall_time += _time.perf_counter() - t0
-                if new.nbrs is None or not neighbors.overflowed(new.nbrs):
+                if new.contacts.nbrs is None or not neighbors.overflowed(new.contacts.nbrs):
                     break
                 start = place(_grow(scene, start, new, size + pad))
                 out.reallocations += 1
                 if log:
-                    log(f"neighbour list overflowed: slots -> {start.nbr_idx.shape[-1]}, cell capacity -> "
-                        f"{start.nbrs.cell_list_capacity} (every case), chunk re-run from its start")
+                    log(f"neighbour list overflowed: slots -> {start.contacts.idx.shape[-1]}, cell capacity -> "
+                        f"{start.contacts.nbrs.cell_list_capacity} (every case), chunk re-run from its start")
             else:
                 raise RuntimeError("the neighbour list kept overflowing after "
                                    f"{runner.MAX_REGROW} re-allocations (particles piled up or out of the box)")

@@ -143,7 +143,7 @@ def test_ensemble_with_cell_lists_stacks_and_equals_its_members():
     make100 = cal.scene_factory(raw)
     kw = dict(groups=TIED, observable="bin-mean", window=(0.004, 0.01))
     ens = cal.build_problem(make100, seeds=2, **kw)
-    assert ens.scene.neighbor == "cell-list" and ens.state.nbr_idx.ndim == 3
+    assert ens.scene.neighbor == "cell-list" and ens.state.contacts.idx.ndim == 3
     th = jnp.asarray(ens.theta0)
     o_ens = jax.jit(lambda t: cal.simulate(ens, t)[0])(th)
     o_each = [jax.jit(lambda t, p=p: cal.simulate(p, t)[0])(th)

@@ -43,7 +43,7 @@ scene, base, st0 = incline_cluster()
 def test_grad_matches_central_differences_through_rebuilds():
     n_steps = 1500
     end = runner.rollout(scene, base, st0, n_steps)
-    assert int(end.n_rebuilds) >= 2  # the rollout does rebuild the neighbour list
+    assert int(end.contacts.n_rebuilds) >= 2  # the rollout does rebuild the neighbour list
     assert int(end.checks.fail_code) == 0
     f = observable(scene, st0, n_steps)
     x = (base.pp.kn, base.pw.kn, base.pw.mu)

@@ -324,7 +324,7 @@ def test_single_particle_falls_exactly_and_bounces(neighbor):
     y0, v0, dt = R + 1e-3, -0.5, 1e-6
     scene, params, st = build([[0.0, y0]], R, density=RHO, pw=law, velocity=[[0.0, v0]],
                               walls=[((-0.05, 0), (0.05, 0))], gravity=(0, -G), dt=dt, neighbor=neighbor)
-    assert scene.neighbor == neighbor and st.nbr_idx.shape[0] == 1
+    assert scene.neighbor == neighbor and st.contacts.idx.shape[0] == 1
     end, (y, v) = trajectory(scene, params, st, 2600, lambda s: (s.position[0, 1], s.velocity[0, 1]))
     y, v = np.asarray(y), np.asarray(v)
     assert int(end.checks.fail_code) == 0
@@ -356,7 +356,7 @@ def pair_forces(dtype, pairs, kn=1e5):
 
     def force(p):
         q = jnp.concatenate([p, jnp.zeros((2, 1), p.dtype)], 1)
-        f = engine.DEMDynamics(scene, params, st).force(q, jnp.zeros_like(q), (st.hist_pp, st.hist_pw))[0]
+        f = engine.DEMDynamics(scene, params, st).force(q, jnp.zeros_like(q), (st.contacts.hist_pp, st.contacts.hist_pw))[0]
         return f[0, :2]
 
     f = jax.jit(jax.vmap(force))(jnp.asarray(pairs, real_dtype(scene)))

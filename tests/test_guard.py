@@ -53,7 +53,7 @@ def test_rollout_raises_when_the_neighbour_list_overflows():
     law = materials.make_law(1e3, model="frictionless", damping_ratio=0.5)
     scene, params, st = build(x, R, pp=law, velocity=np.stack([-10 * x[:, 0], np.zeros(9)], 1),
                               neighbor="cell-list", dt=1e-5)
-    assert st.nbr_idx.shape[1] == 0
+    assert st.contacts.idx.shape[1] == 0
     runner.rollout(scene, params, st, 2000)  # still apart at 20 ms: nothing dropped, no raise
     with pytest.raises(RuntimeError, match="neighbour list overflowed.*neighbor_slots"):
         runner.rollout(scene, params, st, 9000)  # all meet at x = 0 at 0.1 s

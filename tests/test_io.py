@@ -1,5 +1,8 @@
 """Runner output: HDF5 layout, XDMF, checkpoint/resume equality, kill safety, diagnosis."""
+import dataclasses
+
 import h5py
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -84,7 +87,7 @@ def test_resume_equals_uninterrupted(tmp_path, small_bin):
                          checkpoint=ck, resume=True, chunk_steps=1, progress=False)
     for a, b in zip(np.asarray(full.state.integ.q), np.asarray(resumed.state.integ.q)):
         np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(np.asarray(full.state.hist_pp), np.asarray(resumed.state.hist_pp))
+    np.testing.assert_array_equal(np.asarray(full.state.contacts.hist_pp), np.asarray(resumed.state.contacts.hist_pp))
     fa, fb = io.read_results(tmp_path / "full.h5"), io.read_results(tmp_path / "part.h5")
     np.testing.assert_array_equal(fa["time"], fb["time"])
     np.testing.assert_array_equal(fa["particles/position"], fb["particles/position"])
@@ -92,15 +95,30 @@ def test_resume_equals_uninterrupted(tmp_path, small_bin):
 
 
 def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bin):
-    """The in-run checks' and the wall sensors' fields were State's own before
-    ``State.checks`` and ``State.sensors``: a checkpoint with the old keys (``.fail_code``,
-    ``.sensor_acc`` ...) loads into the new structure with its values."""
+    """The in-run checks', the wall sensors' and the contacts' fields were State's own before
+    ``State.checks``, ``State.sensors`` and ``State.contacts``: a checkpoint with the old keys
+    (``.fail_code``, ``.sensor_acc``, ``.nbr_idx``, ``.hist_pp``, the jax-md list under
+    ``.nbrs.``) loads into the new structure with its values."""
     scene, params, st = small_bin
     end = runner.run(scene, params, st, 0.005, sample_every=0.005, progress=False).state
+    # springs, a build count and list positions unlike the template's, so that each must come from the file
+    c, rng = end.contacts, np.random.default_rng(0)
+    nb = dataclasses.replace(c.nbrs, reference_position=c.nbrs.reference_position + 1e-4)
+    end = end.replace(contacts=c.replace(hist_pp=jnp.asarray(rng.normal(size=c.hist_pp.shape)), nbrs=nb,
+                                         hist_pw=jnp.asarray(rng.normal(size=c.hist_pw.shape)),
+                                         ref_pos=end.position, n_rebuilds=c.n_rebuilds + 7))
     leaves = runner.state_leaves(end)
-    was = {".sensors.acc": ".sensor_acc", ".sensors.steps": ".sensor_steps"}
-    old = {was.get(k, k.replace(".checks.", ".", 1) if k.startswith(".checks.") else k): v for k, v in leaves.items()}
+    was = {".sensors.acc": ".sensor_acc", ".sensors.steps": ".sensor_steps", ".contacts.idx": ".nbr_idx"}
+
+    def old_key(k):
+        for sub in (".checks.", ".contacts."):
+            if k.startswith(sub):
+                return was.get(k, "." + k[len(sub):])
+        return was.get(k, k)
+
+    old = {old_key(k): v for k, v in leaves.items()}
     assert ".fail_step" in old and ".sensor_acc" in old and ".checks.fail_step" not in old
+    assert ".nbr_idx" in old and ".hist_pp" in old and ".nbrs.idx" in old and ".contacts.nbrs.idx" not in old
     io.save_checkpoint(tmp_path / "old.npz", old, runner.checkpoint_meta(scene, end, 1))
     back, _ = runner.load_checkpoint(tmp_path / "old.npz", st)
     assert int(back.checks.fail_step) == int(end.checks.fail_step) == 0 and int(back.step) == int(end.step) > 0
@@ -108,6 +126,11 @@ def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bi
     assert float(back.checks.ke_limit) == float(end.checks.ke_limit)
     np.testing.assert_array_equal(np.asarray(back.sensors.acc), np.asarray(end.sensors.acc))
     assert int(back.sensors.steps) == int(end.sensors.steps) > 0 and np.abs(np.asarray(end.sensors.acc)).sum() > 0
+    for a, b in zip(jax.tree.leaves(back.contacts), jax.tree.leaves(end.contacts)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(back.contacts.n_rebuilds) == int(st.contacts.n_rebuilds) + 7
+    assert not np.array_equal(np.asarray(back.contacts.nbrs.reference_position),
+                              np.asarray(st.contacts.nbrs.reference_position))
 
 
 def test_killed_run_leaves_valid_file(tmp_path, small_bin):
@@ -180,7 +203,7 @@ def test_float32_cell_list_rebuilds_and_keeps_time(small_bin):
     scene, params, st = scenes.vertical_bin(60, width=0.05, neighbor="cell-list", dtype="float32", skin=2e-4)
     assert st.integ.q.dtype == jnp.float32
     end = runner.rollout(scene, params, st, 3000)
-    assert int(end.n_rebuilds) > 0 and int(end.checks.fail_code) == 0
+    assert int(end.contacts.n_rebuilds) > 0 and int(end.checks.fail_code) == 0
     assert end.integ.q.dtype == jnp.float32
     assert float(end.time) == pytest.approx(3000 * scene.dt, rel=1e-6)
 

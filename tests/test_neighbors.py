@@ -22,14 +22,14 @@ def falling_heap(neighbor, **kw):
 def test_overflow_and_history_match_all_pairs():
     sa, pa, st_a = falling_heap("all-pairs")
     sc, pc, st_c = falling_heap("cell-list", skin=2e-4, capacity_multiplier=1.0)
-    k0 = st_c.nbr_idx.shape[1]
+    k0 = st_c.contacts.idx.shape[1]
     ref = runner.run(sa, pa, st_a, 0.12, sample_every=0.01, progress=False, log=None)
     got = runner.run(sc, pc, st_c, 0.12, sample_every=0.01, progress=False, log=None)
-    assert got.reallocations >= 1 and got.state.nbr_idx.shape[1] > k0   # it did overflow
-    assert int(got.state.n_rebuilds) > 20                                 # and rebuild often
-    assert int(ref.state.n_rebuilds) == 0
+    assert got.reallocations >= 1 and got.state.contacts.idx.shape[1] > k0   # it did overflow
+    assert int(got.state.contacts.n_rebuilds) > 20                                 # and rebuild often
+    assert int(ref.state.contacts.n_rebuilds) == 0
     # friction springs were in use when the lists were rebuilt
-    assert float(jnp.max(jnp.abs(got.state.hist_pp))) > 0
+    assert float(jnp.max(jnp.abs(got.state.contacts.hist_pp))) > 0
     # Slot order differs between the tables, so sums round differently; stick–slip switches
     # amplify that in the angles (7e-8 rad with ample capacity and few rebuilds, measured).
     # A spring lost at a rebuild would show as ~1e-2 rad.
@@ -64,11 +64,11 @@ def test_fitting_the_slots_keeps_the_springs_and_the_trajectory():
                     particles=False, log=None).state
     wide = runner.grow_neighbor_list(scene, runner.grow_neighbor_list(scene, st))
     fit = runner.fit_neighbor_list(scene, wide)
-    k_wide, k_fit = wide.nbr_idx.shape[1], fit.nbr_idx.shape[1]
+    k_wide, k_fit = wide.contacts.idx.shape[1], fit.contacts.idx.shape[1]
     assert k_fit <= 2 / 3 * k_wide
     assert runner.fit_neighbor_list(scene, fit) is fit  # nothing to gain: left as it is
     # the same springs: per particle, as many, and the same sum of their magnitudes
-    hf, hw = np.asarray(fit.hist_pp), np.asarray(wide.hist_pp)
+    hf, hw = np.asarray(fit.contacts.hist_pp), np.asarray(wide.contacts.hist_pp)
     np.testing.assert_array_equal((hf != 0).sum(1), (hw != 0).sum(1))
     np.testing.assert_allclose(np.abs(hf).sum(1), np.abs(hw).sum(1), rtol=1e-12, atol=0)
     assert (hw != 0).sum() > 50

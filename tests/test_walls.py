@@ -31,7 +31,7 @@ def wall_forces(walls, centres, wall_on=None):
 
     def one(c):
         q = st.integ.q.at[0, :2].set(c)
-        f, _, aux = dyn.force(q, st.integ.u, (st.hist_pp, st.hist_pw))
+        f, _, aux = dyn.force(q, st.integ.u, (st.contacts.hist_pp, st.contacts.hist_pw))
         return f[0, :2], aux.wall["touch"][0]
 
     f, touch = jax.vmap(one)(jnp.asarray(centres))

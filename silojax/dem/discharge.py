@@ -130,6 +130,6 @@ def block(scene: object, params: object, st: object) -> object:
     # stale slots pointing at it see it far away): its reference position moves with it, so
     # a removal does not force a rebuild. A re-entered disc keeps the parking spot as its
     # reference, so its jump into the band does.
-    ref = jnp.where(out[:, None], st.park, st.ref_pos)
-    return st.replace(integ=integ, active=active, layer=layer, outlet=new, ref_pos=ref,
-                      hist_pw=jnp.where(out[:, None], 0.0, st.hist_pw))
+    ref = jnp.where(out[:, None], st.park, st.contacts.ref_pos)
+    contacts = st.contacts.replace(ref_pos=ref, hist_pw=jnp.where(out[:, None], 0.0, st.contacts.hist_pw))
+    return st.replace(integ=integ, active=active, layer=layer, outlet=new, contacts=contacts)

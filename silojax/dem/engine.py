@@ -31,7 +31,7 @@ from silojax.dem.discharge import OutletParams
 from silojax.dem.drag import AirField
 from silojax.dem.inlet import InletParams
 from silojax.dem.materials import ContactLaw
-from silojax.dem.model import Checks, Params, Scene, Sensors, State, disc_mass, layout, real_dtype
+from silojax.dem.model import Checks, Contacts, Params, Scene, Sensors, State, disc_mass, layout, real_dtype
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
 # Largest initial overlap δ/min(R_i, R_j) (pairs) or δ/R_i (walls) ``init_state`` accepts.
@@ -83,7 +83,7 @@ def _gather(st: State, columns):
     are (per-particle array, value behind empty slots) pairs."""
     one = jnp.ones((1,), columns[0][0].dtype)
     table = jnp.stack([jnp.concatenate([c, f * one]) for c, f in columns])
-    return table[:, st.nbr_idx]
+    return table[:, st.contacts.idx]
 
 
 def _pair_overlap(st: State, x, y, xj, yj, Rj):
@@ -206,15 +206,15 @@ def pair_contacts(scene: Scene, params: Params, st: State, capacity: int) -> dic
     code). A pair sits in both discs' slot lists; the row of i < j is kept.
     """
     nx, ny, delta, touch, vn, vt, eta = _pair_kinematics(params, st, st.integ.q, st.integ.u)
-    _, _, fn, ft, _, _ = _apply_law(scene, params.pp, delta, vn, vt, eta, st.hist_pp, touch, nx, ny,
+    _, _, fn, ft, _, _ = _apply_law(scene, params.pp, delta, vn, vt, eta, st.contacts.hist_pp, touch, nx, ny,
                                     st.radius, False)
-    n, k = st.nbr_idx.shape
-    once = touch & (st.nbr_idx > jnp.arange(n, dtype=st.nbr_idx.dtype)[:, None])
+    n, k = st.contacts.idx.shape
+    once = touch & (st.contacts.idx > jnp.arange(n, dtype=st.contacts.idx.dtype)[:, None])
     count = jnp.sum(once.astype(jnp.int32))
     (slot,) = jnp.nonzero(once.ravel(), size=capacity, fill_value=0)
     used = jnp.arange(capacity) < count
     i = jnp.where(used, slot // k, 0).astype(jnp.int32)
-    j = jnp.where(used, st.nbr_idx.ravel()[slot], 0).astype(jnp.int32)
+    j = jnp.where(used, st.contacts.idx.ravel()[slot], 0).astype(jnp.int32)
     return {"contacts/pair": jnp.stack([i, j], 1), "contacts/count": count,
             "contacts/normal_force": jnp.where(used, fn.ravel()[slot], 0.0),
             "contacts/tangential_force": jnp.where(used, ft.ravel()[slot], 0.0)}
@@ -288,7 +288,7 @@ class DEMDynamics:
         tau = jnp.zeros_like(q[:, 2])
         ratio = jnp.zeros_like(q[:, 2])
         damp = wall = None
-        if st.nbr_idx.shape[1] > 0 and scene.n > 1:
+        if st.contacts.idx.shape[1] > 0 and scene.n > 1:
             Fp, tp, hist_pp, rp, damp = pair_terms(scene, params, st, q, u, hist_pp, self.implicit)
             F, tau, ratio = F + Fp, tau + tp, jnp.maximum(ratio, rp)
         if scene.n_walls:
@@ -308,8 +308,8 @@ class DEMDynamics:
         if aux.pair_damp is not None:
             nx, ny, eta = aux.pair_damp
             z = jnp.zeros((1,), v.dtype)
-            vxj = jnp.concatenate([vx, z])[self.st.nbr_idx]
-            vyj = jnp.concatenate([vy, z])[self.st.nbr_idx]
+            vxj = jnp.concatenate([vx, z])[self.st.contacts.idx]
+            vyj = jnp.concatenate([vy, z])[self.st.contacts.idx]
             c = eta * ((vx[:, None] - vxj) * nx + (vy[:, None] - vyj) * ny)
             ox, oy = ox + jnp.sum(c * nx, 1), oy + jnp.sum(c * ny, 1)
         if aux.wall is not None:
@@ -431,21 +431,21 @@ def make_step(scene: Scene) -> StepFunctions:
     def needs_rebuild(st: State) -> jax.Array:
         if not cell:
             return jnp.asarray(False)
-        d2 = jnp.sum((st.position - st.ref_pos) ** 2, -1)
+        d2 = jnp.sum((st.position - st.contacts.ref_pos) ** 2, -1)
         return jnp.any(d2 > (0.5 * scene.skin) ** 2)
 
     def rebuild(st: State) -> State:
         if not cell:
             return st
-        nbrs = st.nbrs.update(st.position - origin)
-        hist = neighbors.remap_history(st.nbr_idx, st.hist_pp, nbrs.idx, scene.n)
-        return st.replace(nbrs=nbrs, nbr_idx=nbrs.idx, hist_pp=hist, ref_pos=st.position,
-                          n_rebuilds=st.n_rebuilds + 1)
+        nbrs = st.contacts.nbrs.update(st.position - origin)
+        hist = neighbors.remap_history(st.contacts.idx, st.contacts.hist_pp, nbrs.idx, scene.n)
+        return st.replace(contacts=st.contacts.replace(
+            nbrs=nbrs, idx=nbrs.idx, hist_pp=hist, ref_pos=st.position, n_rebuilds=st.contacts.n_rebuilds + 1))
 
     def advance(params: Params, st: State) -> State:
         dyn = DEMDynamics(scene, params, st)
         integ, (hp, hw), aux = integrate.step(scene.integrator, st.integ, dyn,
-                                              (st.hist_pp, st.hist_pw), scene.dt)
+                                              (st.contacts.hist_pp, st.contacts.hist_pw), scene.dt)
         # keep parked particles exactly where they are
         q = jnp.where(st.active[:, None], integ.q, jnp.concatenate([st.park, integ.q[:, 2:]], 1))
         u = jnp.where(st.active[:, None], integ.u, 0.0)
@@ -475,7 +475,7 @@ def make_step(scene: Scene) -> StepFunctions:
         new_step = st.step + 1
         res = jnp.zeros((), q.dtype) if aux.cg_residual is None else aux.cg_residual
         return st.replace(
-            integ=integ, hist_pp=hp, hist_pw=hw, sensors=Sensors(acc, st.sensors.steps + 1),
+            integ=integ, contacts=st.contacts.replace(hist_pp=hp, hist_pw=hw), sensors=Sensors(acc, st.sensors.steps + 1),
             # time from the step count: summing dt drifts in float32 (dt < 1 ulp past 64 s)
             time=(new_step * scene.dt).astype(st.time.dtype), step=new_step,
             checks=c.replace(
@@ -660,11 +660,11 @@ def init_state(
     st = State(
         integ=integrate.IntegratorState(q, u, jnp.zeros_like(q), q, u),
         radius=R, mass=mass, inertia=inertia, species=sp, layer=ly, active=act,
-        park=park, nbr_idx=idx, nbrs=nbrs, ref_pos=pos,
-        hist_pp=jnp.zeros(idx.shape, dt_), hist_pw=jnp.zeros((n, scene.n_walls), dt_),
+        park=park,
+        contacts=Contacts(idx=idx, nbrs=nbrs, ref_pos=pos, hist_pp=jnp.zeros(idx.shape, dt_),
+                          hist_pw=jnp.zeros((n, scene.n_walls), dt_), n_rebuilds=jnp.zeros((), jnp.int32)),
         sensors=Sensors(jnp.zeros((scene.n_bins, 4), dt_), jnp.zeros((), jnp.int32)),
         time=zero, step=step0,
-        n_rebuilds=jnp.zeros((), jnp.int32),
         checks=Checks(ke_limit=jnp.asarray(ke_limit, dt_), max_overlap_seen=zero, cg_residual=zero,
                       fail_code=jnp.zeros((), jnp.int32), fail_step=jnp.zeros_like(step0),
                       fail_particle=jnp.zeros((), jnp.int32)),
@@ -680,7 +680,8 @@ def _first_force(scene: Scene, params: Params, st: State):
     the contact law's few hundred operations each compiled on their own (seconds per scene).
     It does not count as a step of tangential history: its springs are dropped."""
     dyn = DEMDynamics(scene, params, st)
-    integ, _, _ = integrate.init(scene.integrator, st.integ.q, st.integ.u, dyn, (st.hist_pp, st.hist_pw), scene.dt)
+    c = st.contacts
+    integ, _, _ = integrate.init(scene.integrator, st.integ.q, st.integ.u, dyn, (c.hist_pp, c.hist_pw), scene.dt)
     return integ
 
 
@@ -759,14 +760,14 @@ def energies(scene: Scene, params: Params, st: State) -> dict:
     ke_r = jnp.sum(jnp.where(act, 0.5 * st.inertia * u[:, 2] ** 2, 0.0))
     pe_g = -jnp.sum(jnp.where(act, st.mass * (x @ params.gravity), 0.0))
     el = jnp.zeros((), x.dtype)
-    if scene.n > 1 and st.nbr_idx.shape[1] > 0:
+    if scene.n > 1 and st.contacts.idx.shape[1] > 0:
         xj, yj, Rj = _gather(st, ((x[:, 0], _FAR), (x[:, 1], _FAR), (st.radius, 0.0)))
         *_, delta, touch = _pair_overlap(st, x[:, 0], x[:, 1], xj, yj, Rj)
-        e = 0.5 * params.pp.kn * delta**2 + 0.5 * params.pp.kt * st.hist_pp**2
+        e = 0.5 * params.pp.kn * delta**2 + 0.5 * params.pp.kt * st.contacts.hist_pp**2
         el = el + 0.5 * jnp.sum(jnp.where(touch, e, 0.0))  # each pair sits in two slots
     if scene.n_walls:
         delta, touch = wall_contacts(scene, params, st)
-        e = 0.5 * params.pw.kn * delta**2 + 0.5 * params.pw.kt * st.hist_pw**2
+        e = 0.5 * params.pw.kn * delta**2 + 0.5 * params.pw.kt * st.contacts.hist_pw**2
         el = el + jnp.sum(jnp.where(touch, e, 0.0))
     return {"kinetic_translational": ke_t, "kinetic_rotational": ke_r,
             "potential_gravity": pe_g, "elastic": el}

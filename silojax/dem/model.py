@@ -124,6 +124,23 @@ class Params:
 
 
 @pytree_dataclass
+class Contacts:
+    """The neighbour table and the tangential springs that live on it: what a neighbour
+    rebuild changes (``engine.make_step``, ``neighbors``) and a contact force reads.
+
+    A spring is the tangential displacement ξ of Cundall and Strack's model (m), kept per
+    neighbour slot for particle pairs and per wall for particle-wall contacts; a rebuild
+    carries each pair's spring to its new slot (``neighbors.remap_history``)."""
+
+    idx: jnp.ndarray  # [N, K] int32 neighbour of each slot, N = empty slot
+    nbrs: object  # jax-md NeighborList (cell-list scenes) or None (dense)
+    ref_pos: jnp.ndarray  # [N, 2] m, positions at the last neighbour build
+    hist_pp: jnp.ndarray  # [N, K] m, the pair springs, aligned with idx
+    hist_pw: jnp.ndarray  # [N, W] m, the wall springs
+    n_rebuilds: jnp.ndarray  # neighbour builds so far
+
+
+@pytree_dataclass
 class Sensors:
     """The wall sensors' sums since they were last cleared (``silojax.dem.sensors``)."""
 
@@ -147,6 +164,10 @@ class Checks:
 
 @pytree_dataclass
 class State:
+    """Everything that changes in a run: the particles (their own fields here), the contacts,
+    the wall sensors, the in-run checks, the clock, and the inlet's and outlet's states
+    (``None`` in a scene without one)."""
+
     integ: integrate.IntegratorState  # q, u, f, q_prev, u_prev : [N, 3]
     radius: jnp.ndarray  # [N] m
     mass: jnp.ndarray  # [N] kg
@@ -155,15 +176,10 @@ class State:
     layer: jnp.ndarray  # [N] int32 (colouring)
     active: jnp.ndarray  # [N] bool
     park: jnp.ndarray  # [N, 2] m, where an inactive particle waits
-    nbr_idx: jnp.ndarray  # [N, K] int32, N = empty slot
-    nbrs: object  # jax-md NeighborList (cell-list) or None
-    ref_pos: jnp.ndarray  # [N, 2] positions at the last neighbour build
-    hist_pp: jnp.ndarray  # [N, K] m, tangential springs aligned with nbr_idx
-    hist_pw: jnp.ndarray  # [N, W] m
+    contacts: Contacts
     sensors: Sensors
     time: jnp.ndarray
     step: jnp.ndarray
-    n_rebuilds: jnp.ndarray
     checks: Checks
     inlet: object = None  # silojax.dem.inlet.InletState when the scene has an inlet
     outlet: object = None  # silojax.dem.discharge.OutletState when the scene has an open outlet

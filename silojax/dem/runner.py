@@ -129,10 +129,10 @@ def sample_record(scene: Scene, params: Params, st: State, particles: bool = Tru
     """The datasets of one sample; ``contacts`` > 0: also the particle–particle contacts, a
     list of that many rows (``engine.pair_contacts``)."""
     rec = {"time": st.time, "counts/active": jnp.sum(st.active.astype(jnp.int32)),
-           "counts/step": st.step, "counts/rebuilds": st.n_rebuilds}
+           "counts/step": st.step, "counts/rebuilds": st.contacts.n_rebuilds}
     if particles:
         rec.update(particle_record(st))
-    if contacts and scene.n > 1 and st.nbr_idx.shape[1] > 0:
+    if contacts and scene.n > 1 and st.contacts.idx.shape[1] > 0:
         rec.update(engine.pair_contacts(scene, params, st, contacts))
     if scene.n_walls:
         mean = st.sensors.acc / jnp.maximum(st.sensors.steps, 1).astype(st.sensors.acc.dtype)
@@ -252,7 +252,7 @@ def _check_once(scene: Scene, params: Params, state: State) -> None:
 def check_overflow(st: State, where: str) -> State:
     """Raise when a neighbour list overflowed during a rollout (contacts were dropped);
     ``run`` grows the list and re-runs instead. Not checked under a trace."""
-    if st.nbrs is not None and _concrete(st.nbrs) and neighbors.overflowed(st.nbrs):
+    if st.contacts.nbrs is not None and _concrete(st.contacts.nbrs) and neighbors.overflowed(st.contacts.nbrs):
         raise RuntimeError(f"{where}: the neighbour list overflowed, so contacts were dropped; "
                            "allocate more slots (init_state(..., neighbor_slots=...)) or use runner.run, "
                            "which grows the list and re-runs")
@@ -343,19 +343,19 @@ def common_neighbor_lists(states, n: int) -> list:
     """States whose jax-md neighbour lists share one slot count and cell capacity (static
     metadata of the list), so that they stack into one batch: extra slots are empty (index
     n) with zero springs, which changes no force."""
-    if states[0].nbrs is None:
+    if states[0].contacts.nbrs is None:
         return states
-    K = max(int(s.nbrs.max_occupancy) for s in states)
-    C = max(int(s.nbrs.cell_list_capacity or 0) for s in states) or None
+    K = max(int(s.contacts.nbrs.max_occupancy) for s in states)
+    C = max(int(s.contacts.nbrs.cell_list_capacity or 0) for s in states) or None
     out = []
     for s in states:
-        pad = K - s.nbr_idx.shape[1]
-        idx = jnp.pad(s.nbr_idx, ((0, 0), (0, pad)), constant_values=n)
-        hist = jnp.pad(s.hist_pp, ((0, 0), (0, pad)))
+        pad = K - s.contacts.idx.shape[1]
+        idx = jnp.pad(s.contacts.idx, ((0, 0), (0, pad)), constant_values=n)
+        hist = jnp.pad(s.contacts.hist_pp, ((0, 0), (0, pad)))
         # every allocate makes new cell-list closures over the same box and cell size
-        nb = dataclasses.replace(s.nbrs, idx=idx, max_occupancy=K, cell_list_capacity=C,
-                                 cell_list_fn=states[0].nbrs.cell_list_fn)
-        out.append(s.replace(nbrs=nb, nbr_idx=idx, hist_pp=hist))
+        nb = dataclasses.replace(s.contacts.nbrs, idx=idx, max_occupancy=K, cell_list_capacity=C,
+                                 cell_list_fn=states[0].contacts.nbrs.cell_list_fn)
+        out.append(s.replace(contacts=s.contacts.replace(nbrs=nb, idx=idx, hist_pp=hist)))
     return out
 
 
@@ -363,8 +363,8 @@ def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool 
     """Re-allocate the cell list at ``st``'s positions with more neighbour slots (``slots``)
     and/or a larger cell capacity (``cells``), carrying the springs to the new slots."""
     nfn, pos = _list_at(scene, st)
-    k_old = st.nbr_idx.shape[1]
-    cap_old = st.nbrs.cell_list_capacity or 0
+    k_old = st.contacts.idx.shape[1]
+    cap_old = st.contacts.nbrs.cell_list_capacity or 0
     cap = cap_old + max(1, cap_old // 2) if cells else cap_old
     extra = max(2, k_old // 2) if slots else max(0, k_old - int(nfn.allocate(pos).idx.shape[1]))
     while True:
@@ -383,18 +383,18 @@ def _list_at(scene: Scene, st: State):
 
 def _with_list(scene: Scene, st: State, nb) -> State:
     """``st`` with the neighbour list ``nb`` built at its positions, the springs carried to its slots."""
-    hist = neighbors.remap_history(st.nbr_idx, st.hist_pp, nb.idx, scene.n)
-    return st.replace(nbrs=nb, nbr_idx=nb.idx, hist_pp=hist, ref_pos=st.position)
+    hist = neighbors.remap_history(st.contacts.idx, st.contacts.hist_pp, nb.idx, scene.n)
+    return st.replace(contacts=st.contacts.replace(nbrs=nb, idx=nb.idx, hist_pp=hist, ref_pos=st.position))
 
 
 def remade_neighbor_list(scene: Scene, st: State, slots: int = 0, cell_capacity: int = 0) -> State:
     """``st`` with a neighbour list made anew for ``scene`` at its positions, with at least
-    ``slots`` slots (and cell capacity), every spring carried to its new slot. ``st.nbr_idx``
+    ``slots`` slots (and cell capacity), every spring carried to its new slot. ``st.contacts.idx``
     must mark empty slots with ``scene.n``."""
     if scene.neighbor != "cell-list":
         idx = jnp.asarray(neighbors.all_pairs_idx(scene.n))
-        return st.replace(nbrs=None, nbr_idx=idx, ref_pos=st.position,
-                          hist_pp=neighbors.remap_history(st.nbr_idx, st.hist_pp, idx, scene.n))
+        hist = neighbors.remap_history(st.contacts.idx, st.contacts.hist_pp, idx, scene.n)
+        return st.replace(contacts=st.contacts.replace(nbrs=None, idx=idx, ref_pos=st.position, hist_pp=hist))
     nfn, pos = _list_at(scene, st)
     nb = neighbors.allocate(nfn, pos, 0, cell_capacity)
     if nb.idx.shape[1] < slots:
@@ -415,11 +415,11 @@ def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> S
     The forces are the same (every pair within the cutoff is in either list); only the order
     of the zero-padded sums over slots changes, in the last bits.
     """
-    if st.nbrs is None:
+    if st.contacts.nbrs is None:
         return st
     nfn, pos = _list_at(scene, st)
-    nb = neighbors.allocate(nfn, pos, 0, st.nbrs.cell_list_capacity or 0)
-    if nb.idx.shape[1] > shrink_below * st.nbr_idx.shape[1]:
+    nb = neighbors.allocate(nfn, pos, 0, st.contacts.nbrs.cell_list_capacity or 0)
+    if nb.idx.shape[1] > shrink_below * st.contacts.idx.shape[1]:
         return st
     return _with_list(scene, st, nb)
 
@@ -468,15 +468,16 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
     return p if p <= PREFIX_MAX_SHARE * scene.n else None
 
 
-_PER_PARTICLE = ("radius", "mass", "inertia", "species", "layer", "active", "park", "ref_pos", "hist_pp",
-                 "hist_pw")
+_PER_PARTICLE = ("radius", "mass", "inertia", "species", "layer", "active", "park")
+_PER_PARTICLE_CONTACTS = ("ref_pos", "hist_pp", "hist_pw")
 
 
 def _take(st: State, p: int) -> State:
-    nb = st.nbrs
+    c, nb = st.contacts, st.contacts.nbrs
     nb = dataclasses.replace(nb, idx=jnp.minimum(nb.idx[:p], p), reference_position=nb.reference_position[:p])
-    return st.replace(integ=jax.tree.map(lambda a: a[:p], st.integ), nbr_idx=jnp.minimum(st.nbr_idx[:p], p),
-                      nbrs=nb, inlet=st.inlet.replace(end=jnp.minimum(st.inlet.end, p)),
+    contacts = c.replace(idx=jnp.minimum(c.idx[:p], p), nbrs=nb, **{k: getattr(c, k)[:p] for k in _PER_PARTICLE_CONTACTS})
+    return st.replace(integ=jax.tree.map(lambda a: a[:p], st.integ), contacts=contacts,
+                      inlet=st.inlet.replace(end=jnp.minimum(st.inlet.end, p)),
                       **{k: getattr(st, k)[:p] for k in _PER_PARTICLE})
 
 
@@ -484,10 +485,13 @@ def _put(full: State, part: State) -> State:
     p, n = part.radius.shape[0], full.radius.shape[0]
     cat = lambda a, b: jnp.concatenate([b, a[p:]])  # noqa: E731
     back = lambda i: jnp.where(i >= p, n, i)  # noqa: E731
-    nb = dataclasses.replace(part.nbrs, idx=cat(full.nbrs.idx, back(part.nbrs.idx)),
-                             reference_position=cat(full.nbrs.reference_position, part.nbrs.reference_position))
-    return part.replace(integ=jax.tree.map(cat, full.integ, part.integ), nbr_idx=cat(full.nbr_idx, back(part.nbr_idx)),
-                        nbrs=nb, inlet=part.inlet.replace(end=full.inlet.end),
+    fc, pc = full.contacts, part.contacts
+    nb = dataclasses.replace(pc.nbrs, idx=cat(fc.nbrs.idx, back(pc.nbrs.idx)),
+                             reference_position=cat(fc.nbrs.reference_position, pc.nbrs.reference_position))
+    contacts = pc.replace(idx=cat(fc.idx, back(pc.idx)), nbrs=nb,
+                          **{k: cat(getattr(fc, k), getattr(pc, k)) for k in _PER_PARTICLE_CONTACTS})
+    return part.replace(integ=jax.tree.map(cat, full.integ, part.integ), contacts=contacts,
+                        inlet=part.inlet.replace(end=full.inlet.end),
                         **{k: cat(getattr(full, k), getattr(part, k)) for k in _PER_PARTICLE})
 
 
@@ -540,10 +544,10 @@ def state_leaves(st: State) -> dict:
 
 def checkpoint_meta(scene: Scene, st: State, n_samples: int) -> dict:
     meta = {"scene": dataclasses.asdict(scene), "n_samples_written": n_samples, "time": float(st.time)}
-    if st.nbrs is not None:
-        meta["nbrs"] = {"max_occupancy": int(st.nbrs.max_occupancy),
-                        "cell_list_capacity": int(st.nbrs.cell_list_capacity)
-                        if st.nbrs.cell_list_capacity is not None else None}
+    if st.contacts.nbrs is not None:
+        meta["nbrs"] = {"max_occupancy": int(st.contacts.nbrs.max_occupancy),
+                        "cell_list_capacity": int(st.contacts.nbrs.cell_list_capacity)
+                        if st.contacts.nbrs.cell_list_capacity is not None else None}
     return meta
 
 
@@ -554,13 +558,13 @@ def save_checkpoint(path: str | os.PathLike, scene: Scene, st: State, n_samples:
 def load_checkpoint(path: str | os.PathLike, template: State) -> tuple[State, dict]:
     """Restore a State saved by ``save_checkpoint``; ``template`` gives its structure."""
     leaves, meta = io.load_checkpoint(path)
-    if template.nbrs is not None and "nbrs" in meta:
-        nb = dataclasses.replace(template.nbrs, max_occupancy=meta["nbrs"]["max_occupancy"],
+    if template.contacts.nbrs is not None and "nbrs" in meta:
+        nb = dataclasses.replace(template.contacts.nbrs, max_occupancy=meta["nbrs"]["max_occupancy"],
                                  cell_list_capacity=meta["nbrs"]["cell_list_capacity"])
-        template = template.replace(nbrs=nb)
+        template = template.replace(contacts=template.contacts.replace(nbrs=nb))
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     keys = [jax.tree_util.keystr(p) for p, _ in flat]
-    leaves = {MOVED_LEAVES.get(k, k): v for k, v in leaves.items()}
+    leaves = {_moved(k): v for k, v in leaves.items()}
     vals = [jnp.asarray(leaves[k]) if k in leaves or k not in ADDED_LEAVES else v for k, (_, v) in zip(keys, flat)]
     return jax.tree_util.tree_unflatten(treedef, vals), meta
 
@@ -568,10 +572,23 @@ def load_checkpoint(path: str | os.PathLike, template: State) -> tuple[State, di
 # leaves a checkpoint written before them lacks; the template's value is what they held then
 ADDED_LEAVES = {".inlet.end"}
 # leaves that moved, by their key in a checkpoint written before (the in-run checks' and the
-# wall sensors' fields, once State's own, are State.checks and State.sensors since 2026-12-18)
+# wall sensors' fields, once State's own, are State.checks and State.sensors since 2026-12-18;
+# the neighbour table's and the springs' are State.contacts since 2026-12-18)
 MOVED_LEAVES = {**{f".{k}": f".checks.{k}" for k in
                    ("ke_limit", "max_overlap_seen", "cg_residual", "fail_code", "fail_step", "fail_particle")},
-                ".sensor_acc": ".sensors.acc", ".sensor_steps": ".sensors.steps"}
+                ".sensor_acc": ".sensors.acc", ".sensor_steps": ".sensors.steps",
+                **{f".{k}": f".contacts.{k}" for k in ("nbrs", "ref_pos", "hist_pp", "hist_pw", "n_rebuilds")},
+                ".nbr_idx": ".contacts.idx"}
+
+
+def _moved(key: str) -> str:
+    """A checkpoint's leaf key as it is now: a moved leaf, or a leaf under a moved sub-tree
+    (``.nbrs.idx`` → ``.contacts.nbrs.idx``)."""
+    head, dot, rest = key.partition(".")[2].partition(".")
+    old = f".{head}"
+    if key in MOVED_LEAVES:
+        return MOVED_LEAVES[key]
+    return MOVED_LEAVES[old] + dot + rest if dot and old in MOVED_LEAVES else key
 
 
 # --------------------------------------------------------------------------- run
@@ -684,22 +701,22 @@ def run(
                 t_wall += _time.perf_counter() - t0
                 # An overflow drops contacts, which can itself make the chunk fail: grow and
                 # re-run. A run that blew up overflows too, so only a few tries per chunk.
-                if (new.nbrs is not None and neighbors.overflowed(new.nbrs)
+                if (new.contacts.nbrs is not None and neighbors.overflowed(new.contacts.nbrs)
                         and (int(new.checks.fail_code) == 0 or grown < MAX_REGROW)):
                     grown += 1
-                    k_before = start.nbr_idx.shape[1]
-                    cap_before = start.nbrs.cell_list_capacity
-                    slots, cells = neighbors.overflow_kind(new.nbrs)
+                    k_before = start.contacts.idx.shape[1]
+                    cap_before = start.contacts.nbrs.cell_list_capacity
+                    slots, cells = neighbors.overflow_kind(new.contacts.nbrs)
                     start = grow_neighbor_list(scene, start, slots=slots or not cells, cells=cells)
                     reallocs += 1
-                    if start.nbr_idx.shape[1] <= k_before and start.nbrs.cell_list_capacity <= cap_before:
+                    if start.contacts.idx.shape[1] <= k_before and start.contacts.nbrs.cell_list_capacity <= cap_before:
                         raise RuntimeError(
                             f"neighbour list overflowed at capacity {k_before} and cannot grow "
                             f"(N = {scene.n}); the cell list itself overflowed — more particles "
                             "crowd into one cell than it can hold (particles piled up or out of the box)")
                     if log:
-                        log(f"neighbour list overflowed: slots -> {start.nbr_idx.shape[1]}, cell capacity -> "
-                            f"{start.nbrs.cell_list_capacity}, chunk re-run from its start")
+                        log(f"neighbour list overflowed: slots -> {start.contacts.idx.shape[1]}, cell capacity -> "
+                            f"{start.contacts.nbrs.cell_list_capacity}, chunk re-run from its start")
                     continue
                 break
             rec = add_stresses({k: np.asarray(v) for k, v in rec.items()}, static, scene.thickness)
@@ -728,7 +745,7 @@ def run(
                 bar.update(float(state.time) - bar.n)
                 bar.set_postfix_str(f"{steps_done / max(t_wall, 1e-9):.3g} steps/s, "
                                     f"{int(rec['counts/active'][-1])} particles, "
-                                    f"{int(state.n_rebuilds)} rebuilds")
+                                    f"{int(state.contacts.n_rebuilds)} rebuilds")
             if until is not None:
                 stopped = until(state)
                 if stopped:
