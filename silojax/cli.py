@@ -193,15 +193,13 @@ def cmd_air(args: argparse.Namespace) -> int:
     """The air–particle ALE model (thesis chapter V) on an air scene file."""
     import json
 
-    from silojax.config.scenefile import bundled
+    from silojax.config.build import scene_path
     from silojax.fluid import scene as fscene
 
-    path = args.scene
-    if not Path(path).exists():
-        path = bundled(path)
-        if path is None:
-            print(f"error: air scene '{args.scene}' not found (bundled: air-silo, air-quick)", file=sys.stderr)
-            return 2
+    path = scene_path(args.scene)  # a file, or a bundled scene's name, as for run and info
+    if path is None:
+        print(f"error: air scene '{args.scene}' not found (bundled: air-silo, air-quick)", file=sys.stderr)
+        return 2
     try:
         sc = fscene.load(path)
     except ValueError as e:  # the scene's own checks name the field, value and range

@@ -44,9 +44,9 @@ def kind(spec: str | os.PathLike | dict) -> str:
     raise SceneError(f"'{os.fspath(spec)}' is neither a scene file nor a preset; {_names()}")
 
 
-def scene_path(spec: str | os.PathLike) -> Path:
+def scene_path(spec: str | os.PathLike) -> Path | None:
     """The file a scene-file ``spec`` names: the path itself, or the bundled scene of that
-    name (``kind(spec)`` must be "scene file")."""
+    name; None for neither (``kind(spec)`` says why)."""
     return Path(spec) if Path(spec).is_file() else scenefile.bundled(str(spec))
 
 
