@@ -13,15 +13,17 @@ from numpy.typing import ArrayLike
 
 
 def closest_point_xy(x: ArrayLike, y: ArrayLike, ax: ArrayLike, ay: ArrayLike, bx: ArrayLike,
-                     by: ArrayLike) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+                     by: ArrayLike) -> tuple[ArrayLike, ArrayLike, ArrayLike]:
     """Closest point (p_x, p_y) of segments a→b to points (x, y), and its parameter s in [0, 1].
 
     Clamping s gives the rounded ends of the wall, i.e. the three cases (i)–(iii) of
     thesis §4.2.2 in one expression. Arguments broadcast component-wise.
     """
+    # NumPy in, NumPy out (no JAX operation to compile for a set-up check); JAX otherwise
+    xp = np if all(isinstance(v, np.ndarray | float | int) for v in (x, y, ax, ay, bx, by)) else jnp
     ex, ey = bx - ax, by - ay
     L2 = ex * ex + ey * ey
-    s = jnp.clip(((x - ax) * ex + (y - ay) * ey) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    s = xp.clip(((x - ax) * ex + (y - ay) * ey) / xp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
     return ax + s * ex, ay + s * ey, s
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from numpy.typing import ArrayLike, DTypeLike
 
 from silojax.core.pytree import pytree_dataclass
@@ -81,8 +82,9 @@ def make_params(mode: str, y_cut: float, lower: ArrayLike, upper: ArrayLike, vel
 
 
 def init_state(n: int, seed: int = 0, dtype: DTypeLike = jnp.float64) -> OutletState:
-    z, i0 = jnp.zeros((), dtype), jnp.zeros((), jnp.int32)
-    return OutletState(i0, z, z, i0, jnp.zeros((n,), bool), jnp.asarray(-1.0, dtype),
+    # NumPy values moved to JAX: no operation to compile (engine.init_state)
+    z, i0 = jnp.asarray(np.zeros((), dtype)), jnp.asarray(np.int32(0))
+    return OutletState(i0, z, z, i0, jnp.asarray(np.zeros((n,), bool)), jnp.asarray(np.asarray(-1.0, dtype)),
                        jax.random.PRNGKey(seed + 7919), i0)
 
 

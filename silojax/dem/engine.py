@@ -614,61 +614,67 @@ def init_state(
     ``allow_overlap``; parked (inactive) particles are ignored.
     """
     dt_ = real_dtype(scene)
+    # The per-particle arrays are made in NumPy and moved to JAX once: op by op in JAX each
+    # operation would be compiled for its shapes (about 25 per scene, 10-50 ms each even
+    # from the persistent cache), and the arithmetic is the same IEEE operations.
+    f_ = np.dtype(dt_)
     n = scene.n
-    pos = jnp.asarray(position, dt_).reshape(n, 2)
-    vel = jnp.zeros((n, 2), dt_) if velocity is None else jnp.asarray(velocity, dt_).reshape(n, 2)
-    om = jnp.zeros((n,), dt_) if omega is None else jnp.asarray(omega, dt_).reshape(n)
-    ang = jnp.zeros((n,), dt_) if angle is None else jnp.asarray(angle, dt_).reshape(n)
-    R = jnp.broadcast_to(jnp.asarray(radius, dt_), (n,))
-    rho = jnp.broadcast_to(jnp.asarray(density, dt_), (n,))
-    act = jnp.ones((n,), bool) if active is None else jnp.asarray(active, bool).reshape(n)
-    mass = disc_mass(rho, R, scene.thickness)
-    inertia = 0.5 * mass * R**2
+    pos = np.asarray(position, f_).reshape(n, 2)
+    vel = np.zeros((n, 2), f_) if velocity is None else np.asarray(velocity, f_).reshape(n, 2)
+    om = np.zeros((n,), f_) if omega is None else np.asarray(omega, f_).reshape(n)
+    ang = np.zeros((n,), f_) if angle is None else np.asarray(angle, f_).reshape(n)
+    R = np.broadcast_to(np.asarray(radius, f_), (n,)).copy()
+    rho = np.broadcast_to(np.asarray(density, f_), (n,))
+    act = np.ones((n,), bool) if active is None else np.asarray(active, bool).reshape(n)
+    mass = disc_mass(rho, R, f_.type(scene.thickness))
+    inertia = f_.type(0.5) * mass * R**2
     if park is None:
-        park = jnp.full((n, 2), _FAR / 10, dt_) + jnp.arange(n, dtype=dt_)[:, None]
-    park = jnp.asarray(park, dt_)
-    pos = jnp.where(act[:, None], pos, park)
-    vel = jnp.where(act[:, None], vel, 0.0)
+        park = np.full((n, 2), _FAR / 10, f_) + np.arange(n, dtype=f_)[:, None]
+    park = np.asarray(park, f_)
+    pos = np.where(act[:, None], pos, park)
+    vel = np.where(act[:, None], vel, f_.type(0.0))
     overlaps = initial_overlaps(params, pos, R, mass, act)
     if not allow_overlap:
         check_initial_overlaps(overlaps)
-    sp = jnp.zeros((n,), jnp.int32) if species is None else jnp.asarray(species, jnp.int32)
-    ly = jnp.zeros((n,), jnp.int32) if layer is None else jnp.asarray(layer, jnp.int32)
+    sp = np.zeros((n,), np.int32) if species is None else np.asarray(species, np.int32)
+    ly = np.zeros((n,), np.int32) if layer is None else np.asarray(layer, np.int32)
     if scene.neighbor == "cell-list":
         nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
-        dense = neighbors.dense_cell_capacity(scene.cutoff, float(jnp.min(R))) if neighbor_slots else 0
-        nbrs = neighbors.allocate(nfn, pos - jnp.asarray(scene.origin, dt_), neighbor_slots, dense)
+        dense = neighbors.dense_cell_capacity(scene.cutoff, float(np.min(R))) if neighbor_slots else 0
+        nbrs = neighbors.allocate(nfn, jax.device_put(pos - np.asarray(scene.origin, f_)), neighbor_slots, dense)
         idx = nbrs.idx
     else:
         nbrs = None
         idx = jnp.asarray(neighbors.all_pairs_idx(n))
-    q = jnp.concatenate([pos, ang[:, None]], 1)
-    u = jnp.concatenate([vel, om[:, None]], 1)
+    q = np.concatenate([pos, ang[:, None]], 1)
+    u = np.concatenate([vel, om[:, None]], 1)
     if ke_limit is None:
         # Far more than gravity (and the springs of any allowed initial overlap) can ever
         # supply across the domain: blow-up, not physics. Without the elastic term a scene
         # at rest in zero gravity, started overlapping, would read as a blow-up.
         g = float(np.linalg.norm(np.asarray(params.gravity)))
         span = float(np.linalg.norm(np.asarray(scene.box)))
-        ke0 = float(jnp.sum(0.5 * mass * jnp.sum(vel**2, -1) + 0.5 * inertia * om**2))
+        m64 = mass.astype(np.float64)
+        ke0 = float(np.sum(0.5 * m64 * np.sum(vel.astype(np.float64) ** 2, -1) + 0.5 * inertia * om.astype(np.float64) ** 2))
         # air drag can bring a particle up to the air's fastest speed
-        u_air = float(jnp.max(jnp.abs(params.air.u)) * jnp.abs(params.air.scale)) if scene.air else 0.0
-        ke_air = float(jnp.sum(mass)) * 2.0 * u_air**2
-        ke_limit = 10.0 * (ke0 + overlaps["elastic"] + float(jnp.sum(mass)) * g * span + ke_air) + 1e-12
-    zero = jnp.zeros((), dt_)
-    step0 = jnp.zeros((), jnp.int64 if dt_ == jnp.float64 else jnp.int32)
+        u_air = float(np.max(np.abs(np.asarray(params.air.u))) * abs(float(params.air.scale))) if scene.air else 0.0
+        ke_air = float(np.sum(m64)) * 2.0 * u_air**2
+        ke_limit = 10.0 * (ke0 + overlaps["elastic"] + float(np.sum(m64)) * g * span + ke_air) + 1e-12
+    j = lambda a, t=None: jax.device_put(np.asarray(a, t))  # noqa: E731  (a transfer, no compile)
+    zero = j(0.0, f_)
+    step0 = j(0, np.int64 if f_ == np.float64 else np.int32)
+    i0 = j(0, np.int32)
     st = State(
-        integ=integrate.IntegratorState(q, u, jnp.zeros_like(q), q, u),
-        radius=R, mass=mass, inertia=inertia, species=sp, layer=ly, active=act,
-        park=park,
-        contacts=Contacts(idx=idx, nbrs=nbrs, ref_pos=pos, hist_pp=jnp.zeros(idx.shape, dt_),
-                          hist_pw=jnp.zeros((n, scene.n_walls), dt_), n_rebuilds=jnp.zeros((), jnp.int32)),
-        sensors=Sensors(jnp.zeros((scene.n_bins, 4), dt_), jnp.zeros((), jnp.int32)),
+        integ=integrate.IntegratorState(j(q), j(u), j(np.zeros_like(q)), j(q), j(u)),
+        radius=j(R), mass=j(mass), inertia=j(inertia), species=j(sp), layer=j(ly), active=j(act),
+        park=j(park),
+        contacts=Contacts(idx=idx, nbrs=nbrs, ref_pos=j(pos), hist_pp=j(np.zeros(idx.shape, f_)),
+                          hist_pw=j(np.zeros((n, scene.n_walls), f_)), n_rebuilds=i0),
+        sensors=Sensors(j(np.zeros((scene.n_bins, 4), f_)), i0),
         time=zero, step=step0,
-        checks=Checks(ke_limit=jnp.asarray(ke_limit, dt_), max_overlap_seen=zero, cg_residual=zero,
-                      fail_code=jnp.zeros((), jnp.int32), fail_step=jnp.zeros_like(step0),
-                      fail_particle=jnp.zeros((), jnp.int32)),
-        inlet=inlet.init_state(np.asarray(act), inlet_seed, dt_) if scene.has_inlet else None,
+        checks=Checks(ke_limit=j(ke_limit, f_), max_overlap_seen=zero, cg_residual=zero,
+                      fail_code=i0, fail_step=step0, fail_particle=i0),
+        inlet=inlet.init_state(act, inlet_seed, dt_) if scene.has_inlet else None,
         outlet=discharge.init_state(n, inlet_seed, dt_) if scene.has_outlet else None,
     )
     return st.replace(integ=_first_force(scene, params, st))

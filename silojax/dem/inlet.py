@@ -107,10 +107,11 @@ def init_state(active: ArrayLike, seed: int = 0, dtype: DTypeLike = jnp.float64)
     if act[nxt:].any():
         raise InletError("the inlet queue must be the slots after the last active particle: "
                          f"slot {nxt} is inactive but slot {nxt + int(np.argmax(act[nxt:]))} is active")
-    z = jnp.zeros((), dtype)
-    i0 = jnp.zeros((), jnp.int32)
-    return InletState(jnp.asarray(nxt, jnp.int32), z, jax.random.PRNGKey(seed), i0, z, z, i0,
-                      jnp.asarray(len(act), jnp.int32))
+    # NumPy values moved to JAX: no operation to compile (engine.init_state)
+    z = jnp.asarray(np.zeros((), dtype))
+    i0 = jnp.asarray(np.int32(0))
+    return InletState(jnp.asarray(np.int32(nxt)), z, jax.random.PRNGKey(seed), i0, z, z, i0,
+                      jnp.asarray(np.int32(len(act))))
 
 
 def due(scene: object, st: object) -> jax.Array:
