@@ -385,14 +385,15 @@ def wall_sums(scene: Scene, aux: ForceAux, u_new: jax.Array, implicit: bool) -> 
     fx, fy = -(fn * nx - ft * ny), -(fn * ny + ft * nx)  # on the wall
     vals = jnp.stack([fn, wl["ft_along"], fx, fy], -1)
     vals = jnp.where(wl["touch"][..., None], vals, 0.0)
-    # Binning as a one-hot contraction (a matrix product) rather than a scatter-add:
-    # measured 0.8 ms → 0.1 ms per step at N = 7,500 on CPU.
-    bmax = max(scene.wall_bins)
-    bins = jnp.asarray(scene.wall_bins, dtype=wl["s"].dtype)
-    k = jnp.clip(jnp.floor(wl["s"] * bins[None, :]), 0, bins[None, :] - 1)
-    onehot = (k[..., None] == jnp.arange(bmax, dtype=k.dtype)).astype(vals.dtype)
-    per_wall = jnp.einsum("nwb,nwc->wbc", onehot, vals)
-    return jnp.concatenate([per_wall[w, :nb] for w, nb in enumerate(scene.wall_bins)], 0)
+    # bin b of wall w holds the contact points a + s (b − a) with floor(s n_w) = b; the bins
+    # of all walls in one row (wall 0's first), summed by a scatter-add over the [N, W]
+    # contacts. Measured at N = 7,500 (XLA's classic CPU emitters): 0.13 ms against 0.16 ms
+    # for a one-hot contraction with three 10-bin walls, 0.19 against 0.68 ms with a silo's
+    # 30/14/4/14/30 bins, where the one-hot grows with walls × the most bins of any wall.
+    bins = np.asarray(scene.wall_bins)
+    k = jnp.clip(jnp.floor(wl["s"] * bins.astype(wl["s"].dtype)), 0, bins - 1).astype(jnp.int32)
+    first = np.concatenate([[0], np.cumsum(bins)[:-1]]).astype(np.int32)
+    return jax.ops.segment_sum(vals.reshape(-1, 4), (k + first).ravel(), num_segments=int(bins.sum()))
 
 
 # --------------------------------------------------------------------------- step
