@@ -124,13 +124,16 @@ def test_a_discharge_sweep_equals_its_single_runs(runs):
     """Both modes of the wide outlet as one batch (``silojax.sweep``, the bed loaded from the
     cache both single runs used): over the first 0.1 s, while 24 discs leave (and, constant,
     come back at the top, so the cases differ and the batch-wide rebuild is taken for both),
-    each case's positions, pressures and counts equal its single run to 1e-10 and its
-    velocities to 1e-8 m/s. Not longer, and no tighter: a rebuild taken for the other case
-    reorders the contact sums, and that round-off, 2e-10 m by 0.15 s, then grows as the
-    flow's chaos does. Inside a contact a position error δx is a velocity error ω δx
-    (ω = √(k/m) ≈ 3e3 /s here), so velocities part sooner: 6.4e-10 m/s at 0.1 s with XLA's
-    classic CPU emitters (under 1e-10 with its fusion emitters). 1e-8 m/s is 15× that, and
-    below the 3e-7 m/s that ω × the position tolerance would allow."""
+    each case equals its single run to round-off grown by the flow's chaos. The batched
+    program sums the contact forces in another order than the single one (a vmapped
+    reduction over the slots), and a rebuild taken for the other case reorders the slots, so
+    the two part in the last bits and the parting grows: measured at 0.05 s 1.1e-13 m in the
+    positions, 6e-11 m/s in the velocities and 1.1e-8 Pa (of 2,400) in the pressures; at
+    0.1 s 8.3e-10 m, 2.5e-7 m/s and 1.7e-4 Pa, a growth of about 7,000 in 0.05 s. Inside a
+    contact a position error δx is a velocity error ω δx (ω = √(k/m) ≈ 3e3 /s here), so
+    velocities part sooner. The tolerances are about 10× those, per sample: tight at
+    0.05 s, where a different law or a wrong case would show at once, and the grown ones at
+    0.1 s; the discharged counts are equal throughout."""
     from silojax import sweep
 
     tmp = runs["tmp"]
@@ -142,10 +145,13 @@ def test_a_discharge_sweep_equals_its_single_runs(runs):
         want = runs[name][2]
         k = len(d["time"])
         assert k == 3 and np.array_equal(d["time"], want["time"][:k])
-        for key, tol in (("particles/position", 1e-10), ("particles/velocity", 1e-8), ("walls/pressure", 1e-10),
-                         ("outlet/removed", 0)):
-            np.testing.assert_allclose(d[key], want[key][:k], rtol=0, atol=tol * max(1.0, np.abs(want[key]).max()),
-                                       err_msg=f"{name} {key}")
+        # (per sample: t = 0, 0.05, 0.1 s; the pressures relative to their largest)
+        for key, tols in (("particles/position", (0, 1e-12, 1e-8)), ("particles/velocity", (0, 1e-9, 3e-6)),
+                          ("walls/pressure", (0, 5e-11, 1e-6)), ("outlet/removed", (0, 0, 0))):
+            scale = np.abs(want[key]).max() if key == "walls/pressure" else 1.0
+            for i, tol in enumerate(tols):
+                np.testing.assert_allclose(d[key][i], want[key][i], rtol=0, atol=tol * scale,
+                                           err_msg=f"{name} {key} at t = {d['time'][i]:.3g} s")
     assert got[0]["outlet/removed"][-1] > 0 and got[1]["outlet/reentered"][-1] > 0
     assert np.abs(got[0]["particles/position"][-1] - got[1]["particles/position"][-1]).max() > 1e-3
 

@@ -41,7 +41,7 @@ def settled_bin():
                                 wall_b=params.wall_b.at[1, 1].add(-1e-4))
         res = runner.run(scene, params, res.state, float(res.state.time) + 0.02, sample_every=0.02,
                          progress=False, log=None)
-    res = runner.run(scene, params, res.state, float(res.state.time) + 0.1, sample_every=0.05,
+    res = runner.run(scene, params, res.state, float(res.state.time) + 0.15, sample_every=0.05,
                      progress=False, log=None)
     return scene, params, res, H
 
@@ -50,10 +50,11 @@ def test_bed_at_rest_and_walls_carry_its_weight(settled_bin):
     scene, params, res, H = settled_bin
     ke = res.samples["energy/kinetic_translational"]
     weight = float(np.sum(np.asarray(res.state.mass))) * G
-    # at rest: kinetic energy ≪ weight × bed height. Measured at the end: 2.8e-8 of W h, and
-    # 1.3e-6 one sample (0.05 s) earlier: the bed is still coming to rest after sliding down
-    # with the lowered floor: 1e-8 would need a longer final settle (suite time), 1e-6 holds
-    # with a margin of 36
+    # at rest: kinetic energy ≪ weight × bed height. After the floor is lowered the bed slides
+    # down in slips; the last one can come late: measured 8.3e-7, 8.6e-6 (a slip, about
+    # 1 cm/s rms) and 1.1e-8 J in the three samples of the final 0.15 s, 2.1e-8 of W h at the
+    # end. (With 0.1 s, a packing from another rounding of the same arithmetic ended in that
+    # slip.) 1e-6 holds with a margin of 50 and fails for a bed still moving at 2.4 mm/s rms.
     assert ke[-1] < 1e-6 * weight * 0.3
     fy = res.samples["walls/force"][-1][:, 1].sum()
     assert -fy == pytest.approx(weight, rel=1e-2)

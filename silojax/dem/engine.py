@@ -50,8 +50,9 @@ class InitialOverlapError(ValueError):
 
 
 # --------------------------------------------------------------------------- forces
-def _apply_law(scene: Scene, law, delta, vn, vt, eta, hist, touch, nx, ny, R, implicit: bool):
-    """Contact forces of one law on [N, K] contacts, summed per particle.
+def _apply_law(scene: Scene, law, delta, vn, vt, eta, hist, touch, nx, ny, R, implicit: bool, axis: int = 1):
+    """Contact forces of one law on [N, K] contacts (``axis`` = 1) or [K, N] ones (``axis`` = 0),
+    summed per particle over the contact axis.
 
     Returns the force [N, 2] and torque [N] on each particle, the per-contact normal and
     tangential forces and springs (zero where not touching) and the largest δ/R per particle.
@@ -72,18 +73,19 @@ def _apply_law(scene: Scene, law, delta, vn, vt, eta, hist, touch, nx, ny, R, im
                                       law.mu, scene.dt)
     fn, ft = jnp.where(touch, fn, 0.0), jnp.where(touch, ft, 0.0)
     xi = jnp.where(touch, xi, 0.0)
-    F = jnp.stack([jnp.sum(fn * nx - ft * ny, 1), jnp.sum(fn * ny + ft * nx, 1)], 1)
-    tau = -R * jnp.sum(ft, axis=1)
-    ratio = jnp.max(jnp.where(touch, delta, 0.0), axis=1) / R
+    F = jnp.stack([jnp.sum(fn * nx - ft * ny, axis), jnp.sum(fn * ny + ft * nx, axis)], 1)
+    tau = -R * jnp.sum(ft, axis=axis)
+    ratio = jnp.max(jnp.where(touch, delta, 0.0), axis=axis) / R
     return F, tau, fn, ft, xi, ratio
 
 
 def _gather(st: State, columns):
-    """Partner values per slot, [N, K] each, from one gather of a [C, N+1] table; ``columns``
-    are (per-particle array, value behind empty slots) pairs."""
+    """Partner values per slot, [K, N] each (slot-major, see ``_pair_kinematics``), from one
+    gather of a [C, N+1] table; ``columns`` are (per-particle array, value behind empty
+    slots) pairs."""
     one = jnp.ones((1,), columns[0][0].dtype)
     table = jnp.stack([jnp.concatenate([c, f * one]) for c, f in columns])
-    return table[:, st.contacts.idx]
+    return table[:, st.contacts.idx.T]
 
 
 def _pair_overlap(st: State, x, y, xj, yj, Rj):
@@ -93,9 +95,9 @@ def _pair_overlap(st: State, x, y, xj, yj, Rj):
     spots 1.5 cutoffs apart outside the domain, so a pair touches only if both are active:
     no mask of the partner is needed.
     """
-    nx, ny, dist = contact.frame_xy(x[:, None] - xj, y[:, None] - yj)
-    delta = st.radius[:, None] + Rj - dist
-    return nx, ny, dist, delta, st.active[:, None] & (delta > 0)
+    nx, ny, dist = contact.frame_xy(x[None, :] - xj, y[None, :] - yj)
+    delta = st.radius[None, :] + Rj - dist
+    return nx, ny, dist, delta, st.active[None, :] & (delta > 0)
 
 
 def wall_joints(a: ArrayLike, b: ArrayLike, tol: float = 1e-9) -> tuple:
@@ -180,16 +182,21 @@ def wall_contacts(scene: Scene, params: Params, st: State) -> tuple[jax.Array, j
 
 def _pair_kinematics(params: Params, st: State, q, u):
     """Normal, overlap, contact mask, normal and tangential relative speeds and the normal
-    dashpot η of every slot [N, K], from positions q and velocities u ([N, 3] each)."""
+    dashpot η of every slot, from positions q and velocities u ([N, 3] each).
+
+    Slot-major, [K, N]: the neighbour table is stored [N, K] (jax-md's layout), but with
+    K ≈ 6-20 the short minor axis leaves XLA's CPU loops and the per-particle sums over
+    slots badly vectorised; over [K, N] each is a loop over N. Measured at 7,500 discs, a
+    sum over the slots of a product: 60-73 µs against 127-130 µs."""
     x, y, vx, vy, w = q[:, 0], q[:, 1], u[:, 0], u[:, 1], u[:, 2]
     R, m = st.radius, st.mass
     xj, yj, vxj, vyj, wj, Rj, mj = _gather(
         st, ((x, _FAR), (y, _FAR), (vx, 0.0), (vy, 0.0), (w, 0.0), (R, 0.0), (m, 1.0)))
     nx, ny, dist, delta, touch = _pair_overlap(st, x, y, xj, yj, Rj)
-    dvx, dvy = vx[:, None] - vxj, vy[:, None] - vyj
+    dvx, dvy = vx[None, :] - vxj, vy[None, :] - vyj
     vn = dvx * nx + dvy * ny
-    vt = dvy * nx - dvx * ny - (R[:, None] * w[:, None] + Rj * wj)
-    m_eff = m[:, None] * mj / (m[:, None] + mj)
+    vt = dvy * nx - dvx * ny - (R[None, :] * w[None, :] + Rj * wj)
+    m_eff = m[None, :] * mj / (m[None, :] + mj)
     return nx, ny, delta, touch, vn, vt, params.pp.eta_n(m_eff)
 
 
@@ -206,8 +213,9 @@ def pair_contacts(scene: Scene, params: Params, st: State, capacity: int) -> dic
     code). A pair sits in both discs' slot lists; the row of i < j is kept.
     """
     nx, ny, delta, touch, vn, vt, eta = _pair_kinematics(params, st, st.integ.q, st.integ.u)
-    _, _, fn, ft, _, _ = _apply_law(scene, params.pp, delta, vn, vt, eta, st.contacts.hist_pp, touch, nx, ny,
-                                    st.radius, False)
+    _, _, fn, ft, _, _ = _apply_law(scene, params.pp, delta, vn, vt, eta, st.contacts.hist_pp.T, touch, nx, ny,
+                                    st.radius, False, axis=0)
+    fn, ft, touch = fn.T, ft.T, touch.T  # [N, K], as the table
     n, k = st.contacts.idx.shape
     once = touch & (st.contacts.idx > jnp.arange(n, dtype=st.contacts.idx.dtype)[:, None])
     count = jnp.sum(once.astype(jnp.int32))
@@ -224,14 +232,15 @@ def pair_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Arr
                implicit: bool) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, tuple[jax.Array, jax.Array, jax.Array]]:
     """Particle–particle contacts over the slots [N, K] (component-wise arrays).
 
-    Returns (force N, torque N·m, tangential springs [N, K] m, δ/R, damping terms): the pair
-    half of ``DEMDynamics.force``, public so that benchmarks can time it alone."""
+    Returns (force N, torque N·m, tangential springs [N, K] m, δ/R, damping terms [K, N]):
+    the pair half of ``DEMDynamics.force``, public so that benchmarks can time it alone. The
+    work is slot-major (``_pair_kinematics``); the springs go in and out as stored."""
     nx, ny, delta, touch, vn, vt, eta = _pair_kinematics(params, st, q, u)
-    F, tau, fn, ft, xi, ratio = _apply_law(scene, params.pp, delta, vn, vt, eta, hist_pp, touch,
-                                           nx, ny, st.radius, implicit)
+    F, tau, fn, ft, xi, ratio = _apply_law(scene, params.pp, delta, vn, vt, eta, hist_pp.T, touch,
+                                           nx, ny, st.radius, implicit, axis=0)
     # (each pair sits in both discs' lists, so δ/R_i over i's slots covers δ/min(R_i, R_j))
     damp = (nx, ny, jnp.where(touch, eta, 0.0))
-    return F, tau, xi, ratio, damp
+    return F, tau, xi.T, ratio, damp
 
 
 def wall_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Array, hist_pw: jax.Array,
@@ -259,7 +268,7 @@ def wall_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Arr
 
 
 class ForceAux(NamedTuple):
-    """What ``DEMDynamics.force`` reports beside the force. ``pair_damp`` (n_x, n_y, η per
+    """What ``DEMDynamics.force`` reports beside the force. ``pair_damp`` (n_x, n_y, η per [K, N]
     slot) and ``wall`` (the wall terms of ``wall_terms``) are None where the scene has no pairs
     or no walls; ``overlap_ratio`` is each particle's largest δ/R; ``cg_residual`` the implicit
     solve's relative residual ‖r‖/‖b‖, None until ``solve`` returns a copy with it."""
@@ -308,10 +317,11 @@ class DEMDynamics:
         if aux.pair_damp is not None:
             nx, ny, eta = aux.pair_damp
             z = jnp.zeros((1,), v.dtype)
-            vxj = jnp.concatenate([vx, z])[self.st.contacts.idx]
-            vyj = jnp.concatenate([vy, z])[self.st.contacts.idx]
-            c = eta * ((vx[:, None] - vxj) * nx + (vy[:, None] - vyj) * ny)
-            ox, oy = ox + jnp.sum(c * nx, 1), oy + jnp.sum(c * ny, 1)
+            idx = self.st.contacts.idx.T  # slot-major, as pair_terms' damping terms
+            vxj = jnp.concatenate([vx, z])[idx]
+            vyj = jnp.concatenate([vy, z])[idx]
+            c = eta * ((vx[None, :] - vxj) * nx + (vy[None, :] - vyj) * ny)
+            ox, oy = ox + jnp.sum(c * nx, 0), oy + jnp.sum(c * ny, 0)
         if aux.wall is not None:
             wl = aux.wall
             c = wl["eta"] * (vx[:, None] * wl["nx"] + vy[:, None] * wl["ny"])
@@ -324,12 +334,12 @@ class DEMDynamics:
         a, b, d = m, jnp.zeros_like(m), m
         dt = self.scene.dt
         wall = None if aux.wall is None else (aux.wall["nx"], aux.wall["ny"], aux.wall["eta"])
-        for terms in (aux.pair_damp, wall):
+        for terms, ax in ((aux.pair_damp, 0), (wall, 1)):  # pairs [K, N], walls [N, W]
             if terms is not None:
                 nx, ny, eta = terms
-                a = a + dt * jnp.sum(eta * nx * nx, 1)
-                b = b + dt * jnp.sum(eta * nx * ny, 1)
-                d = d + dt * jnp.sum(eta * ny * ny, 1)
+                a = a + dt * jnp.sum(eta * nx * nx, ax)
+                b = b + dt * jnp.sum(eta * nx * ny, ax)
+                d = d + dt * jnp.sum(eta * ny * ny, ax)
         return a, b, d
 
     def solve(self, aux: ForceAux, rhs: jax.Array, dt: float) -> tuple[jax.Array, ForceAux]:
@@ -770,7 +780,7 @@ def energies(scene: Scene, params: Params, st: State) -> dict:
     if scene.n > 1 and st.contacts.idx.shape[1] > 0:
         xj, yj, Rj = _gather(st, ((x[:, 0], _FAR), (x[:, 1], _FAR), (st.radius, 0.0)))
         *_, delta, touch = _pair_overlap(st, x[:, 0], x[:, 1], xj, yj, Rj)
-        e = 0.5 * params.pp.kn * delta**2 + 0.5 * params.pp.kt * st.contacts.hist_pp**2
+        e = 0.5 * params.pp.kn * delta**2 + 0.5 * params.pp.kt * st.contacts.hist_pp.T**2  # [K, N]
         el = el + 0.5 * jnp.sum(jnp.where(touch, e, 0.0))  # each pair sits in two slots
     if scene.n_walls:
         delta, touch = wall_contacts(scene, params, st)
