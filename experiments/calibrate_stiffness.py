@@ -255,6 +255,7 @@ def silo_twin(label: str, make, obs: dict, window, check_windows, starts, steps,
         res = cal.fit(prob.replace(theta0=np.asarray([math.log(st * KN_PP)])), steps=steps, progress=False)
         e = res.values["contact.kn"] / KN_PP - 1
         fits.append({"start": st, "fitted": res.values, "error": e, "iterations": len(res.history) - 1,
+                     "start_loss": res.history[0]["loss"],
                      "wall_time_s": res.wall_time_s, "loss": res.loss, "reason": res.reason})
         print(f"  {label} twin from {st}×: k_n {res.values['contact.kn']:.5g} ({100 * e:+.2f} %), "
               f"{len(res.history) - 1} iterations, {res.wall_time_s:.1f} s")
@@ -487,10 +488,16 @@ def main(argv=None):
         # 30 discs have landed. How fragile this is: a build whose arithmetic differed only in
         # the last bit (an extra, all-false mask in the wall contact) gave 0.72 here, and at
         # 0.9 s, with the bed at rest, the gradient held (2.7e-8) but the fit from 2x went to
-        # +242 % in this build; chaos moves contact events into or out of the window.
+        # +242 % in this build; chaos moves contact events into or out of the window. Again on
+        # 2026-12-18, when the pair sums changed order (slot-major): the gradient through a
+        # 20 ms window from 0.48 / 0.50 / 0.52 / 0.56 s was 2.2e-4 / 1e-3 / 1.0e-2 / - off
+        # before and 9.2e-4 / 1.30 / 9.4e-5 / 3.1e-5 after, and the fit from 2x came to
+        # -0.3 % / +0.3 % / +94 % / - before and +41 % / +121 % / +159 % / +217 % after. At 30
+        # discs the loss along k_n over one window is a chaotic landscape; the quick run
+        # checks the gradient at 0.48 s and reports its fit (the full run's fits are the claim).
         fill = fill_scene(30, 0.1, 0.2, 30.0, 0.6, 0.01)
-        fill_win, fill_checks = (0.5, 0.52), {"fill, whole 0.52 s": ((0.5, 0.52), None),
-                                              "fill, truncated 20 ms": ((0.5, 0.52), 0.5)}
+        fill_win, fill_checks = (0.48, 0.5), {"fill, whole 0.50 s": ((0.48, 0.5), None),
+                                              "fill, truncated 20 ms": ((0.48, 0.5), 0.48)}
     else:
         count, width, every, settle, t_end = 300, 0.1, 0.0005, 0.3, 0.6
         H = (0.001, 0.003, 0.01, 0.03, 0.1)

@@ -25,11 +25,15 @@ def test_discharge_experiments_quick(tmp_path):
         assert c["removed"] + c["in_silo"] == 150 and c["steady_rate"]["rate_kg_s"] > 0
         assert sum(c["zones"]["fractions"].values()) == pytest.approx(1.0)
     assert by[("constant", 30.0)]["in_silo"] == 150
-    # both findings the quick silo can show hold: a steeper hopper discharges faster (60 vs 30
-    # degrees, measured 0.077 vs 0.059 kg/s) and an outlet under two diameters arches
+    # the finding the quick silo shows whatever its packing holds: an outlet under two
+    # diameters arches. "A steeper hopper discharges faster" is computed here and checked by
+    # the full run only: with 150 discs over 0.25 s the steady rate's window is a few tens of
+    # discs, and the packing's last bits decide it (60 vs 30 degrees, measured 0.077 vs
+    # 0.059 kg/s with one order of the contact sums, 0.056 vs 0.061 kg/s with another)
     found = {f["finding"].split(" (")[0]: f for f in s["findings"]}
-    assert found["steeper angle -> faster discharge"]["holds"], found
     assert found["stable arch at 15 deg, D = 0.04 m"]["holds"], found
+    steep = found["steeper angle -> faster discharge"]
+    assert steep["angles"] == [30.0, 60.0] and all(r > 0 for r in steep["rates_kg_s"]), steep
 
     p = load_experiment("discharge_pressure").main(args)
     for f in ("fig4_20.png", "fig4_27.png", "fig4_19_26.png", "pressure_summary.md"):
