@@ -230,7 +230,7 @@ def pair_contacts(scene: Scene, params: Params, st: State, capacity: int) -> dic
 
 def pair_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Array, hist_pp: jax.Array,
                implicit: bool) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, tuple[jax.Array, jax.Array, jax.Array]]:
-    """Particle–particle contacts over the slots [N, K] (component-wise arrays).
+    """Particle–particle contacts over the neighbour slots (component-wise arrays, [K, N]).
 
     Returns (force N, torque N·m, tangential springs [N, K] m, δ/R, damping terms [K, N]):
     the pair half of ``DEMDynamics.force``, public so that benchmarks can time it alone. The
@@ -268,8 +268,8 @@ def wall_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Arr
 
 
 class ForceAux(NamedTuple):
-    """What ``DEMDynamics.force`` reports beside the force. ``pair_damp`` (n_x, n_y, η per [K, N]
-    slot) and ``wall`` (the wall terms of ``wall_terms``) are None where the scene has no pairs
+    """What ``DEMDynamics.force`` reports beside the force. ``pair_damp`` (n_x, n_y, η per
+    slot, [K, N]) and ``wall`` (the wall terms of ``wall_terms``) are None where the scene has no pairs
     or no walls; ``overlap_ratio`` is each particle's largest δ/R; ``cg_residual`` the implicit
     solve's relative residual ‖r‖/‖b‖, None until ``solve`` returns a copy with it."""
     pair_damp: tuple | None
