@@ -247,3 +247,24 @@ def test_cundall_strack_reset_with_tangential_dashpot():
     np.testing.assert_allclose((-kt * xi - eta_t * v)[sliding], ft[sliding], atol=1e-12)
     # just after the reversal the force steps by 2 η_t v (the dashpot) and then unloads at k_t
     assert ft[1000] - ft[999] == pytest.approx(2 * eta_t * speed + kt * speed * dt, rel=1e-9)
+
+
+def test_a_wall_without_sensor_bins_adds_to_no_other_walls_bins():
+    """The wall-bin sums keep each wall's force to its own bins: a disc pressing on a floor
+    with no bins (``wall_bins`` 0: not sensed) adds nothing to the side walls' bins (the
+    bins of all walls are one row, and a 0-bin wall's contacts once fell into the bin before
+    its own), while the same floor with one bin reads the disc's k_n δ."""
+    delta = 1e-4
+    walls = (((-0.02, 0.05), (-0.02, 0.0)), ((-0.02, 0.0), (0.02, 0.0)), ((0.02, 0.0), (0.02, 0.05)))
+    law = materials.make_law(KN, model="frictionless")
+    for bins, want in (((2, 0, 2), np.zeros(4)), ((2, 1, 2), None)):
+        scene, params, st = build([(0.0, R - delta)], R, walls=walls, bins=bins, pw=law, allow_overlap=True)
+        _, _, aux = engine.DEMDynamics(scene, params, st).force(st.integ.q, st.integ.u,
+                                                                (st.contacts.hist_pp, st.contacts.hist_pw))
+        acc = np.asarray(engine.wall_sums(scene, aux, st.integ.u, False))
+        assert acc.shape == (sum(bins), 4)
+        if want is None:  # the floor's one bin: F_n = k_n δ, and on the floor F_y = -k_n δ
+            np.testing.assert_allclose(acc[2], [KN * delta, 0.0, 0.0, -KN * delta], rtol=1e-9, atol=1e-12)
+            np.testing.assert_array_equal(np.delete(acc, 2, 0), 0.0)
+        else:
+            np.testing.assert_array_equal(acc, 0.0)

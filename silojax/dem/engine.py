@@ -400,10 +400,14 @@ def wall_sums(scene: Scene, aux: ForceAux, u_new: jax.Array, implicit: bool) -> 
     # contacts. Measured at N = 7,500 (XLA's classic CPU emitters): 0.13 ms against 0.16 ms
     # for a one-hot contraction with three 10-bin walls, 0.19 against 0.68 ms with a silo's
     # 30/14/4/14/30 bins, where the one-hot grows with walls × the most bins of any wall.
+    # A wall with no bins is not sensed: its contacts go to a segment past the last, which
+    # the scatter drops (not into the previous wall's last bin).
     bins = np.asarray(scene.wall_bins)
-    k = jnp.clip(jnp.floor(wl["s"] * bins.astype(wl["s"].dtype)), 0, bins - 1).astype(jnp.int32)
+    total = int(bins.sum())
+    k = jnp.clip(jnp.floor(wl["s"] * bins.astype(wl["s"].dtype)), 0, np.maximum(bins, 1) - 1).astype(jnp.int32)
     first = np.concatenate([[0], np.cumsum(bins)[:-1]]).astype(np.int32)
-    return jax.ops.segment_sum(vals.reshape(-1, 4), (k + first).ravel(), num_segments=int(bins.sum()))
+    seg = jnp.where(bins > 0, k + first, total)
+    return jax.ops.segment_sum(vals.reshape(-1, 4), seg.ravel(), num_segments=total)
 
 
 # --------------------------------------------------------------------------- step
