@@ -21,3 +21,12 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
     jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
     cls.replace = lambda self, **kw: dataclasses.replace(self, **kw)
     return cls
+
+
+def to_device(value: Any, dtype: Any = None) -> jax.Array:
+    """``value`` as a JAX array by a transfer of its NumPy form (``jax.device_put``): unlike
+    ``jnp.asarray``, which compiles a conversion the first time it meets a dtype and shape
+    in a process (10-50 ms even from the persistent cache), no operation is compiled."""
+    import numpy as np
+
+    return jax.device_put(np.asarray(value, dtype))

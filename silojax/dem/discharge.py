@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike, DTypeLike
 
-from silojax.core.pytree import pytree_dataclass
+from silojax.core.pytree import pytree_dataclass, to_device
 from silojax.dem import inlet
 
 MODES = ("varied", "constant")
@@ -82,9 +82,8 @@ def make_params(mode: str, y_cut: float, lower: ArrayLike, upper: ArrayLike, vel
 
 
 def init_state(n: int, seed: int = 0, dtype: DTypeLike = jnp.float64) -> OutletState:
-    # NumPy values moved to JAX: no operation to compile (engine.init_state)
-    z, i0 = jnp.asarray(np.zeros((), dtype)), jnp.asarray(np.int32(0))
-    return OutletState(i0, z, z, i0, jnp.asarray(np.zeros((n,), bool)), jnp.asarray(np.asarray(-1.0, dtype)),
+    z, i0 = to_device(0.0, dtype), to_device(0, np.int32)  # transfers, no compile (engine.init_state)
+    return OutletState(i0, z, z, i0, to_device(np.zeros((n,), bool)), to_device(-1.0, dtype),
                        jax.random.PRNGKey(seed + 7919), i0)
 
 

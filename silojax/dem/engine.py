@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from silojax.core import geometry
+from silojax.core.pytree import to_device
 from silojax.dem import contact, discharge, drag, inlet, integrate, neighbors
 from silojax.dem.discharge import OutletParams
 from silojax.dem.drag import AirField
@@ -656,7 +657,7 @@ def init_state(
     if scene.neighbor == "cell-list":
         nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
         dense = neighbors.dense_cell_capacity(scene.cutoff, float(np.min(R))) if neighbor_slots else 0
-        nbrs = neighbors.allocate(nfn, jax.device_put(pos - np.asarray(scene.origin, f_)), neighbor_slots, dense)
+        nbrs = neighbors.allocate(nfn, to_device(pos - np.asarray(scene.origin, f_)), neighbor_slots, dense)
         idx = nbrs.idx
     else:
         nbrs = None
@@ -671,11 +672,11 @@ def init_state(
         span = float(np.linalg.norm(np.asarray(scene.box)))
         m64 = mass.astype(np.float64)
         ke0 = float(np.sum(0.5 * m64 * np.sum(vel.astype(np.float64) ** 2, -1) + 0.5 * inertia * om.astype(np.float64) ** 2))
+        m_total = float(np.sum(m64))
         # air drag can bring a particle up to the air's fastest speed
         u_air = float(np.max(np.abs(np.asarray(params.air.u))) * abs(float(params.air.scale))) if scene.air else 0.0
-        ke_air = float(np.sum(m64)) * 2.0 * u_air**2
-        ke_limit = 10.0 * (ke0 + overlaps["elastic"] + float(np.sum(m64)) * g * span + ke_air) + 1e-12
-    j = lambda a, t=None: jax.device_put(np.asarray(a, t))  # noqa: E731  (a transfer, no compile)
+        ke_limit = 10.0 * (ke0 + overlaps["elastic"] + m_total * g * span + m_total * 2.0 * u_air**2) + 1e-12
+    j = to_device
     zero = j(0.0, f_)
     step0 = j(0, np.int64 if f_ == np.float64 else np.int32)
     i0 = j(0, np.int32)

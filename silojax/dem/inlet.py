@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, DTypeLike
 
 from silojax.core import geometry
-from silojax.core.pytree import pytree_dataclass
+from silojax.core.pytree import pytree_dataclass, to_device
 
 BLOCKED_MODES = ("throttle", "stop")
 # Random sequential addition of equal discs jams at an area fraction of 0.547; well
@@ -107,11 +107,9 @@ def init_state(active: ArrayLike, seed: int = 0, dtype: DTypeLike = jnp.float64)
     if act[nxt:].any():
         raise InletError("the inlet queue must be the slots after the last active particle: "
                          f"slot {nxt} is inactive but slot {nxt + int(np.argmax(act[nxt:]))} is active")
-    # NumPy values moved to JAX: no operation to compile (engine.init_state)
-    z = jnp.asarray(np.zeros((), dtype))
-    i0 = jnp.asarray(np.int32(0))
-    return InletState(jnp.asarray(np.int32(nxt)), z, jax.random.PRNGKey(seed), i0, z, z, i0,
-                      jnp.asarray(np.int32(len(act))))
+    z, i0 = to_device(0.0, dtype), to_device(0, np.int32)  # transfers, no compile (engine.init_state)
+    return InletState(to_device(nxt, np.int32), z, jax.random.PRNGKey(seed), i0, z, z, i0,
+                      to_device(len(act), np.int32))
 
 
 def due(scene: object, st: object) -> jax.Array:
