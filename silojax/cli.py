@@ -487,14 +487,24 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)
         return 130
-    except Exception as e:  # no traceback for a user; SILOJAX_DEBUG=1 shows it
-        import os
+    except OSError as e:
+        if e.filename is None:  # not a path the user gave: an unexpected failure, below
+            return _unexpected(e)
+        print(f"error: '{e.filename}': {e.strerror or e}", file=sys.stderr)  # too long, no permission, disk full
+        return 2
+    except Exception as e:
+        return _unexpected(e)
 
-        if os.environ.get("SILOJAX_DEBUG"):
-            raise
-        print(f"error: {type(e).__name__}: {e}\n(an unexpected failure: SILOJAX_DEBUG=1 shows where; "
-              "please report it)", file=sys.stderr)
-        return 1
+
+def _unexpected(e: Exception) -> int:
+    """Exit 1 with one line and no traceback for a user; SILOJAX_DEBUG=1 re-raises ``e``."""
+    import os
+
+    if os.environ.get("SILOJAX_DEBUG"):
+        raise e
+    print(f"error: {type(e).__name__}: {e}\n(an unexpected failure: SILOJAX_DEBUG=1 shows where; "
+          "please report it)", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

@@ -50,6 +50,16 @@ def test_plot_of_a_missing_or_wrong_file_is_exit_2(tmp_path, capsys):
     assert "is not a results file" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("cmd", ["run", "info", "air", "plot", "calibrate", "sweep"])
+def test_a_name_too_long_for_a_path_is_exit_2(cmd, tmp_path, capsys):
+    """The OS refuses a 300-character file name (ENAMETOOLONG); each command says so, and
+    none reports an unexpected failure."""
+    argv = [cmd, "x" * 300] + (["-o", str(tmp_path / "o")] if cmd in ("run", "air", "calibrate", "sweep") else [])
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "x" * 300 in err and "unexpected" not in err, err
+
+
 def test_overwrite_guard_resume_and_quiet(tmp_path, capsys):
     p, out = write(tmp_path, BASE), tmp_path / "o.h5"
     assert cli.main(["run", str(p), "-o", str(out), "--resume", "-q"]) == 2

@@ -6,7 +6,7 @@ starts from, a discharge's settled bed, and ``Setup.run`` runs it)."""
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from silojax.config import scenefile
@@ -32,14 +32,11 @@ def kind(spec: str | os.PathLike | dict) -> str:
                          f"not {type(spec).__name__} {spec!r}")
     if isinstance(spec, str) and spec in presets.PRESETS:
         return "preset"
-    try:
-        if Path(spec).is_file() or (isinstance(spec, str) and scenefile.bundled(spec) is not None):
-            return "scene file"
-    except OSError:  # a name too long to be a path
-        pass
+    if _is(spec, Path.is_file) or (isinstance(spec, str) and scenefile.bundled(spec) is not None):
+        return "scene file"
     if os.fspath(spec) in presets.PRESETS:
         raise SceneError(f"'{os.fspath(spec)}' is a preset: give its name as a str, not a path")
-    if Path(spec).exists():
+    if _is(spec, Path.exists):
         raise SceneError(f"'{os.fspath(spec)}' is not a file; a scene file is a .toml file")
     raise SceneError(f"'{os.fspath(spec)}' is neither a scene file nor a preset; {_names()}")
 
@@ -47,7 +44,15 @@ def kind(spec: str | os.PathLike | dict) -> str:
 def scene_path(spec: str | os.PathLike) -> Path | None:
     """The file a scene-file ``spec`` names: the path itself, or the bundled scene of that
     name; None for neither (``kind(spec)`` says why)."""
-    return Path(spec) if Path(spec).is_file() else scenefile.bundled(str(spec))
+    return Path(spec) if _is(spec, Path.is_file) else scenefile.bundled(str(spec))
+
+
+def _is(spec: str | os.PathLike, test: Callable[[Path], bool]) -> bool:
+    """``test`` of the path ``spec``; False where the OS refuses the name (too long to be a path)."""
+    try:
+        return test(Path(spec))
+    except OSError:
+        return False
 
 
 def build(spec: str | os.PathLike | dict, options: dict | None = None, overrides: Sequence[str] = (),

@@ -587,13 +587,20 @@ BUNDLED = Path(__file__).parents[1] / "scenes"
 def bundled(name: str) -> Path | None:
     """The bundled scene file ``silojax/scenes/NAME[.toml]``, or None."""
     p = BUNDLED / (name if name.endswith(".toml") else name + ".toml")
-    return p if p.exists() else None
+    try:
+        return p if p.exists() else None
+    except OSError:  # a name too long to be a file's
+        return None
 
 
 def read_toml(path: Path | str, what: str = "scene file") -> dict:
     """A TOML file as a dict; SceneError when it is missing or not valid TOML."""
     path = Path(path)
-    if not path.exists():
+    try:
+        found = path.exists()
+    except OSError as e:  # a name too long to be a path
+        raise SceneError(f"{what} '{path}': {e.strerror}") from None
+    if not found:
         raise SceneError(f"{what} '{path}' not found")
     try:
         return tomllib.loads(path.read_text())
