@@ -219,13 +219,13 @@ def padding_waste(b: Batch) -> float:
 def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int,
                    particles: bool = True) -> Callable[[Params, State, jax.Array], tuple[State, dict]]:
     """jit(params_batch, state_batch, hold [B] bool) -> (state_batch, samples [n_samples, B, ...])."""
-    step = runner.batched_step(scene)
+    steps = runner.batched_steps(scene)  # forward only: a sweep is not differentiated
     record = jax.vmap(lambda p, s: runner.sample_record(scene, p, s, particles))
     clear = jax.vmap(sensors.cleared)
 
     def one_sample(pb, sb, hold):
         sb = clear(sb)
-        sb = jax.lax.fori_loop(0, steps_per_sample, lambda i, s: step(pb, s, hold), sb)
+        sb = steps(pb, sb, steps_per_sample, hold)
         return sb, record(pb, sb)
 
     def chunk(pb, sb, hold):

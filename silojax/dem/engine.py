@@ -5,7 +5,8 @@
     needs_rebuild(state) -> bool      any particle moved more than skin/2 (cell list only)
     rebuild(state) -> state           new neighbour table, springs carried to new slots
     advance(params, state) -> state   one time step
-    step(params, state) -> state      rebuild if needed, then advance
+    step(params, state) -> state      rebuild if needed, advance, then inlet/outlet blocks if due
+    steps(params, state, n) -> state  step n times, branching only where something is due
 
 Batched runs vmap ``advance`` and decide ``rebuild`` once for the batch (``runner.batched_step``).
 Equations: normal F_n = k_n δ − η_n v_n, tangential laws of ``contact.tangential_force``,
@@ -427,6 +428,7 @@ class StepFunctions(NamedTuple):
     insert: Callable  # (params, state) -> state (identity without an inlet)
     outlet_due: Callable  # state -> bool (False without an open outlet)
     outlet: Callable  # (params, state) -> state: removal / re-entry (identity without)
+    steps: Callable  # (params, state, n) -> state: ``step`` n times, branching only where needed
 
 
 @functools.lru_cache(maxsize=64)
@@ -516,15 +518,50 @@ def make_step(scene: Scene) -> StepFunctions:
 
     def step(params: Params, st: State) -> State:
         st = jax.lax.cond(needs_rebuild(st), rebuild, lambda s: s, st)
-        st = advance(params, st)
+        # (inserted discs leave their parking spots, so the next step rebuilds the list)
+        return blocks(params, advance(params, st))
+
+    def blocks(params: Params, st: State) -> State:
+        """What ``step`` does after ``advance``: the inlet's and the outlet's blocks, where due."""
         if scene.has_inlet:
-            # inserted discs left their parking spots, so the next step rebuilds the list
             st = jax.lax.cond(inlet_due(st), lambda s: insert(params, s), lambda s: s, st)
         if scene.has_outlet:
             st = jax.lax.cond(outlet_due(st), lambda s: outlet(params, s), lambda s: s, st)
         return st
 
-    return StepFunctions(needs_rebuild, rebuild, advance, step, inlet_due, insert, outlet_due, outlet)
+    def blocks_or_rebuild_due(st: State) -> jax.Array:
+        due = needs_rebuild(st)
+        if scene.has_inlet:
+            due = due | inlet_due(st)
+        if scene.has_outlet:
+            due = due | outlet_due(st)
+        return due
+
+    def steps(params: Params, st: State, n: int | jax.Array) -> State:
+        """``step`` ``n`` times: the same operations in the same order, so the same numbers.
+
+        Each ``lax.cond`` of ``step`` costs about 0.1-0.2 ms at 7,500 discs even when its
+        branch is not taken (its state is passed through a branch), i.e. 10 % of a settled
+        bed's step; here the steps run as an inner loop of ``advance`` alone while nothing is
+        due, and the branches run only where the inner loop stops: before a step that needs
+        a rebuild, and after a step with an inlet or outlet block (every ``inlet_every`` /
+        ``outlet_every`` steps). A ``while_loop``: forward only (``jax.jvp`` goes through it,
+        ``jax.grad`` does not), so the differentiable rollouts loop over ``step``.
+        """
+        def inner(c):
+            s, i, _ = c
+            s = advance(params, s)
+            return s, i + 1, blocks_or_rebuild_due(s)
+
+        def outer(c):
+            s, i = c
+            s = jax.lax.cond(needs_rebuild(s), rebuild, lambda x: x, s)
+            s, i, _ = jax.lax.while_loop(lambda c: (c[1] < n) & ~c[2], inner, (s, i, jnp.asarray(False)))
+            return blocks(params, s), i  # the last step's blocks, where due
+
+        return jax.lax.while_loop(lambda c: c[1] < n, outer, (st, jnp.asarray(0, jnp.int32)))[0]
+
+    return StepFunctions(needs_rebuild, rebuild, advance, step, inlet_due, insert, outlet_due, outlet, steps)
 
 
 # --------------------------------------------------------------------------- set-up

@@ -173,11 +173,11 @@ def even_chunks(n_samples: int, per_chunk: int) -> int:
 def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particles: bool = True,
                    contacts: int = 0) -> Callable[[Params, State], tuple[State, dict]]:
     """jit(params, state) -> (state, samples) for ``n_samples`` samples of ``steps_per_sample``."""
-    step = engine.make_step(scene)[3]
+    steps = engine.make_step(scene).steps  # forward only: a run is not differentiated
 
     def one_sample(params, st):
         st = sensors.cleared(st)
-        st = jax.lax.fori_loop(0, steps_per_sample, lambda i, s: step(params, s), st)
+        st = steps(params, st, steps_per_sample)
         return st, sample_record(scene, params, st, particles, contacts)
 
     def chunk(params, st):
@@ -303,16 +303,74 @@ def batched_step(scene: Scene, params_axis: int | None = 0) -> Callable[..., Sta
             sb = jax.lax.cond(jnp.any(live(vodue(sb))), lambda s: voutlet(pb, s), lambda s: s, sb)
         if hold is None:
             return sb
-        held = hold | (before.checks.fail_code != 0)
-        stay = held | (sb.checks.fail_code != 0)
-        keep = jax.tree.map(lambda a, b: jnp.where(stay.reshape(stay.shape + (1,) * (a.ndim - 1)), a, b), before, sb)
-        pick = lambda a, b: jnp.where(held, a, b)  # noqa: E731
-        was, now = before.checks, sb.checks
-        return keep.replace(checks=keep.checks.replace(fail_code=pick(was.fail_code, now.fail_code),
-                                                       fail_step=pick(was.fail_step, now.fail_step),
-                                                       fail_particle=pick(was.fail_particle, now.fail_particle)))
+        return _hold(before, sb, hold | (before.checks.fail_code != 0))
 
     return step
+
+
+def _hold(before: State, sb: State, held: jax.Array) -> State:
+    """``sb`` with the members ``held`` [B] and those whose in-run check failed in ``sb`` back
+    at ``before``; their failure fields: a held member's old ones, a newly failed one's new."""
+    stay = held | (sb.checks.fail_code != 0)
+    keep = jax.tree.map(lambda a, b: jnp.where(stay.reshape(stay.shape + (1,) * (a.ndim - 1)), a, b), before, sb)
+    pick = lambda a, b: jnp.where(held, a, b)  # noqa: E731
+    was, now = before.checks, sb.checks
+    return keep.replace(checks=keep.checks.replace(fail_code=pick(was.fail_code, now.fail_code),
+                                                   fail_step=pick(was.fail_step, now.fail_step),
+                                                   fail_particle=pick(was.fail_particle, now.fail_particle)))
+
+
+def batched_steps(scene: Scene, params_axis: int | None = 0) -> Callable[..., State]:
+    """steps(params, state_batch, n, hold=None) -> state_batch: ``batched_step`` ``n`` times,
+    its branches taken only where an inner loop of vmapped advances stops, as ``engine``'s
+    ``steps`` does for one run (a ``while_loop``: forward only). The decisions are
+    ``batched_step``'s, so every member that runs gets the same numbers. A member that fails
+    is held at its state before the failing advance, which is after that step's rebuild
+    where one was taken (the same positions and springs; ``batched_step`` keeps the table
+    from before the rebuild too)."""
+    fns = engine.make_step(scene)
+    vneeds, vrebuild = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild)
+    vadvance = jax.vmap(fns.advance, in_axes=(params_axis, 0))
+    vdue, vinsert = jax.vmap(fns.inlet_due), jax.vmap(fns.insert, in_axes=(params_axis, 0))
+    vodue, voutlet = jax.vmap(fns.outlet_due), jax.vmap(fns.outlet, in_axes=(params_axis, 0))
+
+    def steps(pb, sb, n, hold=None):
+        def live(s):  # the members that take part in the batch's decisions
+            return jnp.ones_like(s.step, bool) if hold is None else ~(hold | (s.checks.fail_code != 0))
+
+        def held(before, s):  # where a hold is given, what did not take part stays as it was
+            return s if hold is None else _hold(before, s, ~live(before))
+
+        def blocks_due(s, lv):
+            due = jnp.asarray(False)
+            if scene.has_inlet:
+                due = due | jnp.any(lv & vdue(s))
+            if scene.has_outlet:
+                due = due | jnp.any(lv & vodue(s))
+            return due
+
+        def inner(c):
+            s, i, _, _ = c
+            lv = live(s)
+            before, s = s, vadvance(pb, s)
+            s = s if hold is None else _hold(before, s, ~lv)
+            return s, i + 1, blocks_due(s, lv) | jnp.any(live(s) & vneeds(s)), lv
+
+        def outer(c):
+            s, i, _ = c
+            s = held(s, jax.lax.cond(jnp.any(live(s) & vneeds(s)), vrebuild, lambda x: x, s))
+            s, i, _, lv = jax.lax.while_loop(lambda c: (c[1] < n) & ~c[2], inner,
+                                             (s, i, jnp.asarray(False), live(s)))
+            before = s
+            if scene.has_inlet:  # the last step's blocks, decided by who took part in it
+                s = jax.lax.cond(jnp.any(lv & vdue(s)), lambda x: vinsert(pb, x), lambda x: x, s)
+            if scene.has_outlet:
+                s = jax.lax.cond(jnp.any(lv & vodue(s)), lambda x: voutlet(pb, x), lambda x: x, s)
+            return held(before, s), i, lv
+
+        return jax.lax.while_loop(lambda c: c[1] < n, outer, (sb, jnp.asarray(0, jnp.int32), live(sb)))[0]
+
+    return steps
 
 
 @functools.lru_cache(maxsize=16)
