@@ -133,6 +133,16 @@ def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bi
                               np.asarray(st.contacts.nbrs.reference_position))
 
 
+def test_a_checkpoint_of_another_kind_of_state_is_refused_by_name(tmp_path, small_bin):
+    """A checkpoint (or a cached bed) without the template's jax-md list, e.g. written by the
+    same scene with all-pairs contacts, is a ResultsError naming the missing leaf, not a KeyError."""
+    scene, params, st = small_bin
+    leaves = {k: v for k, v in runner.state_leaves(st).items() if not k.startswith(".contacts.nbrs.")}
+    io.save_checkpoint(tmp_path / "dense.npz", leaves, runner.checkpoint_meta(scene, st, 1))
+    with pytest.raises(io.ResultsError, match=r"another kind of state: it has no \.contacts\.nbrs\."):
+        runner.load_checkpoint(tmp_path / "dense.npz", st)
+
+
 def test_killed_run_leaves_valid_file(tmp_path, small_bin):
     """Between chunks OUT.h5 is complete (virtual datasets over finished chunks; re-made
     after every chunk with ``index_every=0``)."""

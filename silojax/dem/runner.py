@@ -623,7 +623,12 @@ def load_checkpoint(path: str | os.PathLike, template: State) -> tuple[State, di
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     keys = [jax.tree_util.keystr(p) for p, _ in flat]
     leaves = {_moved(k): v for k, v in leaves.items()}
-    vals = [jnp.asarray(leaves[k]) if k in leaves or k not in ADDED_LEAVES else v for k, (_, v) in zip(keys, flat)]
+    missing = [k for k in keys if k not in leaves and k not in ADDED_LEAVES]
+    if missing:
+        raise io.ResultsError(f"checkpoint '{path}' is of another kind of state: it has no {', '.join(missing[:3])}"
+                              f"{' ...' if len(missing) > 3 else ''} (written by a scene with another neighbour "
+                              "strategy, walls or inlet?)")
+    vals = [jnp.asarray(leaves[k]) if k in leaves else v for k, (_, v) in zip(keys, flat)]
     return jax.tree_util.tree_unflatten(treedef, vals), meta
 
 

@@ -300,6 +300,22 @@ class DischargeSetup(Setup):
     bed_state: object = None
     bed_report: dict | None = None
 
+    def _cached_bed(self, path: Path, log: Callable[[str], object] | None) -> tuple | None:
+        """(state, settle report) of the cached bed, or None where that file holds another kind
+        of state (the cache's key leaves out e.g. the neighbour strategy): then it is settled anew."""
+        from silojax.io import ResultsError
+        from silojax.silo import bed
+
+        try:
+            st, meta = bed.load(path, self.state)
+        except ResultsError as e:
+            if log:
+                log(f"bed: {e}; settling it anew")
+            return None
+        if log:
+            log(f"bed: {path} (settled in {meta['bed']['settle']['t_settle']:.3g} s simulated)")
+        return st, meta["bed"]["settle"]
+
     def make_bed(self, progress: bool = True, log: Callable[[str], object] | None = print) -> object:
         """The settled, colour-banded bed at t = 0 (from the cache when it is there)."""
         if self.bed_state is not None:
@@ -317,11 +333,8 @@ class DischargeSetup(Setup):
             st = banded(self.state)
             self.bed_report = {"t_settle": 0.0, "rms_speed": bed.rms_speed(st), "settled": False,
                                "wall_time_s": 0.0, "steps": 0}
-        elif path.exists():
-            st, meta = bed.load(path, self.state)
-            self.bed_report = meta["bed"]["settle"]
-            if log:
-                log(f"bed: {path} (settled in {self.bed_report['t_settle']:.3g} s simulated)")
+        elif path.exists() and (cached := self._cached_bed(path, log)) is not None:
+            st, self.bed_report = cached
         else:
             if log:
                 log(f"bed: settling {int(np.sum(np.asarray(self.state.active)))} discs in the closed silo "
