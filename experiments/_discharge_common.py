@@ -4,9 +4,6 @@ batch's checkpoint beside them, the beds cached in ``<results>/beds``), the quic
 and the command-line options."""
 from __future__ import annotations
 
-import hashlib
-import json
-import time
 from pathlib import Path
 
 from silojax import sweep  # noqa: E402
@@ -62,49 +59,14 @@ def build(args, geometry, mode, angle, outlet, **kw):
 
 
 def run_cases(outdir: Path, args, geometry: dict, cases, until=None, **kw) -> list:
-    """Run the (mode, angle, outlet) ``cases`` as one batch (``silojax.sweep``: one compiled,
-    vmapped run, each case stopped by its own rule and held while the others go on) into
-    ``<mode>_a<angle>_D<outlet>.h5``; the beds are made (or loaded from the cache) one by
-    one first. Cases whose results exist are skipped (``--force`` re-runs them, ``--resume``
-    continues a killed batch)."""
-    names = [case_name(*c) for c in cases]
-    ck = outdir / ("sweep_" + hashlib.sha1("+".join(names).encode()).hexdigest()[:10] + ".checkpoint.npz")
-    resume = args.resume and ck.exists()
-    todo = [(c, n) for c, n in zip(cases, names) if resume or args.force or not (outdir / f"{n}.h5").exists()]
-    for n in set(names) - {m for _, m in todo}:
-        print(f"{outdir / n}.h5 exists: analysed as it is (--force to re-run, --resume to continue)")
-    if not todo:
-        return []
-    if len(todo) < len(cases):  # the batch (and its checkpoint) are of the cases that run
-        cases, names = [c for c, _ in todo], [n for _, n in todo]
-        ck = outdir / ("sweep_" + hashlib.sha1("+".join(names).encode()).hexdigest()[:10] + ".checkpoint.npz")
-    setups = [build(args, geometry, *c, **kw) for c in cases]
-    for note in setups[0].notes:
-        print("note:", note)
-    t0 = time.perf_counter()
-    values = [{"mode": m, "angle": a, "outlet": D} for m, a, D in cases]
-    b, stops = sweep.prepare(setups, values, progress=not args.no_progress)
-    b = b._replace(names=tuple(names))
-    t_beds = time.perf_counter() - t0
-    if until is not None:
-        stops = [until(s) for s in setups]
-    res = sweep.run(b, outdir, checkpoint=ck, resume=resume, progress=not args.no_progress, until=stops,
-                    record_start=True)
-    wall = time.perf_counter() - t0 - t_beds
-    infos = []
-    for c, s in zip(res.cases, setups):
-        info = {"file": Path(c.path).name, "batch": names, "batch_wall_time_s": wall, "wall_time_s": wall / len(names),
-                "beds_wall_time_s": t_beds, "steps": res.steps, "dt": s.scene.dt, "integrator": s.scene.integrator,
-                "status": c.status, "stopped": c.reason or None, "bed": s.bed_report, "bed_path": s.bed_path,
-                "t_end_reached": c.time, "batch_particle_steps_per_s": res.particle_steps_per_second}
-        Path(c.path).with_suffix(".run.json").write_text(json.dumps(info, indent=1))
-        infos.append(info)
-        print(f"{c.path}: {c.status}" + (f"; {c.reason}" if c.reason else ""))
-    print(f"{len(names)} cases, {res.steps} steps in {wall:.1f} s "
-          f"({res.particle_steps_per_second:.3g} particle-steps/s over the batch)")
-    return infos
+    """Run the (mode, angle, outlet) ``cases`` as one batch into ``<mode>_a<angle>_D<outlet>.h5``
+    (``silojax.sweep.run_cases``: one compiled, vmapped run, each case stopped by its own rule
+    and held while the others go on; the beds made or loaded one by one first). Cases whose
+    results exist are skipped (``--force`` re-runs them, ``--resume`` continues a killed batch)."""
+    return sweep.run_cases(lambda v: build(args, geometry, v["mode"], v["angle"], v["outlet"], **kw),
+                           [{"mode": m, "angle": a, "outlet": D} for m, a, D in cases], outdir,
+                           names=[case_name(*c) for c in cases], force=args.force, resume=args.resume,
+                           until=until, record_start=True, progress=not args.no_progress)
 
 
-def run_info(path: Path) -> dict:
-    p = path.with_suffix(".run.json")
-    return json.loads(p.read_text()) if p.exists() else {}
+run_info = sweep.run_info

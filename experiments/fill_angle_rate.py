@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -43,39 +42,18 @@ QUICK = dict(outlet=0.02, width=0.1, height=0.15, band_height=0.03)
 
 
 def run_variant(outdir: Path, variant: str, angles, rates, args, geometry: dict, only=None) -> list:
-    """Every (angle, rate) case of one variant as one batch (``silojax.sweep``: one compile,
-    one vmapped run), written to ``outdir/<variant>_a<angle>_q<rate>.h5``; ``only``: the
-    (angle, rate) pairs to run."""
+    """Every (angle, rate) case of one variant as one batch (``silojax.sweep.run_cases``: one
+    compile, one vmapped run), written to ``outdir/<variant>_a<angle>_q<rate>.h5``; ``only``:
+    the (angle, rate) pairs to run. Cases whose results exist are skipped (``--force``)."""
     axes = {"angle": [float(a) for a in angles], "rate": [float(q) for q in rates]}
     values = [v for v in sweep.cases(axes) if only is None or (v["angle"], v["rate"]) in only]
-    names = tuple(f"{variant}_a{v['angle']:g}_q{v['rate']:g}" for v in values)
-    ck = outdir / f"{variant}.sweep.checkpoint.npz"
-    resume = args.resume and ck.exists()
-    if all((outdir / f"{n}.h5").exists() for n in names) and not resume and not args.force:
-        print(f"{variant}: results exist, analysed as they are (--force to re-run, --resume to continue)")
-        return []
     # quick: the verbatim case (Δt 5.3e-6 s, implicit) only to 0.4 s, its discs all in by 0.2 s;
     # the comparison with fast is over the last quarter of the shorter run
     t_end = 0.4 if args.quick and variant == "verbatim" else args.t_end
     fixed = dict(variant=variant, n=args.n, t_end=t_end, sample_every=args.every, seed=args.seed, **geometry)
-    setups = [presets.silo_fill(v["angle"], v["rate"], **fixed) for v in values]
-    for note in setups[0].notes:
-        print("note:", note)
-    b = sweep.batch(setups, values)._replace(names=names)
-    t0 = time.perf_counter()
-    res = sweep.run(b, outdir, checkpoint=ck, resume=resume, progress=not args.no_progress)
-    wall = time.perf_counter() - t0
-    infos = []
-    for c in res.cases:
-        info = {"file": Path(c.path).name, "batch": list(names), "batch_wall_time_s": wall,
-                "wall_time_s": wall / len(names), "steps": res.steps, "dt": b.scene.dt,
-                "integrator": b.scene.integrator, "status": c.status, "reason": c.reason,
-                "batch_particle_steps_per_s": res.particle_steps_per_second}
-        Path(c.path).with_suffix(".run.json").write_text(json.dumps(info, indent=1))
-        infos.append(info)
-    print(f"{variant}: {len(names)} cases, {res.steps} steps in {wall:.1f} s "
-          f"({res.particle_steps_per_second:.3g} particle-steps/s over the batch)")
-    return infos
+    return sweep.run_cases(lambda v: presets.silo_fill(v["angle"], v["rate"], **fixed), values, outdir,
+                           names=[f"{variant}_a{v['angle']:g}_q{v['rate']:g}" for v in values],
+                           force=args.force, resume=args.resume, progress=not args.no_progress)
 
 
 def balance(d: dict) -> dict:
@@ -114,7 +92,6 @@ def analyse(outdir: Path) -> dict:
         t_first = float(t[np.argmax(hm > 0)]) if (hm > 0).any() else t_full
         early = (t >= t_first) & (t <= 0.5 * (t_first + t_full))
         late = t > t_full
-        info_f = outdir / f"{variant}_a{a:g}_q{q:g}.run.json"
         case = {
             "variant": variant, "angle": a, "rate_ml_s": q, "t_end": float(t[-1]),
             "inserted": int(ins[-1]), "time_all_inserted_s": t_full,
@@ -124,7 +101,7 @@ def analyse(outdir: Path) -> dict:
             "final_gate_pressure_Pa": float(gate[-1].mean()), "final_hopper_pressure_Pa": float(hopper[-1].mean()),
             "fluctuation_early": fluctuation(hm[early]), "fluctuation_after_fill": fluctuation(hm[late]),
             "balance_final": balance(d),
-            "run": json.loads(info_f.read_text()) if info_f.exists() else None,
+            "run": sweep.run_info(outdir / f"{variant}_a{a:g}_q{q:g}.h5") or None,
         }
         summary["cases"].append(case)
     # Fig 4.9: one figure per variant, a panel per rate, a line per angle

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import itertools
 import json
 import math
@@ -621,6 +622,83 @@ def write_summary(out_dir: Path | str, rows: list[dict]) -> tuple[Path, Path]:
     lines += ["| " + " | ".join(cell(r.get(k, "")) for k in cols) + " |" for r in rows]
     (out_dir / "summary.md").write_text("\n".join(lines) + "\n")
     return out_dir / "summary.csv", out_dir / "summary.md"
+
+
+# --------------------------------------------------------------------------- a study's step
+def run_cases(make: Callable[[dict], Any], values: Sequence[dict], out_dir: Path | str, *,
+              names: Sequence[str] | None = None, force: bool = False, resume: bool = False,
+              until: Callable[[Any], Callable[[State], str | None] | None] | None = None,
+              record_start: bool = False, progress: bool = True,
+              log: Callable[[str], object] | None = print) -> list[dict]:
+    """The cases ``values`` as one batch into ``out_dir/<name>.h5``, skipping those already
+    there: the re-runnable step of a study (the experiments' fills, discharges and fits).
+
+    - ``make(v)`` builds case v's Setup; it is called only for the cases that run.
+    - ``names``: the results files' stems (default ``case_name`` of each value).
+    - A case whose results file exists is skipped, and analysed as it is, unless ``force``.
+    - ``resume`` continues a killed batch from its checkpoint,
+      ``out_dir/sweep_<hash of the names>.checkpoint.npz``: the checkpoint belongs to the
+      cases that run, so a study with several batches keeps one per batch.
+    - Discharges' settled beds are made (or loaded from their cache) first (``prepare``), and
+      each case stops by its own rule (``Setup.until``), or by ``until(setup)`` where given.
+
+    Returns the run report of each case that ran ([] when none did), also written to
+    ``<name>.run.json`` (``run_info``): the batch, its wall time and the per-case share
+    (compiles included; beds apart), steps, Δt, integrator, status, why it stopped, the
+    bed's report and the batch's particle-steps/s.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = [case_name(v) for v in values] if names is None else list(names)
+    if len(names) != len(values):
+        raise SweepError(f"{len(names)} names for {len(values)} cases")
+
+    def checkpoint(ns):
+        return out_dir / ("sweep_" + hashlib.sha1("+".join(ns).encode()).hexdigest()[:10] + ".checkpoint.npz")
+
+    resume = resume and checkpoint(names).exists()
+    todo = [i for i, n in enumerate(names) if resume or force or not (out_dir / f"{n}.h5").exists()]
+    if log:
+        for n in names:
+            if names.index(n) not in todo:
+                log(f"{out_dir / n}.h5 exists: analysed as it is (force to re-run, resume to continue)")
+    if not todo:
+        return []
+    values, names = [values[i] for i in todo], [names[i] for i in todo]
+    ck = checkpoint(names)
+    setups = [make(v) for v in values]
+    if log:
+        for note in setups[0].notes:
+            log(f"note: {note}")
+    t0 = _time.perf_counter()
+    b, stops = prepare(setups, values, progress=progress, log=log)
+    b = b._replace(names=tuple(names))
+    t_beds = _time.perf_counter() - t0
+    if until is not None:
+        stops = [until(s) for s in setups]
+    res = run(b, out_dir, checkpoint=ck, resume=resume, progress=progress, until=stops, record_start=record_start,
+              log=log)
+    wall = _time.perf_counter() - t0 - t_beds
+    infos = []
+    for c, s in zip(res.cases, setups):
+        info = {"file": Path(c.path).name, "batch": names, "batch_wall_time_s": wall, "wall_time_s": wall / len(names),
+                "beds_wall_time_s": t_beds, "steps": res.steps, "dt": s.scene.dt, "integrator": s.scene.integrator,
+                "status": c.status, "stopped": c.reason or None, "bed": s.bed_report, "bed_path": s.bed_path,
+                "t_end_reached": c.time, "batch_particle_steps_per_s": res.particle_steps_per_second}
+        Path(c.path).with_suffix(".run.json").write_text(json.dumps(info, indent=1, default=str))
+        infos.append(info)
+        if log:
+            log(f"{c.path}: {c.status}" + (f"; {c.reason}" if c.reason else ""))
+    if log:
+        log(f"{len(names)} case(s), {res.steps} steps in {wall:.1f} s "
+            f"({res.particle_steps_per_second:.3g} particle-steps/s over the batch)")
+    return infos
+
+
+def run_info(path: Path | str) -> dict:
+    """The run report ``run_cases`` wrote beside the results file ``path`` ({} where none)."""
+    p = Path(path).with_suffix(".run.json")
+    return json.loads(p.read_text()) if p.exists() else {}
 
 
 # --------------------------------------------------------------------------- building cases

@@ -335,3 +335,35 @@ def test_cases_of_different_particle_counts_are_padded(tmp_path, monkeypatch):
     setups[0].scene = dataclasses.replace(setups[0].scene, dt=setups[0].scene.dt / 2)
     with pytest.raises(sw.SweepError, match=r"n: 15 vs 25 .*; dt: "):
         sw.batch(setups, values)
+
+
+def test_run_cases_runs_only_the_cases_without_results(tmp_path):
+    """A study's re-runnable step: the first call runs both cases as one batch and reports
+    each; a second call builds and runs nothing; with one results file gone, only that case
+    runs (its own batch, its own checkpoint name)."""
+    from silojax.config.build import build
+
+    base = scenefile.read_toml(scene_file(tmp_path, sweep=None))
+    built = []
+
+    def make(v):
+        built.append(v)
+        return build(base, overrides=[f"contact.kn={v['contact.kn']}"], base=tmp_path)
+
+    values = [{"contact.kn": 2e4}, {"contact.kn": 4e4}]
+    out = tmp_path / "study"
+    infos = sw.run_cases(make, values, out, progress=False, log=None)
+    names = [sw.case_name(v) for v in values]
+    assert [i["file"] for i in infos] == [f"{n}.h5" for n in names] and len(built) == 2
+    for n in names:
+        info = sw.run_info(out / f"{n}.h5")
+        assert info["batch"] == names and info["status"] == "done" and info["steps"] == 2500
+        assert info["wall_time_s"] == pytest.approx(info["batch_wall_time_s"] / 2)
+    assert sw.run_cases(make, values, out, progress=False, log=None) == [] and len(built) == 2
+    (out / f"{names[1]}.h5").unlink()
+    again = sw.run_cases(make, values, out, progress=False, log=None)
+    assert [i["file"] for i in again] == [f"{names[1]}.h5"] and built[2:] == [values[1]]
+    assert sw.run_info(out / f"{names[1]}.h5")["batch"] == [names[1]]
+    assert sw.run_info(out / "nothere.h5") == {}
+    with pytest.raises(sw.SweepError, match="1 names for 2 cases"):
+        sw.run_cases(make, values, out, names=["a"], log=None)

@@ -28,6 +28,7 @@ class Setup:
     notes: list = field(default_factory=list)
     options: dict = field(default_factory=lambda: {"chunk_steps": 2000})  # runner.run keywords
     bed_path: str | None = None  # a discharge's cached bed
+    bed_report: dict | None = None  # how that bed was settled (``make_bed``)
 
     def make_bed(self, progress: bool = True, log: Callable[[str], object] | None = print) -> object:
         """The state the run starts from (a discharge: its settled bed)."""

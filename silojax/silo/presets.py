@@ -298,7 +298,6 @@ class DischargeSetup(Setup):
     settle_time: float = 3.0
     arch_window: float = 1.0
     bed_state: object = None
-    bed_report: dict | None = None
 
     def _cached_bed(self, path: Path, log: Callable[[str], object] | None) -> tuple | None:
         """(state, settle report) of the cached bed, or None where that file holds another kind
