@@ -45,11 +45,19 @@ def contact_laws(variant: str) -> tuple[materials.ContactLaw, materials.ContactL
     if variant == "verbatim":
         return materials.thesis_table_4_1()
     if variant == "fast":
-        s = FAST_SOFTENING
-        pp = materials.make_law(2.8322e4 / s, 2.5740e4 / s, 0.33, restitution=FAST_RESTITUTION)
-        pw = materials.make_law(5.6645e4 / s, 4.5314e4 / s, 0.35, restitution=FAST_RESTITUTION)
-        return pp, pw
+        return fast_laws()
     raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
+
+
+def fast_laws(restitution: float = FAST_RESTITUTION) -> tuple[materials.ContactLaw, materials.ContactLaw]:
+    """The ``fast`` variant's (particle–particle, particle–wall) laws: Table 4.1's k_n and k_t
+    over ``FAST_SOFTENING``, its friction, and normal damping for restitution e (ζ from e,
+    η_n = 2ζ √(k_n m_eff)); ``restitution`` other than 0.3 is what
+    experiments/calibrate_fast.py fits against ``verbatim``."""
+    s = FAST_SOFTENING
+    pp = materials.make_law(2.8322e4 / s, 2.5740e4 / s, 0.33, restitution=restitution)
+    pw = materials.make_law(5.6645e4 / s, 4.5314e4 / s, 0.35, restitution=restitution)
+    return pp, pw
 
 
 def _check_range(name, v, lo, hi, open_lo=True):

@@ -1,0 +1,41 @@
+"""The practical calibration (experiments/calibrate_fast.py): the fast variant's restitution
+fitted against verbatim's wall pressures by a batched grid, on the quick 40-disc silo."""
+import json
+
+import numpy as np
+import pytest
+from conftest import load_experiment
+
+
+def test_refine_finds_the_vertex_of_a_parabola_in_log_e():
+    mod = load_experiment("calibrate_fast")
+    e = np.array([0.3, 0.01, 0.15, 0.05])  # any order
+    J = (np.log(e) - np.log(0.07)) ** 2 + 0.01
+    assert mod.refine(e, J) == pytest.approx(0.07, rel=1e-9)
+    assert mod.refine(e, -J) == 0.01  # best at an end of the grid: the end itself
+    # a kink at 0.05 (losses 0.3, 0.1, 0.2 around it): the vertex between its neighbours
+    J3 = np.array([0.3, 0.1, 0.2])
+    x = np.log([0.01, 0.05, 0.15])
+    c2, c1, _ = np.polyfit(x, J3, 2)
+    assert mod.refine(np.array([0.01, 0.05, 0.15]), J3) == pytest.approx(np.exp(-c1 / (2 * c2)))
+    assert 0.01 < mod.refine(np.array([0.01, 0.05, 0.15]), J3) < 0.15
+
+def test_calibrate_fast_quick(tmp_path):
+    mod = load_experiment("calibrate_fast")
+    s = mod.main(["--quick", "--out", str(tmp_path), "--no-progress"])
+    for f in ("summary.json", "summary.md", "calibrate_fast.png"):
+        assert (tmp_path / f).stat().st_size > 0, f
+    assert json.loads((tmp_path / "summary.json").read_text())["fitted_restitution"] == s["fitted_restitution"]
+    assert all(s["target"][w] > 0 for w in mod.WALLS)  # the verbatim bed rests on the hopper and gate
+    # two grid points: the fit is the one of least loss, and the loss is the rms of the errors it covers
+    grid = {g["restitution"]: g for g in s["grid"]}
+    assert set(grid) == {0.05, 0.3}
+    best = min(grid.values(), key=lambda g: g["loss"])
+    assert s["fitted_restitution"] == best["restitution"]
+    for g in grid.values():
+        assert g["loss"] == pytest.approx(np.sqrt(np.mean([g["error"][k] ** 2 for k in mod.FITTED])))
+    # the fitted run is that grid case run alone: a case of a vmapped batch follows its own run
+    fit = s["checks"][0]
+    for k in (*mod.WALLS, "C→D mean"):
+        assert fit["measures"][k] == pytest.approx(best["measures"][k], rel=1e-6), k
+    assert s["speedup"] > 0 and s["verbatim_dt"] < s["fast_dt"]
