@@ -95,12 +95,15 @@ def refine(e: np.ndarray, J: np.ndarray) -> float:
     return float(np.exp(np.clip(-c1 / (2 * c2), x[0], x[2])))
 
 
-def figure(out: Path, grid: list, target: dict, runs: dict, window: tuple, e_fit: float) -> Path:
+def figure(out: Path, grid: list, checks: list, runs: dict, window: tuple, e_fit: float) -> Path:
     plt, _, _ = plot.pyplot()
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.3))
     e = np.array([g["restitution"] for g in grid])
     for k, mark in zip(("C→D mean", *WALLS), "osv^"):
-        axs[0].plot(e, [100 * g["error"][k] for g in grid], marker=mark, label=k)
+        line, = axs[0].plot(e, [100 * g["error"][k] for g in grid], marker=mark, label=f"{k} (grid, seed 0)")
+        other = [c for c in checks if c["seed"] != 0]  # another packing: one realisation's spread
+        axs[0].plot([c["restitution"] for c in other], [100 * c["error"][k] for c in other], ls="none", marker=mark,
+                    mfc="none", color=line.get_color(), label=f"{k} (seed 1)" if other else None)
     axs[0].axhspan(-5, 5, color="0.9", zorder=0, label="±5 %")
     axs[0].axvline(e_fit, color="k", ls="--", lw=1, label=f"fitted e = {e_fit:.3g}")
     axs[0].axhline(0, color="k", lw=0.5)
@@ -108,7 +111,7 @@ def figure(out: Path, grid: list, target: dict, runs: dict, window: tuple, e_fit
     axs[0].set_xlabel("restitution e of the fast variant")
     axs[0].set_ylabel("fast − verbatim (% of verbatim)")
     axs[0].set_title("mean wall pressure at rest, against the verbatim run")
-    axs[0].legend(fontsize=8)
+    axs[0].legend(fontsize=7, ncol=2)
     plot.cd_pressure(axs[1], list(runs.items()), *window)
     axs[1].set_title(f"pressure along C→D, t in ({window[0]:.3g}, {window[1]:.3g}] s")
     return plot.save(fig, out / "calibrate_fast.png")
@@ -193,7 +196,7 @@ def main(argv=None):
          "fast_dt": ran[0][1]["dt"], "grid": grid, "grid_wall_time_s": done[0][1]["batch_wall_time_s"],
          "fitted_restitution": e_fit, "checks": checks, "speedup": v_wall / checks[0]["wall_time_s"],
          "goal_met": bool(all(abs(checks[0]["error"][k]) < 0.05 for k in FITTED))}
-    s["figure"] = str(figure(out, grid, target, runs, window, e_fit))
+    s["figure"] = str(figure(out, grid, checks, runs, window, e_fit))
     (out / "summary.json").write_text(json.dumps(s, indent=1))
     (out / "summary.md").write_text(markdown(s))
     print(markdown(s))
