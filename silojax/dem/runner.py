@@ -326,8 +326,12 @@ def batched_steps(scene: Scene, params_axis: int | None = 0) -> Callable[..., St
     ``steps`` does for one run (a ``while_loop``: forward only). The decisions are
     ``batched_step``'s, so every member that runs gets the same numbers. A member that fails
     is held at its state before the failing advance, which is after that step's rebuild
-    where one was taken (the same positions and springs; ``batched_step`` keeps the table
-    from before the rebuild too)."""
+    where one was taken: the same positions and springs, but the new table and its overflow
+    flag (``batched_step`` keeps the table from before the rebuild), so a rebuild that
+    overflowed there grows the batch's list in a sweep rather than passing unseen. The block
+    decisions after a step read the members' step counts after the failing ones were put
+    back; the members of a sweep share one step count, so that is the same decision wherever
+    a member that did not fail takes part."""
     fns = engine.make_step(scene)
     vneeds, vrebuild = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild)
     vadvance = jax.vmap(fns.advance, in_axes=(params_axis, 0))
