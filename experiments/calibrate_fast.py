@@ -2,12 +2,14 @@
 pressures match ``verbatim``'s, and keep its speed.
 
 ``fast`` softens Table 4.1's stiffness 10× and gives its damping as restitution e = 0.3;
-``verbatim`` keeps the table's dashpots, damping ratios ζ ≈ 16–37 (no bounce at all). At
-1,000 discs (45°, 172 ml/s, 3 s) fast's hopper walls carry 12–13 % less pressure than
-verbatim's, and its bed is 6 % lower: its discs bounce and rearrange after landing and pack
-denser. So the parameter to fit is e, not the stiffness: raising k_n towards verbatim's
-costs speed as √k (the speed-up of 10× softening is √10 in Δt), while e leaves Δt alone
-(the guard's Δt is (π/ω₀)/50, and velocity Verlet stays stable far beyond ζ(e → 0) < 1).
+``verbatim`` keeps the table's dashpots, damping ratios ζ ≈ 16–37 (no bounce at all). One
+packing of 1,000 discs (45°, 172 ml/s, 3 s) once put fast's hopper walls 12–13 % below
+verbatim's and its bed 6 % lower, as if its discs bounced and rearranged after landing. So
+the parameter tried is e, not the stiffness: raising k_n towards verbatim's costs speed as
+√k (the speed-up of 10× softening is √10 in Δt), while e leaves Δt alone (the guard's Δt is
+(π/ω₀)/50, and velocity Verlet stays stable far beyond ζ(e → 0) < 1). What the full run
+found (docs/calibration.md): e is not identifiable from these pressures, and the lower bed
+is there at every e.
 
 Why not by gradients: through a 3 s fill the gradient of a wall pressure is chaos
 (docs/calibration.md: a 0.1 s window already parts from finite differences; a discharge is
@@ -17,7 +19,7 @@ the minimum is refined by a parabola in log e. The fitted e is then run again (i
 run, its own wall time) and on a second packing (seed 1), with e = 0.3 beside it, to show
 what one realisation's noise is.
 
-    python experiments/calibrate_fast.py --quick      # a 40-disc silo at 60 ml/s, 0.4 s (the tests')
+    python experiments/calibrate_fast.py --quick      # a twin on a 40-disc silo at 60 ml/s, 0.4 s (the tests')
     python experiments/calibrate_fast.py              # 1,000 discs, 3 s: about 40 min here
 
 Loss: the rms of the relative errors of the C→D mean pressure and of each hopper wall's
@@ -40,6 +42,7 @@ from silojax.silo.pressure import cd_profile, mean_pressure
 
 QUICK = dict(outlet=0.02, width=0.1, height=0.15, band_height=0.03)
 GEOMETRY = {True: QUICK, False: {}}  # by --quick
+QUICK_E = 0.1  # --quick's target: fast at this restitution
 WALLS = ("left hopper", "right hopper", "gate")
 FITTED = ("C→D mean", "left hopper", "right hopper")  # what the loss and the goal (< 5 %) cover
 
@@ -95,7 +98,7 @@ def refine(e: np.ndarray, J: np.ndarray) -> float:
     return float(np.exp(np.clip(-c1 / (2 * c2), x[0], x[2])))
 
 
-def figure(out: Path, grid: list, checks: list, runs: dict, window: tuple, e_fit: float) -> Path:
+def figure(out: Path, grid: list, checks: list, runs: dict, window: tuple, e_fit: float, target: str) -> Path:
     plt, _, _ = plot.pyplot()
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.3))
     e = np.array([g["restitution"] for g in grid])
@@ -109,8 +112,8 @@ def figure(out: Path, grid: list, checks: list, runs: dict, window: tuple, e_fit
     axs[0].axhline(0, color="k", lw=0.5)
     axs[0].set_xscale("log")
     axs[0].set_xlabel("restitution e of the fast variant")
-    axs[0].set_ylabel("fast − verbatim (% of verbatim)")
-    axs[0].set_title("mean wall pressure at rest, against the verbatim run")
+    axs[0].set_ylabel(f"fast − {target} (% of {target})")
+    axs[0].set_title(f"mean wall pressure at rest, against the {target} run")
     axs[0].legend(fontsize=7, ncol=2)
     plot.cd_pressure(axs[1], list(runs.items()), *window)
     axs[1].set_title(f"pressure along C→D, t in ({window[0]:.3g}, {window[1]:.3g}] s")
@@ -118,7 +121,7 @@ def figure(out: Path, grid: list, checks: list, runs: dict, window: tuple, e_fit
 
 
 def markdown(s: dict) -> str:
-    L = [f"Target: verbatim, {s['n']} discs, 45°, {s['rate']:g} ml/s, {s['t_end']:g} s; means over t in "
+    L = [f"Target: {s['target_run']}, {s['n']} discs, 45°, {s['rate']:g} ml/s, {s['t_end']:g} s; means over t in "
          f"({s['window'][0]:.3g}, {s['window'][1]:.3g}] s. Loss: rms relative error of {', '.join(FITTED)}.", "",
          "| run | " + " | ".join(f"{k} (Pa)" for k in ("C→D mean", *WALLS)) + " | bed height (m) | loss | wall time (s) |",
          "|---|" + "---|" * (len(WALLS) + 4)]
@@ -129,7 +132,7 @@ def markdown(s: dict) -> str:
         return f"| {label} | " + " | ".join(cells) + f" | {h} | {loss(err):.3f} | {wall} |" if err else \
             f"| {label} | " + " | ".join(cells) + f" | {h} | | {wall} |"
 
-    L.append(row("verbatim (target)", s["target"], None, f"{s['verbatim_wall_time_s']:.0f}"))
+    L.append(row(f"{s['target_run']} (target)", s["target"], None, f"{s['target_wall_time_s']:.0f}"))
     for g in s["grid"]:
         L.append(row(f"fast, e = {g['restitution']:g} (grid, one batch)", g["measures"], g["error"], ""))
     for v in s["checks"]:
@@ -143,7 +146,8 @@ def markdown(s: dict) -> str:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="a 40-disc silo, 0.4 s (for the tests)")
+    ap.add_argument("--quick", action="store_true",
+                    help="a 40-disc silo, 0.4 s, the target made by fast at e = 0.1 (for the tests)")
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--t-end", type=float, default=3.0)
     ap.add_argument("--every", type=float, default=0.05)
@@ -155,14 +159,16 @@ def main(argv=None):
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     if a.quick:
-        a.n, a.t_end, a.every, a.rate, a.grid, a.force = 40, 0.4, 0.02, 60.0, [0.05, 0.3], True
+        a.n, a.t_end, a.every, a.rate, a.grid, a.force = 40, 0.4, 0.02, 60.0, [QUICK_E, 0.3], True
     if any(not (0 < e < 1) for e in a.grid):
         raise SystemExit(f"--grid {a.grid}: restitutions are allowed in (0, 1)")
     out = Path(a.out or f"results/calibrate_fast/{'quick' if a.quick else 'full'}")
     out.mkdir(parents=True, exist_ok=True)
     window = (0.75 * a.t_end, a.t_end)
 
-    (d_v, r_v), = run_cases(out, "target", [("verbatim", None, 0)], a)
+    # quick: a twin, the target made by fast at e = QUICK_E (no implicit-dashpot compile: the
+    # tests' time), so the fit must find that e and the fitted run must repeat the target
+    (d_v, r_v), = run_cases(out, "target", [("fast", QUICK_E, 0) if a.quick else ("verbatim", None, 0)], a)
     target = measures(d_v, window)
     grid = []
     done = run_cases(out, "grid", [("fast", float(e), 0) for e in a.grid], a)
@@ -173,7 +179,8 @@ def main(argv=None):
     e_fit = float(f"{refine(np.array([g['restitution'] for g in grid]), np.array([g['loss'] for g in grid])):.3g}")
     print(f"fitted restitution e = {e_fit:.4g} (grid losses: "
           + ", ".join(f"{g['restitution']:g}: {g['loss']:.3f}" for g in grid) + ")")
-    runs = {"verbatim": d_v} | {f"fast, e = {e:g}": d for e, (d, _) in zip(a.grid, done)
+    label = "target" if a.quick else "verbatim"
+    runs = {label: d_v} | {f"fast, e = {e:g}": d for e, (d, _) in zip(a.grid, done)
                                 if math.isclose(e, presets.FAST_RESTITUTION)}
 
     # the fitted e in a run of its own (its wall time is the speed kept), then a second
@@ -191,12 +198,13 @@ def main(argv=None):
     runs[f"fast, e = {e_fit:.3g}"] = ran[0][0]
 
     v_wall = r_v["batch_wall_time_s"]
-    s = {"n": a.n, "rate": a.rate, "t_end": a.t_end, "window": list(window), "target": target, "verbatim_wall_time_s": v_wall,
-         "verbatim_steps": r_v["steps"], "verbatim_dt": r_v["dt"], "fast_steps": ran[0][1]["steps"],
+    s = {"target_run": f"fast at e = {QUICK_E:g} (a twin)" if a.quick else "verbatim", "n": a.n, "rate": a.rate,
+         "t_end": a.t_end, "window": list(window), "target": target, "target_wall_time_s": v_wall,
+         "target_steps": r_v["steps"], "target_dt": r_v["dt"], "fast_steps": ran[0][1]["steps"],
          "fast_dt": ran[0][1]["dt"], "grid": grid, "grid_wall_time_s": done[0][1]["batch_wall_time_s"],
          "fitted_restitution": e_fit, "checks": checks, "speedup": v_wall / checks[0]["wall_time_s"],
          "goal_met": bool(all(abs(checks[0]["error"][k]) < 0.05 for k in FITTED))}
-    s["figure"] = str(figure(out, grid, checks, runs, window, e_fit))
+    s["figure"] = str(figure(out, grid, checks, runs, window, e_fit, label))
     (out / "summary.json").write_text(json.dumps(s, indent=1))
     (out / "summary.md").write_text(markdown(s))
     print(markdown(s))

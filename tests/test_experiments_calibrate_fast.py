@@ -21,21 +21,21 @@ def test_refine_finds_the_vertex_of_a_parabola_in_log_e():
     assert 0.01 < mod.refine(np.array([0.01, 0.05, 0.15]), J3) < 0.15
 
 def test_calibrate_fast_quick(tmp_path):
+    """The quick run is a twin (the target made by fast at e = 0.1): the grid finds that e,
+    its batch member reproduces the single target run, and the fitted run repeats it."""
     mod = load_experiment("calibrate_fast")
     s = mod.main(["--quick", "--out", str(tmp_path), "--no-progress"])
     for f in ("summary.json", "summary.md", "calibrate_fast.png"):
         assert (tmp_path / f).stat().st_size > 0, f
     assert json.loads((tmp_path / "summary.json").read_text())["fitted_restitution"] == s["fitted_restitution"]
-    assert all(s["target"][w] > 0 for w in mod.WALLS)  # the verbatim bed rests on the hopper and gate
-    # two grid points: the fit is the one of least loss, and the loss is the rms of the errors it covers
+    assert all(s["target"][w] > 0 for w in mod.WALLS)  # the bed rests on the hopper and gate
     grid = {g["restitution"]: g for g in s["grid"]}
-    assert set(grid) == {0.05, 0.3}
-    best = min(grid.values(), key=lambda g: g["loss"])
-    assert s["fitted_restitution"] == best["restitution"]
+    assert set(grid) == {mod.QUICK_E, 0.3}
     for g in grid.values():
         assert g["loss"] == pytest.approx(np.sqrt(np.mean([g["error"][k] ** 2 for k in mod.FITTED])))
-    # the fitted run is that grid case run alone: a case of a vmapped batch follows its own run
-    fit = s["checks"][0]
-    for k in (*mod.WALLS, "C→D mean"):
-        assert fit["measures"][k] == pytest.approx(best["measures"][k], rel=1e-6), k
-    assert s["speedup"] > 0 and s["verbatim_dt"] < s["fast_dt"]
+    # a case of a vmapped batch follows its own run (to round-off), so the twin's e has no
+    # misfit and e = 0.3 has one; the fit is the twin's e, and its own run is the target's
+    assert grid[mod.QUICK_E]["loss"] < 1e-8 < 1e-3 < grid[0.3]["loss"]
+    assert s["fitted_restitution"] == mod.QUICK_E
+    assert s["checks"][0]["loss"] < 1e-12 and s["goal_met"]
+    assert s["target_dt"] == s["fast_dt"] and s["target_steps"] == s["fast_steps"]
