@@ -20,7 +20,7 @@ import os
 import time as _time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import NamedTuple, TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -271,6 +271,49 @@ def rollout(scene: Scene, params: Params, st: State, n_steps: int, *, guard: boo
     return check_overflow(steps_function(scene, n_steps)(params, st), "rollout")
 
 
+class _Vmapped(NamedTuple):
+    """``engine.make_step(scene)``'s functions over a batch (states on a leading axis, params
+    on ``params_axis`` or shared), and the blocks' decisions, one for the whole batch."""
+    scene: Scene
+    needs_rebuild: Callable
+    rebuild: Callable
+    advance: Callable
+    inlet_due: Callable
+    insert: Callable
+    outlet_due: Callable
+    outlet: Callable
+
+    def blocks_due(self, sb: State, live: jax.Array) -> jax.Array:
+        """Whether any member ``live`` [B] is due an inlet or an outlet block."""
+        due = jnp.asarray(False)
+        if self.scene.has_inlet:
+            due = due | jnp.any(live & self.inlet_due(sb))
+        if self.scene.has_outlet:
+            due = due | jnp.any(live & self.outlet_due(sb))
+        return due
+
+    def blocks(self, pb: Params, sb: State, live: jax.Array) -> State:
+        """The inlet's and the outlet's blocks for every member, each where a ``live`` member is due."""
+        if self.scene.has_inlet:
+            sb = jax.lax.cond(jnp.any(live & self.inlet_due(sb)), lambda s: self.insert(pb, s), lambda s: s, sb)
+        if self.scene.has_outlet:
+            sb = jax.lax.cond(jnp.any(live & self.outlet_due(sb)), lambda s: self.outlet(pb, s), lambda s: s, sb)
+        return sb
+
+
+def _vmapped(scene: Scene, params_axis: int | None) -> _Vmapped:
+    fns = engine.make_step(scene)
+    by_params = lambda f: jax.vmap(f, in_axes=(params_axis, 0))  # noqa: E731
+    return _Vmapped(scene, jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild), by_params(fns.advance),
+                    jax.vmap(fns.inlet_due), by_params(fns.insert), jax.vmap(fns.outlet_due), by_params(fns.outlet))
+
+
+def _live(sb: State, hold: jax.Array | None) -> jax.Array:
+    """[B] the members that take part in a batch's decisions: all, or those neither ``hold``
+    nor failed."""
+    return jnp.ones_like(sb.step, bool) if hold is None else ~(hold | (sb.checks.fail_code != 0))
+
+
 def batched_step(scene: Scene, params_axis: int | None = 0) -> Callable[..., State]:
     """step(params, state_batch, hold=None) -> state_batch for states stacked on a leading
     axis; params batched too (``params_axis=0``) or shared (``None``). A raw step, like
@@ -286,24 +329,13 @@ def batched_step(scene: Scene, params_axis: int | None = 0) -> Callable[..., Sta
     fails in this step is held too, at its state before the step (its last good state),
     with the failure recorded in its ``fail_*`` fields.
     """
-    fns = engine.make_step(scene)
-    vneeds, vrebuild = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild)
-    vadvance = jax.vmap(fns.advance, in_axes=(params_axis, 0))
-    vdue, vinsert = jax.vmap(fns.inlet_due), jax.vmap(fns.insert, in_axes=(params_axis, 0))
-    vodue, voutlet = jax.vmap(fns.outlet_due), jax.vmap(fns.outlet, in_axes=(params_axis, 0))
+    v = _vmapped(scene, params_axis)
 
     def step(pb, sb, hold=None):
-        before = sb
-        live = (lambda x: x) if hold is None else (lambda x: x & ~(hold | (before.checks.fail_code != 0)))
-        sb = jax.lax.cond(jnp.any(live(vneeds(sb))), vrebuild, lambda s: s, sb)
-        sb = vadvance(pb, sb)
-        if scene.has_inlet:  # members share the step count, so they share the decision
-            sb = jax.lax.cond(jnp.any(live(vdue(sb))), lambda s: vinsert(pb, s), lambda s: s, sb)
-        if scene.has_outlet:
-            sb = jax.lax.cond(jnp.any(live(vodue(sb))), lambda s: voutlet(pb, s), lambda s: s, sb)
-        if hold is None:
-            return sb
-        return _hold(before, sb, hold | (before.checks.fail_code != 0))
+        before, live = sb, _live(sb, hold)
+        sb = jax.lax.cond(jnp.any(live & v.needs_rebuild(sb)), v.rebuild, lambda s: s, sb)
+        sb = v.blocks(pb, v.advance(pb, sb), live)  # members share the step count, so they share the decision
+        return sb if hold is None else _hold(before, sb, ~live)
 
     return step
 
@@ -332,47 +364,30 @@ def batched_steps(scene: Scene, params_axis: int | None = 0) -> Callable[..., St
     decisions after a step read the members' step counts after the failing ones were put
     back; the members of a sweep share one step count, so that is the same decision wherever
     a member that did not fail takes part."""
-    fns = engine.make_step(scene)
-    vneeds, vrebuild = jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild)
-    vadvance = jax.vmap(fns.advance, in_axes=(params_axis, 0))
-    vdue, vinsert = jax.vmap(fns.inlet_due), jax.vmap(fns.insert, in_axes=(params_axis, 0))
-    vodue, voutlet = jax.vmap(fns.outlet_due), jax.vmap(fns.outlet, in_axes=(params_axis, 0))
+    v = _vmapped(scene, params_axis)
 
     def steps(pb, sb, n, hold=None):
-        def live(s):  # the members that take part in the batch's decisions
-            return jnp.ones_like(s.step, bool) if hold is None else ~(hold | (s.checks.fail_code != 0))
+        live = functools.partial(_live, hold=hold)  # the members that take part in the decisions
 
         def held(before, s):  # where a hold is given, what did not take part stays as it was
             return s if hold is None else _hold(before, s, ~live(before))
 
-        def blocks_due(s, lv):
-            due = jnp.asarray(False)
-            if scene.has_inlet:
-                due = due | jnp.any(lv & vdue(s))
-            if scene.has_outlet:
-                due = due | jnp.any(lv & vodue(s))
-            return due
-
         def inner(c):
             s, i, _, _ = c
             lv = live(s)
-            before, s = s, vadvance(pb, s)
+            before, s = s, v.advance(pb, s)
             s = s if hold is None else _hold(before, s, ~lv)
-            return s, i + 1, blocks_due(s, lv) | jnp.any(live(s) & vneeds(s)), lv
+            return s, i + 1, v.blocks_due(s, lv) | jnp.any(live(s) & v.needs_rebuild(s)), lv
 
         def outer(c):
-            s, i, _ = c
-            s = held(s, jax.lax.cond(jnp.any(live(s) & vneeds(s)), vrebuild, lambda x: x, s))
+            s, i = c
+            s = jax.lax.cond(jnp.any(live(s) & v.needs_rebuild(s)), lambda x: held(x, v.rebuild(x)), lambda x: x, s)
             s, i, _, lv = jax.lax.while_loop(lambda c: (c[1] < n) & ~c[2], inner,
                                              (s, i, jnp.asarray(False), live(s)))
-            before = s
-            if scene.has_inlet:  # the last step's blocks, decided by who took part in it
-                s = jax.lax.cond(jnp.any(lv & vdue(s)), lambda x: vinsert(pb, x), lambda x: x, s)
-            if scene.has_outlet:
-                s = jax.lax.cond(jnp.any(lv & vodue(s)), lambda x: voutlet(pb, x), lambda x: x, s)
-            return held(before, s), i, lv
+            # the last step's blocks, decided by who took part in it
+            return held(s, v.blocks(pb, s, lv)), i
 
-        return jax.lax.while_loop(lambda c: c[1] < n, outer, (sb, jnp.asarray(0, jnp.int32), live(sb)))[0]
+        return jax.lax.while_loop(lambda c: c[1] < n, outer, (sb, jnp.asarray(0, jnp.int32)))[0]
 
     return steps
 
