@@ -68,5 +68,3 @@ def run_cases(outdir: Path, args, geometry: dict, cases, until=None, **kw) -> li
                            names=[case_name(*c) for c in cases], force=args.force, resume=args.resume,
                            until=until, record_start=True, progress=not args.no_progress)
 
-
-run_info = sweep.run_info

@@ -75,7 +75,8 @@ def measures(d: dict, window: tuple) -> dict:
 
 
 def errors(m: dict, target: dict) -> dict:
-    return {k: (m[k] - target[k]) / target[k] for k in target}
+    """Relative error of each mean pressure (the C→D mean and each wall's) against ``target``'s."""
+    return {k: (m[k] - target[k]) / target[k] for k in ("C→D mean", *WALLS)}
 
 
 def loss(err: dict) -> float:
@@ -174,7 +175,7 @@ def main(argv=None):
     done = run_cases(out, "grid", [("fast", float(e), 0) for e in a.grid], a)
     for e, (d, _) in zip(a.grid, done):
         m = measures(d, window)
-        err = errors(m, {k: target[k] for k in ("C→D mean", *WALLS)})
+        err = errors(m, target)
         grid.append({"restitution": float(e), "measures": m, "error": err, "loss": loss(err)})
     e_fit = float(f"{refine(np.array([g['restitution'] for g in grid]), np.array([g['loss'] for g in grid])):.3g}")
     print(f"fitted restitution e = {e_fit:.4g} (grid losses: "
@@ -185,14 +186,14 @@ def main(argv=None):
 
     # the fitted e in a run of its own (its wall time is the speed kept), then a second
     # packing of e = 0.3 and of the fitted e (the noise of one realisation); quick: the first
-    checks = [{"restitution": e_fit, "seed": 0}] + ([] if a.quick else [{"restitution": presets.FAST_RESTITUTION, "seed": 1},
-                                                                            {"restitution": e_fit, "seed": 1}])
+    seed1 = [] if a.quick else sorted({presets.FAST_RESTITUTION, e_fit})  # one case where the fit is 0.3
+    checks = [{"restitution": e_fit, "seed": 0}] + [{"restitution": e, "seed": 1} for e in seed1]
     ran = run_cases(out, "fitted", [("fast", e_fit, 0)], a)
     if len(checks) > 1:
         ran += run_cases(out, "seed1", [("fast", c["restitution"], c["seed"]) for c in checks[1:]], a)
     for c, (d, _) in zip(checks, ran):
         c["measures"] = measures(d, window)
-        c["error"] = errors(c["measures"], {k: target[k] for k in ("C→D mean", *WALLS)})
+        c["error"] = errors(c["measures"], target)
         c["loss"] = loss(c["error"])
     checks[0]["wall_time_s"] = ran[0][1]["batch_wall_time_s"]
     runs[f"fast, e = {e_fit:.3g}"] = ran[0][0]

@@ -36,7 +36,7 @@ from pathlib import Path
 import _discharge_common as C  # noqa: E402
 import numpy as np
 
-from silojax import plot  # noqa: E402
+from silojax import plot, sweep
 from silojax.io import read_results  # noqa: E402
 from silojax.silo import flow
 
@@ -57,7 +57,7 @@ def analyse(outdir: Path, at: float) -> dict:
         c = dict(key, file=f.name, t_end=float(d["time"][-1]), removed=int(d["outlet/removed"][-1]),
                  in_silo=int(d["counts/active"][-1]), steady_rate=sr, v_depth_m=depth, v_depth_time_s=t_depth,
                  arched=arch["arched"], t_arch_s=arch["t_arch"], arch_discs=len(arch["chain"]) if arch["arched"] else 0,
-                 run=C.run_info(f))
+                 run=sweep.run_info(f))
         if "particles/position" in d and len(d["time"]) > 2:
             t0, t1 = flow.fields_window(d, sr)
             z = flow.classify_zones(flow.grid_fields(d, t0, t1, cell=plot.field_cell(d)))

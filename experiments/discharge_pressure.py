@@ -26,7 +26,7 @@ from pathlib import Path
 import _discharge_common as C  # noqa: E402
 import numpy as np
 
-from silojax import plot
+from silojax import plot, sweep
 from silojax.io import read_results  # noqa: E402
 from silojax.silo import pressure  # noqa: E402
 
@@ -46,7 +46,7 @@ def analyse(outdir: Path, angles, outlet: float) -> dict:
         cases.append({"mode": mode, "angle": a, "outlet": outlet, "file": f.name, "t_end": float(d["time"][-1]),
                       "averaged_over_s": [0.0, t1], "mean_hopper_pressure_Pa": pressure.mean_pressure(d, t1=t1),
                       "thesis_mean_hopper_kPa": THESIS_MEAN_HOPPER_KPA.get(a) if mode == "varied" else None,
-                      "removed": int(d["outlet/removed"][-1]), "run": C.run_info(f)})
+                      "removed": int(d["outlet/removed"][-1]), "run": sweep.run_info(f)})
     plt, _, _ = plot.pyplot()
     varied = [(f"α = {a:g}°", runs[("varied", a)][1]) for a in angles if ("varied", a) in runs]
     if varied:

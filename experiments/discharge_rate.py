@@ -24,7 +24,7 @@ from pathlib import Path
 import _discharge_common as C  # noqa: E402
 import numpy as np
 
-from silojax import plot  # noqa: E402
+from silojax import plot, sweep
 from silojax.io import read_results  # noqa: E402
 from silojax.silo import flow
 
@@ -56,7 +56,7 @@ def analyse(outdir: Path, angle: float) -> dict:
                      "bulk_density": flow.bulk_density(d),
                      "mean_diameter": float(2 * np.mean(d["particles/radius"][0][act])),
                      "thickness": float(d["thickness"]), "arched": flow.arch_report(d)["arched"],
-                     "run": C.run_info(f)})
+                     "run": sweep.run_info(f)})
     ok = [r for r in rows if r["steady_rate"] and not r["arched"]]
     s = {"angle": angle, "cases": rows, "fit": None}
     if len(ok) >= 3:

@@ -635,10 +635,13 @@ def run_cases(make: Callable[[dict], Any], values: Sequence[dict], out_dir: Path
 
     - ``make(v)`` builds case v's Setup; it is called only for the cases that run.
     - ``names``: the results files' stems (default ``case_name`` of each value).
-    - A case whose results file exists is skipped, and analysed as it is, unless ``force``.
+    - A case whose results file and run report exist is skipped, and analysed as it is,
+      unless ``force``.
     - ``resume`` continues a killed batch from its checkpoint,
-      ``out_dir/sweep_<hash of the names>.checkpoint.npz``: the checkpoint belongs to the
-      cases that run, so a study with several batches keeps one per batch.
+      ``batch_checkpoint(out_dir, names)``: the checkpoint belongs to the
+      cases that run, so a study with several batches keeps one per batch. It is removed
+      when the batch has ended and its reports are written, so a checkpoint left there is a
+      batch that was stopped: SweepError unless ``resume`` (go on) or ``force`` (start again).
     - Discharges' settled beds are made (or loaded from their cache) first (``prepare``), and
       each case stops by its own rule (``Setup.until``), or by ``until(setup)`` where given.
 
@@ -652,20 +655,25 @@ def run_cases(make: Callable[[dict], Any], values: Sequence[dict], out_dir: Path
     names = [case_name(v) for v in values] if names is None else list(names)
     if len(names) != len(values):
         raise SweepError(f"{len(names)} names for {len(values)} cases")
+    if len(set(names)) != len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise SweepError(f"cases share a results file: {', '.join(twice)} (give each case its own name)")
 
-    def checkpoint(ns):
-        return out_dir / ("sweep_" + hashlib.sha1("+".join(ns).encode()).hexdigest()[:10] + ".checkpoint.npz")
+    def done(n):  # its results, and the report written once its batch ended
+        return (out_dir / f"{n}.h5").exists() and (out_dir / f"{n}.run.json").exists()
 
-    resume = resume and checkpoint(names).exists()
-    todo = [i for i, n in enumerate(names) if resume or force or not (out_dir / f"{n}.h5").exists()]
+    todo = [i for i, n in enumerate(names) if force or not done(n)]
     if log:
-        for n in names:
-            if names.index(n) not in todo:
-                log(f"{out_dir / n}.h5 exists: analysed as it is (force to re-run, resume to continue)")
+        for n in (n for i, n in enumerate(names) if i not in todo):
+            log(f"{out_dir / n}.h5 exists: analysed as it is (force to re-run)")
     if not todo:
         return []
     values, names = [values[i] for i in todo], [names[i] for i in todo]
-    ck = checkpoint(names)
+    ck = batch_checkpoint(out_dir, names)
+    if ck.exists() and not (resume or force):
+        raise SweepError(f"the batch of {', '.join(names)} was stopped before its end (its checkpoint {ck} is "
+                         "there): resume continues it, force starts it again")
+    resume = resume and ck.exists()
     setups = [make(v) for v in values]
     if log:
         for note in setups[0].notes:
@@ -689,10 +697,17 @@ def run_cases(make: Callable[[dict], Any], values: Sequence[dict], out_dir: Path
         infos.append(info)
         if log:
             log(f"{c.path}: {c.status}" + (f"; {c.reason}" if c.reason else ""))
+    ck.unlink(missing_ok=True)  # the batch ended and its reports say so
     if log:
         log(f"{len(names)} case(s), {res.steps} steps in {wall:.1f} s "
             f"({res.particle_steps_per_second:.3g} particle-steps/s over the batch)")
     return infos
+
+
+def batch_checkpoint(out_dir: Path | str, names: Sequence[str]) -> Path:
+    """``out_dir/sweep_<hash of the names>.checkpoint.npz``: the checkpoint of ``run_cases``'
+    batch of the cases ``names``."""
+    return Path(out_dir) / ("sweep_" + hashlib.sha1("+".join(names).encode()).hexdigest()[:10] + ".checkpoint.npz")
 
 
 def run_info(path: Path | str) -> dict:

@@ -359,11 +359,24 @@ def test_run_cases_runs_only_the_cases_without_results(tmp_path):
         info = sw.run_info(out / f"{n}.h5")
         assert info["batch"] == names and info["status"] == "done" and info["steps"] == 2500
         assert info["wall_time_s"] == pytest.approx(info["batch_wall_time_s"] / 2)
+    assert not sw.batch_checkpoint(out, names).exists()  # the batch ended: nothing to resume
     assert sw.run_cases(make, values, out, progress=False, log=None) == [] and len(built) == 2
     (out / f"{names[1]}.h5").unlink()
     again = sw.run_cases(make, values, out, progress=False, log=None)
     assert [i["file"] for i in again] == [f"{names[1]}.h5"] and built[2:] == [values[1]]
     assert sw.run_info(out / f"{names[1]}.h5")["batch"] == [names[1]]
     assert sw.run_info(out / "nothere.h5") == {}
+    # a batch stopped before its end (results written, no report, its checkpoint there) is
+    # neither taken as finished nor started again unasked
+    (out / f"{names[1]}.run.json").unlink()
+    sw.batch_checkpoint(out, [names[1]]).write_bytes(b"")
+    with pytest.raises(sw.SweepError, match=r"was stopped before its end .* resume continues it, force starts it again"):
+        sw.run_cases(make, values, out, progress=False, log=None)
+    assert len(built) == 3
+    assert [i["file"] for i in sw.run_cases(make, values[1:], out, names=names[1:], force=True, progress=False,
+                                            log=None)] == [f"{names[1]}.h5"]
+    assert not sw.batch_checkpoint(out, [names[1]]).exists() and sw.run_info(out / f"{names[1]}.h5")["steps"] == 2500
     with pytest.raises(sw.SweepError, match="1 names for 2 cases"):
         sw.run_cases(make, values, out, names=["a"], log=None)
+    with pytest.raises(sw.SweepError, match="cases share a results file: a "):
+        sw.run_cases(make, values, out, names=["a", "a"], log=None)
