@@ -94,11 +94,11 @@ class ResultWriter:
             self.dir.mkdir()
             if keep_samples > 0:  # a finalised file: back to one chunk
                 if not self.path.exists():
-                    raise FileNotFoundError(f"resuming needs {self.path} (its first {keep_samples} samples)")
+                    raise ResultsError(f"resuming needs {self.path} (its first {keep_samples} samples)")
                 with h5py.File(self.path, "r") as f:
                     series = _series(f)
                 if len(series["time"]) < keep_samples:
-                    raise FileNotFoundError(f"{self.path} holds {len(series['time'])} samples; "
+                    raise ResultsError(f"{self.path} holds {len(series['time'])} samples; "
                                             f"the checkpoint needs {keep_samples}")
                 self._write_chunk({k: v[:keep_samples] for k, v in series.items()})
                 return
@@ -108,7 +108,7 @@ class ResultWriter:
             with h5py.File(c, "r") as f:
                 available += f["time"].shape[0]
         if available < keep_samples:
-            raise FileNotFoundError(
+            raise ResultsError(
                 f"resuming needs the {keep_samples} samples written before the checkpoint, but "
                 f"{self.path} holds {available}: was the results file moved or deleted?")
         for c in sorted(self.dir.glob("chunk_*.h5")):

@@ -354,7 +354,7 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
     ck = Path(checkpoint) if checkpoint is not None else out_dir / CHECKPOINT
     if resume:
         if not ck.exists():
-            raise FileNotFoundError(f"resume: no sweep checkpoint at {ck}")
+            raise SweepError(f"resume: no sweep checkpoint at {ck}")
         meta = io.load_checkpoint(ck)[1]
         if meta["names"] != list(b.names):
             raise SweepError(f"{ck} belongs to another sweep (cases {meta['names']})")
