@@ -309,7 +309,7 @@ class DischargeSetup(Setup):
 
     def _cached_bed(self, path: Path, log: Callable[[str], object] | None) -> tuple | None:
         """(state, settle report) of the cached bed, or None where that file holds another kind
-        of state (the cache's key leaves out e.g. the neighbour strategy): then it is settled anew."""
+        of state than this scene's (one written by an older silojax): then it is settled anew."""
         from silojax.io import ResultsError
         from silojax.silo import bed
 
@@ -432,7 +432,9 @@ def discharge(g: SiloSpec, o: OutletSpec, run: RunOptions) -> DischargeSetup:
                   "dtype": run.dtype, "band": o.band, "v_settle": bed.V_SETTLE, "lattice_gap": bed.LATTICE_GAP,
                   "skin": run.skin}
     cache = Path(o.bed_cache) if o.bed_cache is not None else Path("results") / "beds"
-    bed_path = cache / f"bed_a{g.angle:g}_D{g.outlet:g}_n{g.n}_{g.variant}_{bed.key(bed_config)}.h5"
+    # (the neighbour strategy too: a bed with a cell list and one with all pairs are other states)
+    key = bed.key(dict(bed_config, neighbor=scene.neighbor))
+    bed_path = cache / f"bed_a{g.angle:g}_D{g.outlet:g}_n{g.n}_{g.variant}_{key}.h5"
     config = {
         "preset": "silo-discharge", "variant": g.variant, "mode": o.mode,
         "silo": {"width": g.width, "height": g.height, "angle": g.angle, "outlet": g.outlet, "gate": False,
