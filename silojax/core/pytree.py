@@ -5,6 +5,7 @@ import dataclasses
 from typing import Any, TypeVar
 
 import jax
+import numpy as np
 
 T = TypeVar("T")
 
@@ -27,6 +28,4 @@ def to_device(value: Any, dtype: Any = None) -> jax.Array:
     """``value`` as a JAX array by a transfer of its NumPy form (``jax.device_put``): unlike
     ``jnp.asarray``, which compiles a conversion the first time it meets a dtype and shape
     in a process (10-50 ms even from the persistent cache), no operation is compiled."""
-    import numpy as np
-
     return jax.device_put(np.asarray(value, dtype))

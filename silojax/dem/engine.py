@@ -408,8 +408,8 @@ def wall_sums(scene: Scene, aux: ForceAux, u_new: jax.Array, implicit: bool) -> 
     total = int(bins.sum())
     k = jnp.clip(jnp.floor(wl["s"] * bins.astype(wl["s"].dtype)), 0, np.maximum(bins, 1) - 1).astype(jnp.int32)
     first = np.concatenate([[0], np.cumsum(bins)[:-1]]).astype(np.int32)
-    seg = jnp.where(bins > 0, k + first, total)
-    return jax.ops.segment_sum(vals.reshape(-1, 4), seg.ravel(), num_segments=total)
+    first = np.where(bins > 0, first, total)  # (k is 0 there)
+    return jax.ops.segment_sum(vals.reshape(-1, 4), (k + first).ravel(), num_segments=total)
 
 
 # --------------------------------------------------------------------------- step
