@@ -64,6 +64,27 @@ def _atomic_h5(path: Path):
     return tmp, h5py.File(tmp, "w")
 
 
+def check_resumable(path: str | os.PathLike, keep_samples: int) -> None:
+    """ResultsError unless the results ``path`` (the chunk folder ``PATH.d`` of a run that
+    was stopped, else the finalised file) hold the ``keep_samples`` samples written before
+    the checkpoint a run resumes from."""
+    path = Path(path)
+    folder = path.with_name(path.name + ".d")
+    if folder.exists():
+        held = 0
+        for c in folder.glob("chunk_*.h5"):
+            with h5py.File(c, "r") as f:
+                held += f["time"].shape[0]
+    elif path.exists():
+        with h5py.File(path, "r") as f:
+            held = f["time"].shape[0]
+    else:
+        held = 0
+    if held < keep_samples:
+        raise ResultsError(f"resuming needs the {keep_samples} samples written before the checkpoint, but "
+                           f"{path} holds {held}: was the results file moved or deleted?")
+
+
 class ResultWriter:
     def __init__(self, path, scene_json: str, static: dict, keep_samples: int | None = None,
                  index_every: float = 10.0):
@@ -90,27 +111,15 @@ class ResultWriter:
                 self.path.unlink()
             self.dir.mkdir()
             return
+        check_resumable(self.path, keep_samples)
         if not self.dir.exists():
             self.dir.mkdir()
             if keep_samples > 0:  # a finalised file: back to one chunk
-                if not self.path.exists():
-                    raise ResultsError(f"resuming needs {self.path} (its first {keep_samples} samples)")
                 with h5py.File(self.path, "r") as f:
                     series = _series(f)
-                if len(series["time"]) < keep_samples:
-                    raise ResultsError(f"{self.path} holds {len(series['time'])} samples; "
-                                            f"the checkpoint needs {keep_samples}")
                 self._write_chunk({k: v[:keep_samples] for k, v in series.items()})
                 return
         total = 0
-        available = 0
-        for c in sorted(self.dir.glob("chunk_*.h5")):
-            with h5py.File(c, "r") as f:
-                available += f["time"].shape[0]
-        if available < keep_samples:
-            raise ResultsError(
-                f"resuming needs the {keep_samples} samples written before the checkpoint, but "
-                f"{self.path} holds {available}: was the results file moved or deleted?")
         for c in sorted(self.dir.glob("chunk_*.h5")):
             with h5py.File(c, "r") as f:
                 n = f["time"].shape[0]

@@ -72,6 +72,11 @@ def test_overwrite_guard_resume_and_quiet(tmp_path, capsys):
     assert "already there" in e and "--resume" in e and "--overwrite" in e
     assert cli.main(["run", str(p), "-o", str(out), "-q", "--overwrite"]) == 0
     assert cli.main(["run", str(p), "-o", str(out), "-q", "--resume"]) == 0  # finished: nothing left to do
+    capsys.readouterr()
+    out.unlink()  # the results gone, their checkpoint kept: a resume cannot go on, and says why
+    assert cli.main(["run", str(p), "-o", str(out), "-q", "--resume"]) == 2
+    e = capsys.readouterr().err
+    assert "resuming needs" in e and str(out) in e and "unexpected" not in e, e
     assert cli.main(["run", str(p), "-o", str(tmp_path / "v.h5"), "--no-progress", "-v"]) == 0
     assert "normal" in capsys.readouterr().err  # the table of contact modes
 

@@ -735,6 +735,8 @@ def run(
     steps_left = int(round((t_end - float(state.time)) / dt))
     n_samples = samples_to(steps_left, sps)
     if n_samples <= 0:
+        if resume and out is not None:  # nothing left to run: the results must be there all the same
+            io.check_resumable(out, samples_done)
         return RunResult(state=state, report=rep)
     per_chunk = even_chunks(n_samples, max(1, chunk_steps // sps))
     writer = None
