@@ -62,6 +62,12 @@ def test_rate_accounting_and_containment():
     carried = -float(d["walls/force"][-1][:, 1].sum())
     assert carried == pytest.approx(weight, rel=0.01)
     assert d["energy/kinetic_translational"][-1] < 1e-6 * weight * 0.1
+    # the queue is in: no more attempt blocks, which would only turn the random key
+    st, f, every = res.state, engine.make_step(s.scene), s.scene.inlet_every
+    assert int(st.inlet.next) == s.scene.n and not bool(f.inlet_due(st.replace(step=st.step - st.step % every)))
+    later = jax.jit(lambda p, x: f.steps(p, x, 3 * every))(s.params, st)
+    assert int(later.step) == int(st.step) + 3 * every
+    np.testing.assert_array_equal(later.inlet.key, st.inlet.key)
 
 
 def test_never_inserts_overlapping_and_throttles():

@@ -113,8 +113,12 @@ def init_state(active: ArrayLike, seed: int = 0, dtype: DTypeLike = jnp.float64)
 
 
 def due(scene: object, st: object) -> jax.Array:
-    """Whether this step is an attempt block (the same for every member of a batch)."""
-    return (st.step % scene.inlet_every) == 0
+    """Whether this step is an attempt block: every ``inlet_every`` steps (the same step for
+    every member of a batch) while the queue has discs left. Once it is empty a block would
+    change only the inlet's random key (nothing is owed, tried, refused or inserted), so a
+    fill that has inserted its queue takes no more blocks: at 7,500 slots each cost about
+    4 ms, half a millisecond per step at one block every 8 steps."""
+    return ((st.step % scene.inlet_every) == 0) & (st.inlet.next < st.inlet.end)
 
 
 def particle_volume(scene: object, radius: ArrayLike) -> ArrayLike:
