@@ -6,6 +6,13 @@ results/bench/bench_fill.json and .md.
 
     python experiments/bench_fill.py                  # 7,500 queued, to 3 s (about 6 minutes)
     python experiments/bench_fill.py --quick          # 1,200 queued, to 0.3 s (a smoke run)
+    python experiments/bench_fill.py --skins 0.75e-3 1.5e-3 3e-3 --t-end 1.5
+                                                      # the skin against the rebuild rate
+
+With ``--skins`` the same fill is run to ``--t-end`` once per skin (one after another, in one
+process), and each run reports its neighbour slots K, its rebuilds per 1,000 steps, its wall
+time and a prefix chunk timed at the end (results/bench/bench_fill_skin.json and .md): a
+larger skin rebuilds less often but carries more slots and bigger cells.
 """
 from __future__ import annotations
 
@@ -38,6 +45,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--skins", type=float, nargs="+", default=None, help="m: the fill once per skin")
     ap.add_argument("--out", default=str(OUT))
     a = ap.parse_args(argv)
     if a.quick:
@@ -47,6 +55,9 @@ def main(argv=None):
     silojax.configure()
     from silojax.dem import runner
     from silojax.silo import presets
+
+    if a.skins:
+        return skins(a, runner, presets)
 
     s = presets.silo_fill(45.0, a.rate, variant="fast", n=a.n, t_end=a.t_end, sample_every=a.t_end / a.points)
     st, rows = s.state, []
@@ -80,6 +91,45 @@ def main(argv=None):
     (out / "bench_fill.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     print(f"wrote {out}/bench_fill.json and .md")
+    return res
+
+
+def skins(a, runner, presets) -> dict:
+    """The fill to ``a.t_end`` once per skin in ``a.skins``: K, rebuilds, wall time, and a
+    chunk of ``a.steps`` steps timed at the end on the prefix and on the whole table."""
+    rows = []
+    for skin in a.skins:
+        s = presets.silo_fill(45.0, a.rate, variant="fast", n=a.n, t_end=a.t_end, sample_every=a.t_end, skin=skin)
+        t0 = time.perf_counter()
+        r = runner.run(s.scene, s.params, s.state, a.t_end, sample_every=a.t_end, chunk_steps=2000, progress=False,
+                       log=None)
+        wall = time.perf_counter() - t0
+        st = r.state
+        on, off = timed(runner, s, st, a.steps, True, a.repeats), timed(runner, s, st, a.steps, False, a.repeats)
+        rebuilds = int(st.contacts.n_rebuilds) - int(s.state.contacts.n_rebuilds)
+        rows.append({"skin_m": skin, "K": int(st.contacts.idx.shape[1]),
+                     "cell_capacity": int(st.contacts.nbrs.cell_list_capacity),
+                     "steps": r.steps, "rebuilds": rebuilds, "rebuilds_per_1000_steps": 1000 * rebuilds / r.steps,
+                     "run_wall_s": wall, "active": int(st.active.sum()), "ms_per_step_prefix_end": on * 1e3,
+                     "particle_steps_per_s_prefix_end": int(st.active.sum()) / on, "ms_per_step_full_end": off * 1e3})
+        print(json.dumps(rows[-1]), flush=True)
+    res = {"preset": "thesis-fill", "variant": "fast", "angle": 45.0, "rate_ml_s": a.rate, "n": a.n,
+           "t_end": a.t_end, "steps_timed": a.steps, "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+           "rows": rows}
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_fill_skin.json").write_text(json.dumps(res, indent=1))
+    md = [f"thesis-fill fast, 45°, {a.rate:g} ml/s, {a.n} discs queued, run to {a.t_end:g} s once per skin, one "
+          f"after another; a {a.steps}-step chunk timed at the end on the prefix and on the whole table "
+          f"(best of {a.repeats}):", "",
+          "| skin (mm) | K | cell capacity | rebuilds per 1,000 steps | run wall (s) | active at the end | "
+          "ms/step at the end | particle-steps/s at the end | ms/step, whole table |", "|---|---|---|---|---|---|---|---|---|"]
+    md += [f"| {r['skin_m'] * 1e3:g} | {r['K']} | {r['cell_capacity']} | {r['rebuilds_per_1000_steps']:.1f} | "
+           f"{r['run_wall_s']:.0f} | {r['active']} | {r['ms_per_step_prefix_end']:.3g} | "
+           f"{r['particle_steps_per_s_prefix_end']:.3g} | {r['ms_per_step_full_end']:.3g} |" for r in rows]
+    (out / "bench_fill_skin.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    print(f"wrote {out}/bench_fill_skin.json and .md")
     return res
 
 
