@@ -162,7 +162,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             with np.load(ck, allow_pickle=False) as z:
                 t = f"t = {json.loads(str(z['__meta__'])).get('time', float('nan')):.6g} s"
         print(f"\ninterrupted at {t}; results kept in {out.with_name(out.name + '.d')} and {ck}; "
-              f"continue with: silojax run {args.scene} -o {out} --resume", file=sys.stderr)
+              f"continue with: {_resume_command(args)}", file=sys.stderr)
         return 130
     if res.stopped:
         print(f"ended early: {res.stopped}")
@@ -341,8 +341,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 return 3 if any(c.status == "failed" for c in res.cases) else 0
             res = sw.read_process_reports(out, K)
     except KeyboardInterrupt:
-        print(f"\ninterrupted; the cases' results so far are in {out}; continue with: "
-              f"silojax sweep {' '.join(sys.argv[2:]) if sys.argv[1:2] == ['sweep'] else args.scene + ' ...'} --resume",
+        print(f"\ninterrupted; the cases' results so far are in {out}; continue with: {_resume_command(args)}",
               file=sys.stderr)
         return 130
     rows = [sw.case_row(c) for c in res.cases]
@@ -456,6 +455,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # for the command that continues this one
     import silojax
     from silojax.config.scenefile import SceneError
     from silojax.dem.stability import UnstableSetup
@@ -494,6 +494,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except Exception as e:
         return _unexpected(e)
+
+
+def _resume_command(args: argparse.Namespace) -> str:
+    """The command line that continues an interrupted one: its own arguments (a preset's
+    options included), with ``--resume`` and without ``--overwrite``."""
+    import shlex
+
+    words = [w for w in args.argv if w != "--overwrite"]
+    return "silojax " + shlex.join(words + ([] if "--resume" in words else ["--resume"]))
 
 
 def _unexpected(e: Exception) -> int:

@@ -91,6 +91,12 @@ def test_ctrl_c_says_where_the_results_are(tmp_path, capsys, monkeypatch):
     assert cli.main(["run", str(p), "-o", str(out), "-q"]) == 130
     e = capsys.readouterr().err
     assert "interrupted at t = " in e and "--resume" in e and "Traceback" not in e
+    # the command that continues it repeats a preset's options (without them it would be
+    # another scene, which the checkpoint refuses), with --resume for --overwrite
+    argv = ["run", "thesis-fill", "--angle", "30", "--variant", "fast", "--n", "60", "-o", str(out), "--overwrite", "-q"]
+    assert cli.main(argv) == 130
+    e = capsys.readouterr().err
+    assert f"continue with: silojax run thesis-fill --angle 30 --variant fast --n 60 -o {out} -q --resume" in e, e
 
 
 def test_bundled_scene_names_resolve(capsys):
