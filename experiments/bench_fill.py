@@ -78,9 +78,6 @@ def main(argv=None):
     res = {"preset": "thesis-fill", "variant": "fast", "angle": 45.0, "rate_ml_s": a.rate, "n": a.n,
            "dt": s.scene.dt, "t_end": a.t_end, "run_wall_s": t_run, "steps_timed": a.steps,
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()}, "rows": rows}
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_fill.json").write_text(json.dumps(res, indent=1))
     md = [f"thesis-fill fast, 45°, {a.rate:g} ml/s, {a.n} discs queued, dt = {s.scene.dt:.4g} s; a {a.steps}-step "
           f"chunk timed at each point on the active prefix and on the whole table, back to back "
           f"(best of {a.repeats}); the run to {a.t_end:g} s took {t_run:.0f} s:", "",
@@ -88,9 +85,16 @@ def main(argv=None):
           "|---|---|---|---|---|---|---|"]
     md += [f"| {r['t_s']:.3g} | {r['active']} | {r['prefix_slots']} | {r['ms_per_step_prefix']:.3g} | "
            f"{r['ms_per_step_full']:.3g} | {r['speedup']:.2f}× | {r['particle_steps_per_s_prefix']:.3g} |" for r in rows]
-    (out / "bench_fill.md").write_text("\n".join(md) + "\n")
+    return write(Path(a.out), "bench_fill", res, md)
+
+
+def write(out: Path, stem: str, res: dict, md: list) -> dict:
+    """``res`` as ``out/stem.json`` and the table ``md`` as ``out/stem.md``, printed; ``res``."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.json").write_text(json.dumps(res, indent=1))
+    (out / f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
-    print(f"wrote {out}/bench_fill.json and .md")
+    print(f"wrote {out}/{stem}.json and .md")
     return res
 
 
@@ -116,9 +120,6 @@ def skins(a, runner, presets) -> dict:
     res = {"preset": "thesis-fill", "variant": "fast", "angle": 45.0, "rate_ml_s": a.rate, "n": a.n,
            "t_end": a.t_end, "steps_timed": a.steps, "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
            "rows": rows}
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_fill_skin.json").write_text(json.dumps(res, indent=1))
     md = [f"thesis-fill fast, 45°, {a.rate:g} ml/s, {a.n} discs queued, run to {a.t_end:g} s once per skin, one "
           f"after another; a {a.steps}-step chunk timed at the end on the prefix and on the whole table "
           f"(best of {a.repeats}):", "",
@@ -127,10 +128,7 @@ def skins(a, runner, presets) -> dict:
     md += [f"| {r['skin_m'] * 1e3:g} | {r['K']} | {r['cell_capacity']} | {r['rebuilds_per_1000_steps']:.1f} | "
            f"{r['run_wall_s']:.0f} | {r['active']} | {r['ms_per_step_prefix_end']:.3g} | "
            f"{r['particle_steps_per_s_prefix_end']:.3g} | {r['ms_per_step_full_end']:.3g} |" for r in rows]
-    (out / "bench_fill_skin.md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
-    print(f"wrote {out}/bench_fill_skin.json and .md")
-    return res
+    return write(Path(a.out), "bench_fill_skin", res, md)
 
 
 if __name__ == "__main__":
