@@ -1,5 +1,6 @@
-"""The practical calibration (experiments/calibrate_fast.py): the fast variant's restitution
-fitted against verbatim's wall pressures by a batched grid, on the quick 40-disc silo."""
+"""The practical calibration (experiments/calibrate_fast.py): a parameter of the fast variant
+(its friction or its restitution) fitted against verbatim's wall pressures by a batched grid,
+on the quick 40-disc silo."""
 import json
 
 import numpy as np
@@ -19,23 +20,38 @@ def test_refine_finds_the_vertex_of_a_parabola_in_log_e():
     c2, c1, _ = np.polyfit(x, J3, 2)
     assert mod.refine(np.array([0.01, 0.05, 0.15]), J3) == pytest.approx(np.exp(-c1 / (2 * c2)))
     assert 0.01 < mod.refine(np.array([0.01, 0.05, 0.15]), J3) < 0.15
+    # in x itself (the friction's grid): the vertex of a parabola in μ
+    mu = np.array([0.6, 0.2, 0.45, 0.33])
+    assert mod.refine(mu, (mu - 0.4) ** 2, log=False) == pytest.approx(0.4, rel=1e-9)
 
-def test_calibrate_fast_quick(tmp_path):
-    """The quick run is a twin (the target made by fast at e = 0.1): the grid finds that e,
-    its batch member reproduces the single target run, and the fitted run repeats it."""
+
+def test_means_over_packings_and_their_errors():
     mod = load_experiment("calibrate_fast")
-    s = mod.main(["--quick", "--out", str(tmp_path), "--no-progress"])
+    a = dict.fromkeys(mod.MEASURES, 1.0)
+    b = dict.fromkeys(mod.MEASURES, 3.0)
+    m = mod.mean_measures([a, b])
+    assert m == dict.fromkeys(mod.MEASURES, 2.0)
+    err = mod.errors(m, a)
+    assert err == dict.fromkeys(mod.MEASURES, 1.0) and mod.loss(err) == pytest.approx(1.0)
+
+@pytest.mark.parametrize("parameter", ["friction", "restitution"])
+def test_calibrate_fast_quick(tmp_path, parameter):
+    """The quick run is a twin (the target made by fast at the twin's value): the grid finds
+    that value, its batch member reproduces the single target run, and the fitted run repeats it."""
+    mod = load_experiment("calibrate_fast")
+    s = mod.main(["--quick", "--parameter", parameter, "--out", str(tmp_path), "--no-progress"])
     for f in ("summary.json", "summary.md", "calibrate_fast.png"):
         assert (tmp_path / f).stat().st_size > 0, f
-    assert json.loads((tmp_path / "summary.json").read_text())["fitted_restitution"] == s["fitted_restitution"]
-    assert all(s["target"][w] > 0 for w in mod.WALLS)  # the bed rests on the hopper and gate
-    grid = {g["restitution"]: g for g in s["grid"]}
-    assert set(grid) == {mod.QUICK_E, 0.3}
+    assert json.loads((tmp_path / "summary.json").read_text())["fitted"]["value"] == s["fitted"]["value"]
+    assert all(s["target"]["measures"][w] > 0 for w in mod.WALLS)  # the bed rests on the hopper and gate
+    default, twin = mod.PARAMETERS[parameter][:2]
+    grid = {g["value"]: g for g in s["grid"]}
+    assert set(grid) == {twin, default}
     for g in grid.values():
         assert g["loss"] == pytest.approx(np.sqrt(np.mean([g["error"][k] ** 2 for k in mod.FITTED])))
-    # a case of a vmapped batch follows its own run (to round-off), so the twin's e has no
-    # misfit and e = 0.3 has one; the fit is the twin's e, and its own run is the target's
-    assert grid[mod.QUICK_E]["loss"] < 1e-8 < 1e-3 < grid[0.3]["loss"]
-    assert s["fitted_restitution"] == mod.QUICK_E
-    assert s["checks"][0]["loss"] < 1e-12 and s["goal_met"]
+    # a case of a vmapped batch follows its own run (to round-off), so the twin's value has no
+    # misfit and the variant's has one; the fit is the twin's value, and its own run is the target's
+    assert grid[twin]["loss"] < 1e-8 < 1e-3 < grid[default]["loss"]
+    assert s["fitted"]["value"] == twin
+    assert s["fitted"]["loss"] < 1e-12 and s["goal_met"]
     assert s["target_dt"] == s["fast_dt"] and s["target_steps"] == s["fast_steps"]

@@ -49,14 +49,17 @@ def contact_laws(variant: str) -> tuple[materials.ContactLaw, materials.ContactL
     raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
 
 
-def fast_laws(restitution: float = FAST_RESTITUTION) -> tuple[materials.ContactLaw, materials.ContactLaw]:
+def fast_laws(restitution: float = FAST_RESTITUTION,
+              friction: float | None = None) -> tuple[materials.ContactLaw, materials.ContactLaw]:
     """The ``fast`` variant's (particle–particle, particle–wall) laws: Table 4.1's k_n and k_t
     over ``FAST_SOFTENING``, its friction, and normal damping for restitution e (ζ from e,
-    η_n = 2ζ √(k_n m_eff)); ``restitution`` other than 0.3 is what
-    experiments/calibrate_fast.py fits against ``verbatim``."""
+    η_n = 2ζ √(k_n m_eff)). ``restitution`` other than 0.3, or a particle–particle friction
+    μ other than the table's, is what experiments/calibrate_fast.py fits against ``verbatim``."""
     s = FAST_SOFTENING
-    pp = materials.make_law(2.8322e4 / s, 2.5740e4 / s, 0.33, restitution=restitution)
-    pw = materials.make_law(5.6645e4 / s, 4.5314e4 / s, 0.35, restitution=restitution)
+    table = materials.thesis_table_4_1()
+    mus = (table[0].mu if friction is None else friction, table[1].mu)
+    pp, pw = (materials.make_law(float(law.kn) / s, float(law.kt) / s, float(mu), restitution=restitution)
+              for law, mu in zip(table, mus))
     return pp, pw
 
 
@@ -361,7 +364,7 @@ class DischargeSetup(Setup):
                 log(f"bed: settled in {rep['t_settle']:.3g} s simulated ({rep['wall_time_s']:.0f} s), "
                     f"top at {top:.3g} m; saved {path}")
         # the slots given for settling from a lattice are more than the settled bed needs
-        self.bed_state = bed.restart(runner.fit_neighbor_list(self.scene, st))
+        self.bed_state = bed.restart(runner.fit_neighbor_list(self.scene, self.params, st))
         return self.bed_state
 
     def until(self) -> Callable[[object], str | None]:
