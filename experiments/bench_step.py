@@ -9,9 +9,12 @@ memory and compile caches do not mix. Results: results/bench/bench_step.json and
     python experiments/bench_step.py            # the full table (about 5 minutes)
     python experiments/bench_step.py --quick    # 300 discs only (a smoke run)
     python experiments/bench_step.py --phases static fill --n 7500   # where a step's time goes
+    python experiments/bench_step.py --walls-ab static discharge     # the walls' list, A/B
 
 ``--phases`` times each piece of a step alone (``phases``) on a settled bed, a filling silo
 and a discharge, and writes results/bench/bench_phases.json and .md (docs/performance.md).
+``--walls-ab`` times the runner's chunk with the walls' list against the wall terms over
+every particle, alternated on the same states (``walls_ab``): results/bench/bench_walls.md.
 """
 from __future__ import annotations
 
@@ -55,7 +58,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
 
     silojax.configure(x64=dtype == "float64")
 
-    from silojax.dem import runner
+    from silojax.dem import engine, runner
 
     scene, params, st = bed_scene(n, dtype, friction)
     fn = runner.chunk_function(scene, steps, 1, False)
@@ -86,8 +89,9 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
         st2, _ = compiled(params, st)
         jax.block_until_ready(st2)
         times.append(time.perf_counter() - t0)
-        if st2.contacts.nbrs is not None and bool(st2.contacts.nbrs.did_buffer_overflow):
-            st = runner.grow_neighbor_list(scene, st)
+        if (st2.contacts.nbrs is not None and bool(st2.contacts.nbrs.did_buffer_overflow)) or engine.near_overflowed(st2):
+            st = runner.grow_neighbor_list(scene, params, st.replace(contacts=st.contacts.replace(
+                near_count=st2.contacts.near_count)))
             compiled = runner.chunk_function(scene, steps, 1, False).lower(params, st).compile()
             times.pop()  # that chunk was run again with more slots: neither its time nor its steps count
             continue
@@ -240,6 +244,40 @@ def phase_states(which: str, n: int):
     raise ValueError(f"phase state {which!r}: allowed static, fill, discharge")
 
 
+def walls_ab(scene, params, st, steps: int, rounds: int) -> dict:
+    """The walls' list (``Contacts.near``) against the wall terms over every particle on one
+    state: each variant's runner chunk of ``steps`` steps compiled once, the two timed in
+    turn ``rounds`` times (each carrying its own state on), best and median ms per step."""
+    import jax
+    import numpy as np
+
+    from silojax.dem import runner
+
+    if st.contacts.near is None:
+        raise SystemExit("this state has no walls' list (all pairs, or most particles near a wall)")
+    states = {"list": st, "dense": st.replace(contacts=st.contacts.replace(near=None, near_count=None))}
+    fns = {k: runner.chunk_function(scene, steps, 1, False).lower(params, s).compile() for k, s in states.items()}
+    times = {k: [] for k in states}
+    for _ in range(rounds):
+        for k in states:
+            t0 = time.perf_counter()
+            new, _ = fns[k](params, states[k])
+            jax.block_until_ready(new)
+            times[k].append(1e3 * (time.perf_counter() - t0) / steps)
+            states[k] = new
+    c = st.contacts
+    out = {"n": scene.n, "active": int(np.sum(np.asarray(st.active))), "walls": scene.n_walls,
+           "rows": int(c.near.shape[0]), "near_now": int(c.near_count), "K": int(c.idx.shape[1]),
+           "steps_per_chunk": steps, "rounds": rounds}
+    for k, t in times.items():
+        out[f"{k}_ms_best"], out[f"{k}_ms_median"] = min(t), float(np.median(t))
+    out["speedup_best"] = out["dense_ms_best"] / out["list_ms_best"]
+    out["speedup_median"] = out["dense_ms_median"] / out["list_ms_median"]
+    out["max_position_difference_m"] = float(np.abs(np.asarray(states["list"].position)
+                                                    - np.asarray(states["dense"].position)).max())
+    return out
+
+
 def phase_table(rows: list) -> str:
     """Markdown: one row per quantity, one column per case (blank where a case lacks it)."""
     keys = list(dict.fromkeys(k for r in rows for k in r if k != "case"))
@@ -263,6 +301,8 @@ def main():
     ap.add_argument("--phases", nargs="*", metavar="CASE", default=None, choices=("static", "fill", "discharge"),
                     help="per-phase profile instead of the table: any of static, fill, discharge (default all)")
     ap.add_argument("--n", type=int, default=7500, help="particles of the phase profile")
+    ap.add_argument("--walls-ab", nargs="*", metavar="CASE", default=None, choices=("static", "fill", "discharge"),
+                    help="the walls' list against wall terms over every particle, alternated on the phase states")
     a = ap.parse_args()
     if a.phases is not None:
         out = Path(a.out)
@@ -278,6 +318,20 @@ def main():
         (out / "bench_phases.md").write_text(phase_table(rows))
         print(phase_table(rows))
         print(f"wrote {out / 'bench_phases.json'} and {out / 'bench_phases.md'}")
+        return
+    if a.walls_ab is not None:
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        rows = []
+        for case in a.walls_ab or ["static", "discharge"]:
+            print(f"walls' list A/B: {case}, {a.n} discs", flush=True)
+            scene, params, st = phase_states(case, a.n)
+            rows.append(dict(case=case, **walls_ab(scene, params, st, a.steps, a.repeats)))
+            print(json.dumps(rows[-1]), flush=True)
+        (out / "bench_walls.json").write_text(json.dumps(rows, indent=1))
+        (out / "bench_walls.md").write_text(phase_table(rows))
+        print(phase_table(rows))
+        print(f"wrote {out / 'bench_walls.json'} and {out / 'bench_walls.md'}")
         return
     if a.one:
         r = one(int(a.one[0]), a.one[1], a.one[2] == "1", a.steps, a.repeats, a.dump, a.settle, a.state)

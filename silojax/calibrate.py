@@ -381,10 +381,14 @@ def pressure_series(problem: Problem, params: Any, state: Any) -> tuple[jax.Arra
 
 
 def _diagnostics(scene, st) -> dict:
-    over = jnp.asarray(False)
+    over = near = jnp.asarray(False)
     if st.contacts.nbrs is not None:
         over = jnp.any(st.contacts.nbrs.did_buffer_overflow)
-    return {"fail_code": jnp.max(st.checks.fail_code), "overflow": over, "max_overlap": jnp.max(st.checks.max_overlap_seen)}
+    if st.contacts.near is not None:  # the walls' list: the most particles it met
+        near = jnp.max(st.contacts.near_count)
+        over = over | (near > st.contacts.near.shape[-1])
+    return {"fail_code": jnp.max(st.checks.fail_code), "overflow": over, "near_count": near,
+            "max_overlap": jnp.max(st.checks.max_overlap_seen)}
 
 
 def simulate(problem: Problem, theta: ArrayLike, params: Any = None,
@@ -469,7 +473,7 @@ def loss_fn(problem: Problem) -> Callable[[ArrayLike], jax.Array]:
 def _check_diag(diag, theta, problem):
     # dropped contacts are what usually makes a run fail, so an overflow is looked at first
     if bool(diag["overflow"]):
-        raise NeighborOverflow()
+        raise NeighborOverflow(int(diag["near_count"]))
     code = int(diag["fail_code"])
     if code:
         from silojax.dem.model import FAIL_CODES
@@ -479,15 +483,21 @@ def _check_diag(diag, theta, problem):
 
 
 class NeighborOverflow(RuntimeError):
-    """The rollout's neighbour list overflowed: grow it and evaluate again."""
+    """The rollout's neighbour list (or walls' list) overflowed: grow it and evaluate again.
+    ``args[0]``: the most particles the walls' list met (0 without one)."""
 
 
-def grow(problem: Problem) -> Problem:
-    """More neighbour slots in the initial state(s) (an overflow in the rollout)."""
+def grow(problem: Problem, near_count: int = 0) -> Problem:
+    """More neighbour slots in the initial state(s) (an overflow in the rollout), and rows
+    for ``near_count`` particles in the walls' list."""
     if problem.ensemble:
         raise CalibrationError("the neighbour list of an ensemble member overflowed; give the scene's "
                                "[neighbors] a larger capacity_multiplier")
-    st = runner.grow_neighbor_list(problem.scene, problem.state, slots=True, cells=True)
+    st = problem.state
+    if st.contacts.near is not None:
+        seen = max(near_count, int(st.contacts.near_count))
+        st = st.replace(contacts=st.contacts.replace(near_count=jnp.asarray(seen, jnp.int32)))
+    st = runner.grow_neighbor_list(problem.scene, problem.params, st, slots=True, cells=True)
     return problem.replace(state=st)
 
 
@@ -641,8 +651,8 @@ def ready(problem: Problem) -> tuple[Problem, Callable[[ArrayLike], tuple], tupl
             first = vg(theta)
             _check_diag(first[0][1][1], theta, problem)
             return problem, vg, first
-        except NeighborOverflow:
-            problem = grow(problem)
+        except NeighborOverflow as e:
+            problem = grow(problem, *e.args)
     raise CalibrationError("the neighbour list kept overflowing; raise [neighbors] capacity_multiplier")
 
 

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from silojax import io
-from silojax.dem import inlet, neighbors, runner, sensors, stability
+from silojax.dem import engine, inlet, neighbors, runner, sensors, stability
 from silojax.dem.model import FAIL_CODES, Params, Scene, State
 from silojax.silo import flow, pressure
 
@@ -110,7 +110,7 @@ def _differs(a, b) -> list[str]:
     return [f.name for f in dataclasses.fields(a) if getattr(a, f.name) != getattr(b, f.name)]
 
 
-def pad_particles(scene: Scene, st: State, like: State) -> State:
+def pad_particles(scene: Scene, params: Params, st: State, like: State) -> State:
     """``st``, a case with fewer particle slots, with slots up to ``scene.n``: parked,
     inactive discs, as in ``like`` (a state of ``scene``) but at rest on its parking spots,
     which touch nothing, are never inserted (``InletState.end`` stays the case's own count),
@@ -138,7 +138,7 @@ def pad_particles(scene: Scene, st: State, like: State) -> State:
         park=cat(st.park, park), contacts=contacts,
         outlet=None if st.outlet is None else st.outlet.replace(waiting=cat(st.outlet.waiting, jnp.zeros(k, bool))))
     cap = int(like.contacts.nbrs.cell_list_capacity or 0) if like.contacts.nbrs is not None else 0
-    return runner.remade_neighbor_list(scene, out, K, cap)
+    return runner.remade_neighbor_list(scene, params, out, K, cap)
 
 
 def _padded(setups: list) -> tuple[Scene, list, tuple | None]:
@@ -154,7 +154,7 @@ def _padded(setups: list) -> tuple[Scene, list, tuple | None]:
         ok = all(b >= a - 1e-12 for a, b in zip(s.scene.box, big.scene.box))
         if diff or not ok:
             return setups[0].scene, [s.state for s in setups], None  # batch() names what differs
-    return big.scene, [pad_particles(big.scene, s.state, big.state) for s in setups], tuple(n)
+    return big.scene, [pad_particles(big.scene, s.params, s.state, big.state) for s in setups], tuple(n)
 
 
 def batch(setups: list, values: list[dict], *,
@@ -266,17 +266,26 @@ def _fail_reason(code: int, step: int, who: int, dt: float) -> str:
             f"held at its last good state (step {step - 1})")
 
 
-def _grow(scene: Scene, sb: State, overflowed: State, size: int) -> State:
+def _overflowed(st: State) -> bool:
+    """Whether the neighbour list or the walls' list of any case overflowed."""
+    return (st.contacts.nbrs is not None and neighbors.overflowed(st.contacts.nbrs)) or engine.near_overflowed(st)
+
+
+def _grow(scene: Scene, pb: Params, sb: State, overflowed: State, size: int) -> State:
     """``sb`` with every case's neighbour list grown in what overflowed in any case of
-    ``overflowed`` (the chunk's end): more slots, or a larger cell capacity."""
+    ``overflowed`` (the chunk's end): more slots, or a larger cell capacity; the walls'
+    lists with the rows the fullest case met."""
     over = np.asarray(overflowed.contacts.nbrs.did_buffer_overflow).reshape(size).astype(bool)
     codes = np.asarray(overflowed.contacts.nbrs.error.code).reshape(size)
     PEC = neighbors.jax_md_partition().PartitionErrorCode
 
     slots = bool(np.any(codes[over] & PEC.NEIGHBOR_LIST_OVERFLOW))
     cells = bool(np.any(codes[over] & PEC.CELL_LIST_OVERFLOW))
-    grown = [runner.grow_neighbor_list(scene, member(sb, i), slots=slots or not cells, cells=cells)
-             for i in range(size)]
+    if sb.contacts.near is not None:
+        seen = jnp.full_like(sb.contacts.near_count, np.max(np.asarray(overflowed.contacts.near_count)))
+        sb = sb.replace(contacts=sb.contacts.replace(near_count=seen))
+    grown = [runner.grow_neighbor_list(scene, member(pb, i), member(sb, i), slots=bool(np.any(over)) and (slots or not cells),
+                                       cells=cells) for i in range(size)]
     return runner.stack(runner.common_neighbor_lists(grown, scene.n))
 
 
@@ -407,13 +416,15 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
                         lambda sc, st: chunk_function(sc, sps, ns, particles)(pb, st, held), scene, start, p, hold_all)
                 jax.block_until_ready(new)
                 out.wall_time += _time.perf_counter() - t0
-                if new.contacts.nbrs is None or not neighbors.overflowed(new.contacts.nbrs):
+                if not _overflowed(new):
                     break
-                start = place(_grow(scene, start, new, size + pad))
+                start = place(_grow(scene, pb, start, new, size + pad))
                 out.reallocations += 1
                 if log:
-                    log(f"neighbour list overflowed: slots -> {start.contacts.idx.shape[-1]}, cell capacity -> "
-                        f"{start.contacts.nbrs.cell_list_capacity} (every case), chunk re-run from its start")
+                    rows = "none" if start.contacts.near is None else start.contacts.near.shape[-1]
+                    log(f"neighbour list or walls' list overflowed: slots -> {start.contacts.idx.shape[-1]}, cell "
+                        f"capacity -> {start.contacts.nbrs.cell_list_capacity}, walls' rows -> {rows} (every case), "
+                        "chunk re-run from its start")
             else:
                 raise RuntimeError("the neighbour list kept overflowing after "
                                    f"{runner.MAX_REGROW} re-allocations (particles piled up or out of the box)")

@@ -62,11 +62,11 @@ def test_fitting_the_slots_keeps_the_springs_and_the_trajectory():
     scene, params, st = scenes.vertical_bin(120, width=0.05, neighbor="cell-list")
     st = runner.run(scene, params, st, 0.08, sample_every=0.02, progress=False,
                     particles=False, log=None).state
-    wide = runner.grow_neighbor_list(scene, runner.grow_neighbor_list(scene, st))
-    fit = runner.fit_neighbor_list(scene, wide)
+    wide = runner.grow_neighbor_list(scene, params, runner.grow_neighbor_list(scene, params, st))
+    fit = runner.fit_neighbor_list(scene, params, wide)
     k_wide, k_fit = wide.contacts.idx.shape[1], fit.contacts.idx.shape[1]
     assert k_fit <= 2 / 3 * k_wide
-    assert runner.fit_neighbor_list(scene, fit) is fit  # nothing to gain: left as it is
+    assert runner.fit_neighbor_list(scene, params, fit) is fit  # nothing to gain: left as it is
     # the same springs: per particle, as many, and the same sum of their magnitudes
     hf, hw = np.asarray(fit.contacts.hist_pp), np.asarray(wide.contacts.hist_pp)
     np.testing.assert_array_equal((hf != 0).sum(1), (hw != 0).sum(1))

@@ -3,7 +3,7 @@
 ``make_step(scene)`` returns pure functions of (params, state):
 
     needs_rebuild(state) -> bool      any particle moved more than skin/2 (cell list only)
-    rebuild(state) -> state           new neighbour table, springs carried to new slots
+    rebuild(params, state) -> state   new neighbour table (and walls' list), springs carried
     advance(params, state) -> state   one time step
     step(params, state) -> state      rebuild if needed, advance, then inlet/outlet blocks if due
     steps(params, state, n) -> state  step n times, branching only where something is due
@@ -159,14 +159,14 @@ def _joint_mask(touch, s, joints: tuple, a, b, x, y):
     return touch & ~jnp.stack(drops, 1)
 
 
-def _wall_overlap(params: Params, st: State, x, y, joints: tuple = ()):
+def _wall_overlap(params: Params, radius, active, x, y, joints: tuple = ()):
     """Contact parameter s, normal, distance, overlap and mask of every particle–wall pair,
     x and y as [N, 1]; a disc at a joint of walls is counted once (``_joint_mask``)."""
     a, b = params.wall_a, params.wall_b
     px, py, s = geometry.closest_point_xy(x, y, a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
     nx, ny, dist = contact.frame_xy(x - px, y - py)
-    delta = st.radius[:, None] - dist
-    touch = st.active[:, None] & (delta > 0) & (dist > 0)
+    delta = radius[:, None] - dist
+    touch = active[:, None] & (delta > 0) & (dist > 0)
     if params.wall_on is not None:  # an open gate takes no part
         touch = touch & params.wall_on[None, :]
     if joints:
@@ -178,7 +178,7 @@ def wall_contacts(scene: Scene, params: Params, st: State) -> tuple[jax.Array, j
     """Overlap δ (m) and contact mask of every particle–wall pair, [N, W] each, as the force
     counts them (a disc at a joint once)."""
     x = st.position
-    *_, delta, touch = _wall_overlap(params, st, x[:, 0:1], x[:, 1:2], scene.wall_joints)
+    *_, delta, touch = _wall_overlap(params, st.radius, st.active, x[:, 0:1], x[:, 1:2], scene.wall_joints)
     return delta, touch
 
 
@@ -245,28 +245,56 @@ def pair_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Arr
     return F, tau, xi.T, ratio, damp
 
 
+def _take_rows(a: jax.Array, rows: jax.Array, fill) -> jax.Array:
+    """Rows ``rows`` of ``a``; a row past the last (an empty row of the walls' list) is ``fill``."""
+    return jnp.take(a, rows, axis=0, mode="fill", fill_value=fill)
+
+
 def wall_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Array, hist_pw: jax.Array,
                implicit: bool) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, dict]:
-    """Particle–wall contacts [N, W]; walls are fixed segments with rounded ends.
+    """Particle–wall contacts [N, W], or [M, W] over the walls' list; walls are fixed
+    segments with rounded ends.
 
     Returns (force N, torque N·m, tangential springs [N, W] m, δ/R, wall terms): the wall
-    half of ``DEMDynamics.force``, public so that benchmarks can time it alone."""
+    half of ``DEMDynamics.force``, public so that benchmarks can time it alone. With the
+    walls' list (``Contacts.near``) the contacts are worked out on its M rows only: the
+    same arithmetic on the same particles, whose results go back to their rows (the others
+    touch no wall, so they get zeros, as before). An empty row is a far, inactive particle
+    of unit radius and mass (no contact, and no 0/0 for the gradient to meet). The wall
+    terms (``wall``) stay on the rows, with ``rows`` saying which (None: all N)."""
+    rows = st.contacts.near
+    R, m, act, hist = st.radius, st.mass, st.active, hist_pw
+    if rows is not None:
+        q, u = _take_rows(q, rows, _FAR), _take_rows(u, rows, 0.0)
+        R, m, act, hist = (_take_rows(R, rows, 1.0), _take_rows(m, rows, 1.0), _take_rows(act, rows, False),
+                           _take_rows(hist_pw, rows, 0.0))
     x, y, vx, vy, w = q[:, 0:1], q[:, 1:2], u[:, 0:1], u[:, 1:2], u[:, 2:3]
-    R, m = st.radius[:, None], st.mass[:, None]
+    Rc, mc = R[:, None], m[:, None]
     a, b = params.wall_a, params.wall_b
-    s, nx, ny, dist, delta, touch = _wall_overlap(params, st, x, y, scene.wall_joints)
+    s, nx, ny, dist, delta, touch = _wall_overlap(params, R, act, x, y, scene.wall_joints)
     vn = vx * nx + vy * ny
-    vt = vy * nx - vx * ny - R * w
-    eta = params.pw.eta_n(m)  # [N, 1]: one square root per particle, not per wall
-    F, tau, fn, ft, xi, ratio = _apply_law(scene, params.pw, delta, vn, vt, eta, hist_pw, touch,
-                                           nx, ny, st.radius, implicit)
+    vt = vy * nx - vx * ny - Rc * w
+    eta = params.pw.eta_n(mc)  # [N, 1]: one square root per particle, not per wall
+    F, tau, fn, ft, xi, ratio = _apply_law(scene, params.pw, delta, vn, vt, eta, hist, touch,
+                                           nx, ny, R, implicit)
     ab = b - a
     L = contact.safe_norm(ab)
     ex, ey = ab[:, 0] / L, ab[:, 1] / L
     ft_along = -ft * (-ny * ex[None] + nx * ey[None])  # force on the wall along a→b
     wall = dict(nx=nx, ny=ny, s=s, fn=fn, ft_along=ft_along, ft=ft,
-                eta=jnp.where(touch, eta, 0.0), touch=touch)
+                eta=jnp.where(touch, eta, 0.0), touch=touch, rows=rows)
+    if rows is not None:  # back to the particles' rows (empty rows are dropped)
+        n = st.radius.shape[0]
+        F = jnp.zeros((n, 2), F.dtype).at[rows].set(F, mode="drop")
+        tau = jnp.zeros((n,), tau.dtype).at[rows].set(tau, mode="drop")
+        ratio = jnp.zeros((n,), ratio.dtype).at[rows].set(ratio, mode="drop")
+        xi = hist_pw.at[rows].set(xi, mode="drop")
     return F, tau, xi, ratio, wall
+
+
+def _add_rows(a: jax.Array, v: jax.Array, rows: jax.Array | None) -> jax.Array:
+    """a + v, with v on the walls' list's rows (``rows``; None: on every row)."""
+    return a + v if rows is None else a.at[rows].add(v, mode="drop")
 
 
 class ForceAux(NamedTuple):
@@ -325,9 +353,10 @@ class DEMDynamics:
             c = eta * ((vx[None, :] - vxj) * nx + (vy[None, :] - vyj) * ny)
             ox, oy = ox + jnp.sum(c * nx, 0), oy + jnp.sum(c * ny, 0)
         if aux.wall is not None:
-            wl = aux.wall
-            c = wl["eta"] * (vx[:, None] * wl["nx"] + vy[:, None] * wl["ny"])
-            ox, oy = ox + jnp.sum(c * wl["nx"], 1), oy + jnp.sum(c * wl["ny"], 1)
+            wl, rows = aux.wall, aux.wall["rows"]
+            vxw, vyw = (vx, vy) if rows is None else (_take_rows(vx, rows, 0.0), _take_rows(vy, rows, 0.0))
+            c = wl["eta"] * (vxw[:, None] * wl["nx"] + vyw[:, None] * wl["ny"])
+            ox, oy = _add_rows(ox, jnp.sum(c * wl["nx"], 1), rows), _add_rows(oy, jnp.sum(c * wl["ny"], 1), rows)
         return jnp.stack([ox, oy], 1)
 
     def _block_diag(self, aux):
@@ -336,12 +365,13 @@ class DEMDynamics:
         a, b, d = m, jnp.zeros_like(m), m
         dt = self.scene.dt
         wall = None if aux.wall is None else (aux.wall["nx"], aux.wall["ny"], aux.wall["eta"])
-        for terms, ax in ((aux.pair_damp, 0), (wall, 1)):  # pairs [K, N], walls [N, W]
+        rows = None if aux.wall is None else aux.wall["rows"]
+        for terms, ax, at in ((aux.pair_damp, 0, None), (wall, 1, rows)):  # pairs [K, N], walls [N or M, W]
             if terms is not None:
                 nx, ny, eta = terms
-                a = a + dt * jnp.sum(eta * nx * nx, ax)
-                b = b + dt * jnp.sum(eta * nx * ny, ax)
-                d = d + dt * jnp.sum(eta * ny * ny, ax)
+                a = _add_rows(a, dt * jnp.sum(eta * nx * nx, ax), at)
+                b = _add_rows(b, dt * jnp.sum(eta * nx * ny, ax), at)
+                d = _add_rows(d, dt * jnp.sum(eta * ny * ny, ax), at)
         return a, b, d
 
     def solve(self, aux: ForceAux, rhs: jax.Array, dt: float) -> tuple[jax.Array, ForceAux]:
@@ -393,7 +423,8 @@ def wall_sums(scene: Scene, aux: ForceAux, u_new: jax.Array, implicit: bool) -> 
     fn = wl["fn"]
     nx, ny, ft = wl["nx"], wl["ny"], wl["ft"]
     if implicit:  # the dashpot force of the implicit solve, with the new velocity
-        fn = fn - wl["eta"] * (u_new[:, 0:1] * nx + u_new[:, 1:2] * ny)
+        uw = u_new if wl["rows"] is None else _take_rows(u_new, wl["rows"], 0.0)
+        fn = fn - wl["eta"] * (uw[:, 0:1] * nx + uw[:, 1:2] * ny)
     fx, fy = -(fn * nx - ft * ny), -(fn * ny + ft * nx)  # on the wall
     vals = jnp.stack([fn, wl["ft_along"], fx, fy], -1)
     vals = jnp.where(wl["touch"][..., None], vals, 0.0)
@@ -452,13 +483,18 @@ def make_step(scene: Scene) -> StepFunctions:
         d2 = jnp.sum((st.position - st.contacts.ref_pos) ** 2, -1)
         return jnp.any(d2 > (0.5 * scene.skin) ** 2)
 
-    def rebuild(st: State) -> State:
+    def rebuild(params: Params, st: State) -> State:
         if not cell:
             return st
-        nbrs = st.contacts.nbrs.update(st.position - origin)
-        hist = neighbors.remap_history(st.contacts.idx, st.contacts.hist_pp, nbrs.idx, scene.n)
-        return st.replace(contacts=st.contacts.replace(
-            nbrs=nbrs, idx=nbrs.idx, hist_pp=hist, ref_pos=st.position, n_rebuilds=st.contacts.n_rebuilds + 1))
+        c = st.contacts
+        nbrs = c.nbrs.update(st.position - origin)
+        hist = neighbors.remap_history(c.idx, c.hist_pp, nbrs.idx, scene.n)
+        c = c.replace(nbrs=nbrs, idx=nbrs.idx, hist_pp=hist, ref_pos=st.position, n_rebuilds=c.n_rebuilds + 1)
+        if c.near is not None:
+            rows, count = neighbors.near_walls(st.position, st.radius, st.active, params.wall_a, params.wall_b,
+                                               scene.skin, c.near.shape[0])
+            c = c.replace(near=rows, near_count=jnp.maximum(c.near_count, count))
+        return st.replace(contacts=c)
 
     def advance(params: Params, st: State) -> State:
         dyn = DEMDynamics(scene, params, st)
@@ -517,7 +553,7 @@ def make_step(scene: Scene) -> StepFunctions:
         return discharge.block(scene, params, st) if scene.has_outlet else st
 
     def step(params: Params, st: State) -> State:
-        st = jax.lax.cond(needs_rebuild(st), rebuild, lambda s: s, st)
+        st = jax.lax.cond(needs_rebuild(st), lambda s: rebuild(params, s), lambda s: s, st)
         # (inserted discs leave their parking spots, so the next step rebuilds the list)
         return blocks(params, advance(params, st))
 
@@ -555,7 +591,7 @@ def make_step(scene: Scene) -> StepFunctions:
 
         def outer(c):
             s, i = c
-            s = jax.lax.cond(needs_rebuild(s), rebuild, lambda x: x, s)
+            s = jax.lax.cond(needs_rebuild(s), lambda x: rebuild(params, x), lambda x: x, s)
             s, i, _ = jax.lax.while_loop(lambda c: (c[1] < n) & ~c[2], inner, (s, i, jnp.asarray(False)))
             return blocks(params, s), i  # the last step's blocks, where due
 
@@ -730,7 +766,39 @@ def init_state(
         inlet=inlet.init_state(act, inlet_seed, dt_) if scene.has_inlet else None,
         outlet=discharge.init_state(n, inlet_seed, dt_) if scene.has_outlet else None,
     )
+    st = with_near_walls(scene, params, st)
     return st.replace(integ=_first_force(scene, params, st))
+
+
+def with_near_walls(scene: Scene, params: Params, st: State) -> State:
+    """``st`` with the walls' list made at its positions (``Contacts.near``), in NumPy: for
+    cell-list scenes with walls, where the rows it needs (``neighbors.near_wall_capacity``,
+    never fewer than it has, so growing after an overflow) are at most
+    ``neighbors.NEAR_WALL_MAX_SHARE`` of the particles; else without one (the wall terms
+    over every particle: the same forces). Whoever resets ``ref_pos`` to the positions
+    (a new neighbour list) calls this, since the next rebuild is due by moves from there."""
+    c = st.contacts
+    if scene.neighbor != "cell-list" or not scene.n_walls:
+        return st
+    pos, R, act = (np.asarray(v) for v in (st.position, st.radius, st.active))
+    a, b = np.asarray(params.wall_a), np.asarray(params.wall_b)
+    mask = np.asarray(neighbors.near_wall_mask(pos, R, act, a, b, scene.skin))
+    count = int(mask.sum())
+    seen = max(count, int(c.near_count) if c.near_count is not None else 0)
+    cap = max(neighbors.near_wall_capacity(seen, a, b, float(np.min(R)), scene.n),
+              0 if c.near is None else int(c.near.shape[0]))
+    if cap > neighbors.NEAR_WALL_MAX_SHARE * scene.n:
+        return st.replace(contacts=c.replace(near=None, near_count=None))
+    rows = np.full(cap, scene.n, np.int32)
+    found = np.flatnonzero(mask)[:cap]
+    rows[:len(found)] = found
+    return st.replace(contacts=c.replace(near=to_device(rows), near_count=to_device(np.int32(count))))
+
+
+def near_overflowed(st: State) -> bool:
+    """Whether the walls' list (of any member of a batch) missed particles at a rebuild."""
+    c = st.contacts
+    return c.near is not None and bool(np.any(np.asarray(c.near_count) > c.near.shape[-1]))
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -130,7 +130,13 @@ class Contacts:
 
     A spring is the tangential displacement ξ of Cundall and Strack's model (m), kept per
     neighbour slot for particle pairs and per wall for particle-wall contacts; a rebuild
-    carries each pair's spring to its new slot (``neighbors.remap_history``)."""
+    carries each pair's spring to its new slot (``neighbors.remap_history``).
+
+    ``near`` is the walls' list (``neighbors.near_walls``): the rows of the particles that
+    can touch a wall before the next rebuild, N past the last; None where the wall terms
+    run over every particle (all-pairs scenes, scenes without walls, or walls with most
+    particles near them). ``near_count`` is the most particles near the walls at any
+    rebuild since the list was made: more than its rows is an overflow."""
 
     idx: jnp.ndarray  # [N, K] int32 neighbour of each slot, N = empty slot
     nbrs: object  # jax-md NeighborList (cell-list scenes) or None (dense)
@@ -138,6 +144,8 @@ class Contacts:
     hist_pp: jnp.ndarray  # [N, K] m, the pair springs, aligned with idx
     hist_pw: jnp.ndarray  # [N, W] m, the wall springs
     n_rebuilds: jnp.ndarray  # neighbour builds so far
+    near: jnp.ndarray | None = None  # [M] int32 rows near the walls, N = empty row
+    near_count: jnp.ndarray | None = None  # int32
 
 
 @pytree_dataclass

@@ -15,6 +15,12 @@ an array ``[N, K]`` aligned with the slots (no per-step scatter).
 
 When slots are rebuilt, each contact's spring moves with it: ``remap_history`` looks up
 every new (i, j) slot among i's old slots.
+
+With a cell list, the walls have a list too: the particles whose centre lies within
+R_i + skin of a wall at the last rebuild (``near_walls``), so that the wall terms, the wall
+sensors and the implicit dashpot's wall blocks work on those rows alone, not on all N. Between
+rebuilds no particle moves more than skin/2, so no other can reach a wall. Its capacity is
+fixed by the list's shape and grows on overflow, as the neighbour slots do.
 """
 from __future__ import annotations
 
@@ -27,6 +33,8 @@ from types import ModuleType
 import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike
+
+from silojax.core import geometry
 
 STRATEGIES = ("all-pairs", "cell-list", "auto")
 
@@ -130,3 +138,43 @@ def remap_history(old_idx: jnp.ndarray, old_hist: jnp.ndarray, new_idx: jnp.ndar
     """Carry per-slot springs from ``old_idx`` slots to ``new_idx`` slots (same i, same j)."""
     match = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
     return jnp.sum(jnp.where(match, old_hist[:, None, :], 0.0), axis=-1)
+
+
+# --------------------------------------------------------------------------- the walls' list
+NEAR_WALL_MULTIPLIER = 1.5  # capacity over the particles near the walls now (as jax-md's)
+NEAR_WALL_MAX_SHARE = 0.5  # of the particles: above that the dense wall terms cost less
+
+
+def near_wall_mask(position: ArrayLike, radius: ArrayLike, active: ArrayLike, wall_a: ArrayLike,
+                   wall_b: ArrayLike, skin: float) -> jnp.ndarray:
+    """[N] bool: active particles whose centre is within R_i + skin of any wall (m); NumPy
+    in, NumPy out (the host's list), JAX otherwise (a rebuild's)."""
+    xp = np if all(isinstance(v, np.ndarray) for v in (position, radius, active, wall_a, wall_b)) else jnp
+    x, y = position[:, 0:1], position[:, 1:2]
+    a, b = wall_a, wall_b
+    px, py, _ = geometry.closest_point_xy(x, y, a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1])
+    d2 = (x - px) ** 2 + (y - py) ** 2
+    reach = radius[:, None] + skin
+    return active & xp.any(d2 < reach * reach, 1)
+
+
+def near_walls(position: ArrayLike, radius: ArrayLike, active: ArrayLike, wall_a: ArrayLike, wall_b: ArrayLike,
+               skin: float, capacity: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(rows [capacity] int32, count): the particles of ``near_wall_mask`` in ascending order,
+    the rest of the rows N (past the last particle: gathers fill, scatters drop them), and
+    how many there are; more than ``capacity`` is an overflow (the rows then miss some)."""
+    mask = near_wall_mask(position, radius, active, wall_a, wall_b, skin)
+    n = mask.shape[0]
+    (rows,) = jnp.nonzero(mask, size=capacity, fill_value=n)
+    return rows.astype(jnp.int32), jnp.sum(mask, dtype=jnp.int32)
+
+
+def near_wall_capacity(count: int, wall_a: ArrayLike, wall_b: ArrayLike, r_min: float, n: int) -> int:
+    """Rows for the walls' list: ``NEAR_WALL_MULTIPLIER`` × the particles near the walls now,
+    and at least a row of the smallest discs along every wall (Σ L_w / 2 r_min, × 1.25 for a
+    loose row), so that a silo filled from empty does not grow it by overflow; in multiples
+    of 64, at most n. ``count``: ``near_walls``' count at the positions it starts from."""
+    a, b = np.asarray(wall_a, float).reshape(-1, 2), np.asarray(wall_b, float).reshape(-1, 2)
+    row = 1.25 * float(np.sum(np.hypot(*(b - a).T))) / (2.0 * r_min)
+    need = max(NEAR_WALL_MULTIPLIER * count, row, 1.0)
+    return int(min(n, 64 * math.ceil(need / 64)))

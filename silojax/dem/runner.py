@@ -256,6 +256,11 @@ def check_overflow(st: State, where: str) -> State:
         raise RuntimeError(f"{where}: the neighbour list overflowed, so contacts were dropped; "
                            "allocate more slots (init_state(..., neighbor_slots=...)) or use runner.run, "
                            "which grows the list and re-runs")
+    if _concrete(st.contacts) and engine.near_overflowed(st):
+        raise RuntimeError(f"{where}: more particles came near the walls than the walls' list holds "
+                           f"({int(np.max(np.asarray(st.contacts.near_count)))} > {st.contacts.near.shape[-1]}), "
+                           "so wall contacts were dropped; use runner.run, which grows the list and re-runs, "
+                           "or start from a state with more particles near the walls")
     return st
 
 
@@ -304,7 +309,7 @@ class _Vmapped(NamedTuple):
 def _vmapped(scene: Scene, params_axis: int | None) -> _Vmapped:
     fns = engine.make_step(scene)
     by_params = lambda f: jax.vmap(f, in_axes=(params_axis, 0))  # noqa: E731
-    return _Vmapped(scene, jax.vmap(fns.needs_rebuild), jax.vmap(fns.rebuild), by_params(fns.advance),
+    return _Vmapped(scene, jax.vmap(fns.needs_rebuild), by_params(fns.rebuild), by_params(fns.advance),
                     jax.vmap(fns.inlet_due), by_params(fns.insert), jax.vmap(fns.outlet_due), by_params(fns.outlet))
 
 
@@ -333,7 +338,7 @@ def batched_step(scene: Scene, params_axis: int | None = 0) -> Callable[..., Sta
 
     def step(pb, sb, hold=None):
         before, live = sb, _live(sb, hold)
-        sb = jax.lax.cond(jnp.any(live & v.needs_rebuild(sb)), v.rebuild, lambda s: s, sb)
+        sb = jax.lax.cond(jnp.any(live & v.needs_rebuild(sb)), lambda s: v.rebuild(pb, s), lambda s: s, sb)
         sb = v.blocks(pb, v.advance(pb, sb), live)  # members share the step count, so they share the decision
         return sb if hold is None else _hold(before, sb, ~live)
 
@@ -381,7 +386,7 @@ def batched_steps(scene: Scene, params_axis: int | None = 0) -> Callable[..., St
 
         def outer(c):
             s, i = c
-            s = jax.lax.cond(jnp.any(live(s) & v.needs_rebuild(s)), lambda x: held(x, v.rebuild(x)), lambda x: x, s)
+            s = jax.lax.cond(jnp.any(live(s) & v.needs_rebuild(s)), lambda x: held(x, v.rebuild(pb, x)), lambda x: x, s)
             s, i, _, lv = jax.lax.while_loop(lambda c: (c[1] < n) & ~c[2], inner,
                                              (s, i, jnp.asarray(False), live(s)))
             # the last step's blocks, decided by who took part in it
@@ -422,6 +427,7 @@ def common_neighbor_lists(states, n: int) -> list:
     n) with zero springs, which changes no force."""
     if states[0].contacts.nbrs is None:
         return states
+    states = _common_near_lists(states, n)
     K = max(int(s.contacts.nbrs.max_occupancy) for s in states)
     C = max(int(s.contacts.nbrs.cell_list_capacity or 0) for s in states) or None
     out = []
@@ -436,9 +442,22 @@ def common_neighbor_lists(states, n: int) -> list:
     return out
 
 
-def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool = False) -> State:
+def _common_near_lists(states, n: int) -> list:
+    """States whose walls' lists have one number of rows (empty rows N), or none where any
+    state has none (the wall terms over every particle: the same forces)."""
+    if all(s.contacts.near is None for s in states):
+        return states
+    if any(s.contacts.near is None for s in states):
+        return [s.replace(contacts=s.contacts.replace(near=None, near_count=None)) for s in states]
+    M = max(s.contacts.near.shape[0] for s in states)
+    return [s.replace(contacts=s.contacts.replace(
+        near=jnp.pad(s.contacts.near, (0, M - s.contacts.near.shape[0]), constant_values=n))) for s in states]
+
+
+def grow_neighbor_list(scene: Scene, params: Params, st: State, slots: bool = True, cells: bool = False) -> State:
     """Re-allocate the cell list at ``st``'s positions with more neighbour slots (``slots``)
-    and/or a larger cell capacity (``cells``), carrying the springs to the new slots."""
+    and/or a larger cell capacity (``cells``), carrying the springs to the new slots; the
+    walls' list is made anew, with the rows its overflow asked for (neither flag: only that)."""
     nfn, pos = _list_at(scene, st)
     k_old = st.contacts.idx.shape[1]
     cap_old = st.contacts.nbrs.cell_list_capacity or 0
@@ -449,7 +468,7 @@ def grow_neighbor_list(scene: Scene, st: State, slots: bool = True, cells: bool 
         if not slots or nb.idx.shape[1] > k_old or nb.idx.shape[1] >= scene.n - 1:
             break
         extra *= 2
-    return _with_list(scene, st, nb)
+    return _with_list(scene, params, st, nb)
 
 
 def _list_at(scene: Scene, st: State):
@@ -458,13 +477,15 @@ def _list_at(scene: Scene, st: State):
     return nfn, st.position - jnp.asarray(scene.origin, st.position.dtype)
 
 
-def _with_list(scene: Scene, st: State, nb) -> State:
-    """``st`` with the neighbour list ``nb`` built at its positions, the springs carried to its slots."""
+def _with_list(scene: Scene, params: Params, st: State, nb) -> State:
+    """``st`` with the neighbour list ``nb`` built at its positions, the springs carried to its
+    slots, and the walls' list made there too."""
     hist = neighbors.remap_history(st.contacts.idx, st.contacts.hist_pp, nb.idx, scene.n)
-    return st.replace(contacts=st.contacts.replace(nbrs=nb, idx=nb.idx, hist_pp=hist, ref_pos=st.position))
+    st = st.replace(contacts=st.contacts.replace(nbrs=nb, idx=nb.idx, hist_pp=hist, ref_pos=st.position))
+    return engine.with_near_walls(scene, params, st)
 
 
-def remade_neighbor_list(scene: Scene, st: State, slots: int = 0, cell_capacity: int = 0) -> State:
+def remade_neighbor_list(scene: Scene, params: Params, st: State, slots: int = 0, cell_capacity: int = 0) -> State:
     """``st`` with a neighbour list made anew for ``scene`` at its positions, with at least
     ``slots`` slots (and cell capacity), every spring carried to its new slot. ``st.contacts.idx``
     must mark empty slots with ``scene.n``."""
@@ -476,10 +497,10 @@ def remade_neighbor_list(scene: Scene, st: State, slots: int = 0, cell_capacity:
     nb = neighbors.allocate(nfn, pos, 0, cell_capacity)
     if nb.idx.shape[1] < slots:
         nb = neighbors.allocate(nfn, pos, slots - nb.idx.shape[1], cell_capacity)
-    return _with_list(scene, st, nb)
+    return _with_list(scene, params, st, nb)
 
 
-def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> State:
+def fit_neighbor_list(scene: Scene, params: Params, st: State, shrink_below: float = 2 / 3) -> State:
     """``st`` with its cell list re-allocated at its positions with the slots they need now
     (jax-md's allocate: the fullest row × ``capacity_multiplier``), the springs carried to
     the new slots, where that is at most ``shrink_below`` of the slots it has; else ``st``.
@@ -498,7 +519,7 @@ def fit_neighbor_list(scene: Scene, st: State, shrink_below: float = 2 / 3) -> S
     nb = neighbors.allocate(nfn, pos, 0, st.contacts.nbrs.cell_list_capacity or 0)
     if nb.idx.shape[1] > shrink_below * st.contacts.idx.shape[1]:
         return st
-    return _with_list(scene, st, nb)
+    return _with_list(scene, params, st, nb)
 
 
 # --------------------------------------------------------------------------- a fill's active prefix
@@ -553,6 +574,8 @@ def _take(st: State, p: int) -> State:
     c, nb = st.contacts, st.contacts.nbrs
     nb = dataclasses.replace(nb, idx=jnp.minimum(nb.idx[:p], p), reference_position=nb.reference_position[:p])
     contacts = c.replace(idx=jnp.minimum(c.idx[:p], p), nbrs=nb, **{k: getattr(c, k)[:p] for k in _PER_PARTICLE_CONTACTS})
+    if c.near is not None:  # (every row near a wall is active, so below p)
+        contacts = contacts.replace(near=jnp.minimum(c.near, p))
     return st.replace(integ=jax.tree.map(lambda a: a[:p], st.integ), contacts=contacts,
                       inlet=st.inlet.replace(end=jnp.minimum(st.inlet.end, p)),
                       **{k: getattr(st, k)[:p] for k in _PER_PARTICLE})
@@ -567,6 +590,8 @@ def _put(full: State, part: State) -> State:
                              reference_position=cat(fc.nbrs.reference_position, pc.nbrs.reference_position))
     contacts = pc.replace(idx=cat(fc.idx, back(pc.idx)), nbrs=nb,
                           **{k: cat(getattr(fc, k), getattr(pc, k)) for k in _PER_PARTICLE_CONTACTS})
+    if pc.near is not None:
+        contacts = contacts.replace(near=back(pc.near))
     return part.replace(integ=jax.tree.map(cat, full.integ, part.integ), contacts=contacts,
                         inlet=part.inlet.replace(end=full.inlet.end),
                         **{k: cat(getattr(full, k), getattr(part, k)) for k in _PER_PARTICLE})
@@ -642,17 +667,24 @@ def load_checkpoint(path: str | os.PathLike, template: State) -> tuple[State, di
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     keys = [jax.tree_util.keystr(p) for p, _ in flat]
     leaves = {_moved(k): v for k, v in leaves.items()}
-    missing = [k for k in keys if k not in leaves and k not in ADDED_LEAVES]
+    missing = [k for k in keys if k not in leaves and k not in ADDED_LEAVES and k not in REMADE_LEAVES]
     if missing:
         raise io.ResultsError(f"checkpoint '{path}' is of another kind of state: it has no {', '.join(missing[:3])}"
                               f"{' ...' if len(missing) > 3 else ''} (written by a scene with another neighbour "
                               "strategy, walls or inlet?)")
     vals = [jnp.asarray(leaves[k]) if k in leaves else v for k, (_, v) in zip(keys, flat)]
-    return jax.tree_util.tree_unflatten(treedef, vals), meta
+    st = jax.tree_util.tree_unflatten(treedef, vals)
+    if any(k in REMADE_LEAVES and k not in leaves for k in keys):
+        # the template's walls' list is for its own positions: the first step rebuilds both lists
+        st = st.replace(contacts=st.contacts.replace(ref_pos=jnp.full_like(st.contacts.ref_pos, jnp.inf)))
+    return st, meta
 
 
 # leaves a checkpoint written before them lacks; the template's value is what they held then
 ADDED_LEAVES = {".inlet.end"}
+# leaves a checkpoint written before them lacks, made anew at the first step's rebuild (the
+# walls' list, since 2026-12-18)
+REMADE_LEAVES = {".contacts.near", ".contacts.near_count"}
 # leaves that moved, by their key in a checkpoint written before (the in-run checks' and the
 # wall sensors' fields, once State's own, are State.checks and State.sensors since 2026-12-18;
 # the neighbour table's and the springs' are State.contacts since 2026-12-18)
@@ -785,22 +817,28 @@ def run(
                 t_wall += _time.perf_counter() - t0
                 # An overflow drops contacts, which can itself make the chunk fail: grow and
                 # re-run. A run that blew up overflows too, so only a few tries per chunk.
-                if (new.contacts.nbrs is not None and neighbors.overflowed(new.contacts.nbrs)
-                        and (int(new.checks.fail_code) == 0 or grown < MAX_REGROW)):
+                nb_over = new.contacts.nbrs is not None and neighbors.overflowed(new.contacts.nbrs)
+                near_over = engine.near_overflowed(new)
+                if (nb_over or near_over) and (int(new.checks.fail_code) == 0 or grown < MAX_REGROW):
                     grown += 1
                     k_before = start.contacts.idx.shape[1]
                     cap_before = start.contacts.nbrs.cell_list_capacity
-                    slots, cells = neighbors.overflow_kind(new.contacts.nbrs)
-                    start = grow_neighbor_list(scene, start, slots=slots or not cells, cells=cells)
+                    slots, cells = neighbors.overflow_kind(new.contacts.nbrs) if nb_over else (False, False)
+                    if near_over:  # the rows the overflow asked for
+                        start = start.replace(contacts=start.contacts.replace(near_count=new.contacts.near_count))
+                    start = grow_neighbor_list(scene, params, start, slots=nb_over and (slots or not cells), cells=cells)
                     reallocs += 1
-                    if start.contacts.idx.shape[1] <= k_before and start.contacts.nbrs.cell_list_capacity <= cap_before:
+                    if nb_over and (start.contacts.idx.shape[1] <= k_before
+                                    and start.contacts.nbrs.cell_list_capacity <= cap_before):
                         raise RuntimeError(
                             f"neighbour list overflowed at capacity {k_before} and cannot grow "
                             f"(N = {scene.n}); the cell list itself overflowed — more particles "
                             "crowd into one cell than it can hold (particles piled up or out of the box)")
                     if log:
-                        log(f"neighbour list overflowed: slots -> {start.contacts.idx.shape[1]}, cell capacity -> "
-                            f"{start.contacts.nbrs.cell_list_capacity}, chunk re-run from its start")
+                        rows = "none (over every particle)" if start.contacts.near is None else start.contacts.near.shape[0]
+                        log((f"neighbour list overflowed: slots -> {start.contacts.idx.shape[1]}, cell capacity -> "
+                             f"{start.contacts.nbrs.cell_list_capacity}" if nb_over else
+                             f"the walls' list overflowed: rows -> {rows}") + ", chunk re-run from its start")
                     continue
                 break
             rec = add_stresses({k: np.asarray(v) for k, v in rec.items()}, static, scene.thickness)
