@@ -127,7 +127,7 @@ def evaluate(value: float, done: list, target: dict, window: tuple) -> dict:
 
 def figure(out: Path, s: dict, runs: dict, log: bool) -> Path:
     plt, _, _ = plot.pyplot()
-    fig, axs = plt.subplots(1, 2, figsize=(12, 4.3))
+    fig, axs = plt.subplots(1, 2, figsize=(12, 5.2))
     grid, fit = s["grid"], s["fitted"]
     x = np.array([g["value"] for g in grid])
     S = len(grid[0]["per_seed"])
@@ -151,8 +151,9 @@ def figure(out: Path, s: dict, runs: dict, log: bool) -> Path:
     axs[0].set_ylabel(f"fast − {s['target_run']} (% of it)")
     axs[0].set_title(f"mean wall pressure at rest and bed height, against {s['target_run']}" + (
         "" if S == 1 else f"\n(open marks: each of {S} packings)"), fontsize=10)
-    axs[0].legend(fontsize=7, ncol=2)
+    axs[0].legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.16))  # (below: off the data)
     plot.cd_pressure(axs[1], list(runs.items()), *s["window"])
+    axs[1].legend(fontsize=8, loc="upper left")
     axs[1].set_title(f"pressure along C→D (packing 0), t in ({s['window'][0]:.3g}, {s['window'][1]:.3g}] s", fontsize=10)
     return plot.save(fig, out / "calibrate_fast.png")
 
