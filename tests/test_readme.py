@@ -64,7 +64,22 @@ def test_readme_command_lines_parse():
 
 
 def test_readme_toml_blocks_are_valid():
+    """The scene-file block is a valid scene file by the loader's own checks (every key, type
+    and range), once with its [inlet] and once with the [outlet] it says is instead of it;
+    the [calibrate] block is run as it stands by tests/test_calibrate.py's CLI round trip."""
+    import re as _re
+
+    from silojax.config import scenefile
+
     found = blocks("toml")
-    assert found
-    for text in found:
-        tomllib.loads(text)
+    scene = [b for b in found if "[scene]" in b]
+    calibrate = [b for b in found if "[calibrate]" in b]
+    assert len(scene) == 1 and len(calibrate) == 1 and len(found) == 2
+    raw = tomllib.loads(scene[0])
+    assert {"scene", "contact", "wall_contact", "walls", "particles", "particle_blocks", "silo", "inlet", "outlet",
+            "neighbors", "output"} <= set(raw)
+    for without in ("outlet", "inlet"):
+        cfg = scenefile.parse({k: v for k, v in raw.items() if k != without})
+        assert cfg["scene"]["t_end"] == 0.6 and len(cfg["walls"]) == 1 + 5  # the [[walls]] and the silo's
+        assert len(cfg["particles"]) == 1 + 300
+    assert "calibrate-bin" in calibrate[0] and _re.search(r'target = "target.h5"', calibrate[0])

@@ -139,6 +139,27 @@ def test_dt_auto_and_particles_file(tmp_path):
                "particles": [{"position": [0, 0], "radius": 1.0, "density": 1.0}]})
 
 
+def test_wall_contact_takes_what_it_leaves_out_from_contact():
+    """[wall_contact] gives only what differs from [contact]: kn, kt, the model and the damping
+    come from [contact], the damping as one choice (a wall table that names any of the three
+    takes none of [contact]'s); an absent table is [contact] itself."""
+    import tomllib
+
+    raw = tomllib.loads(BASE)
+    cfg = parse(raw)
+    assert cfg["wall_contact"] == cfg["contact"]
+    cfg = parse({**raw, "wall_contact": {"friction": 0.1}})
+    w, c = cfg["wall_contact"], cfg["contact"]
+    assert w["friction"] == 0.1 and c["friction"] == 0.3
+    assert (w["kn"], w["kt"], w["model"], w["restitution"]) == (1e4, 5e3, "cundall-strack", 0.5)
+    w = parse({**raw, "wall_contact": {"damping_ratio": 0.2}})["wall_contact"]
+    assert w["damping_ratio"] == 0.2 and w["restitution"] is None and w["kn"] == 1e4
+    s = parse({**raw, "wall_contact": {"kn": 2e4, "damping": 0.0}})["wall_contact"]
+    assert s["kn"] == 2e4 and s["damping"] == 0.0 and s["restitution"] is None
+    with pytest.raises(SceneError, match="wall_contact.friction = -0.1 is out of range"):
+        parse({**raw, "wall_contact": {"friction": -0.1}})
+
+
 def test_inlet_section(tmp_path):
     """[inlet] in a scene file: validated, queued after the listed particles, and it fills."""
     import tomllib

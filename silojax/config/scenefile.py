@@ -185,12 +185,21 @@ def _check(section: str, table: dict, schema: dict) -> dict:
     return out
 
 
-def _law(section: str, raw: dict | None, *, required: bool) -> dict:
+_DAMPING_KEYS = ("damping", "damping_ratio", "restitution")
+
+
+def _law(section: str, raw: dict | None, *, required: bool, base: dict | None = None) -> dict:
+    """A contact law's table, checked. With ``base`` (``[wall_contact]`` over ``[contact]``),
+    a key the table leaves out is ``base``'s; the damping is one choice, so a table that gives
+    any of damping | damping_ratio | restitution takes none of ``base``'s."""
     if raw is None:
         if required:
             raise SceneError(f"[{section}] is missing; it needs at least kn")
         return None
     c = _check(section, raw, _CONTACT)
+    if base is not None:
+        own_damping = any(k in raw for k in _DAMPING_KEYS)
+        c = {k: (v if k in raw or (k in _DAMPING_KEYS and own_damping) else base[k]) for k, v in c.items()}
     if c["kn"] is None:
         raise SceneError(f"{section}.kn is missing: normal stiffness in N/m, allowed (0, inf)")
     given = [k for k in ("damping", "damping_ratio", "restitution") if c[k] is not None]
@@ -297,7 +306,8 @@ def parse(raw: dict, base: Path = Path(".")) -> dict:
     if cfg["scene"]["t_end"] is None:
         raise SceneError("scene.t_end is missing: end time in s, allowed (0, inf)")
     cfg["contact"] = _law("contact", raw.get("contact"), required=True)
-    cfg["wall_contact"] = _law("wall_contact", raw.get("wall_contact"), required=False) or cfg["contact"]
+    cfg["wall_contact"] = _law("wall_contact", raw.get("wall_contact"), required=False,
+                               base=cfg["contact"]) or cfg["contact"]
     walls = raw.get("walls", [])
     if not isinstance(walls, list):
         raise SceneError("walls must be an array of tables: [[walls]] start = [x, y], end = [x, y]")
