@@ -262,7 +262,7 @@ class SweepResult:
 
 
 def _fail_reason(code: int, step: int, who: int, dt: float) -> str:
-    return (f"{FAIL_CODES[code]} [check {code}] at t = {step * dt:.6g} s (step {step}), particle {who}; "
+    return (f"{FAIL_CODES[code]} at t = {step * dt:.6g} s (step {step}), particle {who}; "
             f"held at its last good state (step {step - 1})")
 
 

@@ -218,18 +218,21 @@ def test_target_without_the_scenes_bins(tmp_path, capsys):
 
 
 def test_cli_round_trip_recovers_kn_from_a_run(tmp_path, capsys):
-    """`silojax run` makes the target at k*; `silojax calibrate` from 0.3 k* finds it."""
+    """The README's fit.toml, as written: `silojax run` makes its target at k*, and
+    `silojax calibrate` from 0.3 k* finds it (within 5 %; the README says 2,832.3 N/m)."""
+    import re
+
+    readme = (Path(cal.__file__).parents[1] / "README.md").read_text()
+    (block,) = [b for b in re.findall(r"```toml\n(.*?)```", readme, flags=re.S) if "[calibrate]" in b]
     assert main(["run", str(Path(cal.__file__).parent / "scenes" / "calibrate-bin.toml"),
                  "-o", str(tmp_path / "target.h5"), "--no-progress"]) == 0
-    cfg = _config(tmp_path, target=str(tmp_path / "target.h5"), observable="walls", start=0.15,
-                  window=[0.15, 0.16], parameters=["contact.kn", "wall_contact.kn"],
-                  tie=[["contact.kn", "wall_contact.kn"]], initial={"contact.kn": 0.3 * KN_PP},
-                  bounds={"contact.kn": [2e2, 2e4]}, steps=40)
+    cfg = tmp_path / "fit.toml"  # its target = "target.h5" is beside it
+    cfg.write_text(block)
     assert main(["calibrate", str(cfg), "-o", str(tmp_path / "out"), "--no-progress"]) == 0
     d = json.loads((tmp_path / "out" / "result.json").read_text())
     assert d["parameters"]["contact.kn"] == pytest.approx(KN_PP, rel=0.05)
     assert d["parameters"]["wall_contact.kn"] == pytest.approx(KN_PW, rel=0.05)
-    assert d["initial"]["contact.kn"] == pytest.approx(0.3 * KN_PP)
+    assert d["initial"]["contact.kn"] == pytest.approx(850.0) == pytest.approx(0.3 * KN_PP, rel=1e-3)
     assert d["loss"][0] > 1e-2 and min(d["loss"]) < 1e-4
     local = [r for r in d["gradient_check"] if r["h"] == 1e-5]
     assert local and all(r["rel_error"] < 1e-4 for r in local), d["gradient_check"]

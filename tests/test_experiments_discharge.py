@@ -39,6 +39,20 @@ def test_discharge_experiments_quick(tmp_path):
     for f in ("fig4_20.png", "fig4_27.png", "fig4_19_26.png", "pressure_summary.md"):
         assert (out / f).stat().st_size > 0, f
     assert len(p["cases"]) == 4 and all(c["mean_hopper_pressure_Pa"] > 0 for c in p["cases"])
+    # the pressure findings are the numbers behind them, compared as the thesis compares them;
+    # whether they hold is the full run's question: the quick silo's hopper pressures come from
+    # 150 discs over a few tenths of a second, where one force chain moves them by tens of %
+    varied = sorted([c for c in p["cases"] if c["mode"] == "varied"], key=lambda c: c["angle"])
+    pf = {f["finding"].split(" (")[0]: f for f in p["findings"]}
+    steeper = pf["steeper angle -> lower mean hopper pressure"]
+    assert steeper["angles"] == [c["angle"] for c in varied] and len(varied) >= 2
+    assert steeper["mean_hopper_pressure_Pa"] == [c["mean_hopper_pressure_Pa"] for c in varied]
+    assert steeper["holds"] == (steeper["mean_hopper_pressure_Pa"][-1] < steeper["mean_hopper_pressure_Pa"][0])
+    constant = [f for f in p["findings"] if f["finding"].startswith("constant mass-flow")]
+    assert constant and all(f["holds"] == (f["constant_Pa"] > f["varied_Pa"]) for f in constant)
+    for f in constant:
+        assert f["constant_Pa"] == next(c["mean_hopper_pressure_Pa"] for c in p["cases"]
+                                        if c["mode"] == "constant" and c["angle"] == f["angle"])
 
     r = load_experiment("discharge_rate").main(args)
     assert (tmp_path / "quick_rate" / "beverloo.png").stat().st_size > 0
