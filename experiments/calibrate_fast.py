@@ -1,5 +1,5 @@
-"""The practical calibration: fit one parameter of the ``fast`` variant, its restitution or
-its particle–particle friction, so that its wall pressures match ``verbatim``'s, and keep
+"""The practical calibration: fit one parameter of the ``fast`` variant, its restitution, its
+particle–particle friction or its softening, so that its wall pressures match ``verbatim``'s, and keep
 its speed.
 
 ``fast`` softens Table 4.1's stiffness 10× and gives its damping as restitution e = 0.3;
@@ -11,19 +11,23 @@ as √k (the speed-up of 10× softening is √10 in Δt), while e leaves Δt alo
 is (π/ω₀)/50, and velocity Verlet stays stable far beyond ζ(e → 0) < 1). That run found e not
 identifiable from these pressures, and fast's bed 4.5 % lower at every e (docs/calibration.md).
 The second is the particle–particle friction μ, which sets how loosely discs pack and leaves
-Δt alone too (``--parameter friction``, the default).
+Δt alone too (``--parameter friction``, the default). That fit put fast's bed 2–4 % lower at
+every μ as well, so the third is the softening itself (``--parameter softening``: Table 4.1's
+k_n and k_t over it, e = 0.3 kept, so η follows k): Δt ∝ 1/√k then follows it, each value
+runs as a batch of its own, and each has its own speed-up against ``verbatim``.
 
 Why not by gradients: through a 3 s fill the gradient of a wall pressure is chaos
 (docs/calibration.md: a 0.1 s window already parts from finite differences; a discharge is
 1e20 off). So the fit is by batched forward runs, the other thing silojax does in one
 compiled program: the grid is one vmapped sweep, the loss is measured on each case, and the
-minimum is refined by a parabola (in log e, or in μ). With ``--seeds S`` the target and every
+minimum is refined by a parabola (in log e or log softening, or in μ). With ``--seeds S`` the target and every
 grid case are S packings, and the loss is that of the means over them. The fitted value is
 then run again on packing 0 (its own run, its own wall time: the speed kept) and on the others.
 
     python experiments/calibrate_fast.py --quick      # a twin on a 40-disc silo at 60 ml/s, 0.4 s (the tests')
     python experiments/calibrate_fast.py --seeds 2    # 1,000 discs, 3 s, friction: about an hour here
     python experiments/calibrate_fast.py --parameter restitution --grid 0.01 0.05 0.15 0.3   # the e fit: 40 min
+    python experiments/calibrate_fast.py --parameter softening --seeds 2     # k/10, k/7, k/5, k/3: about an hour
 
 Loss: the rms of the relative errors of the C→D mean pressure and of each hopper wall's
 mean, over the window (0.75 t_end, t_end] when both beds are at rest. Writes summary.json,
@@ -49,7 +53,9 @@ GEOMETRY = {True: QUICK, False: {}}  # by --quick
 PARAMETERS = {  # name: (the variant's value, --quick's twin target, default grid, allowed range, log scale)
     "restitution": (presets.FAST_RESTITUTION, 0.1, [0.01, 0.05, 0.15, 0.3], (0.0, 1.0), True),
     "friction": (0.33, 0.5, [0.2, 0.33, 0.45, 0.6], (0.0, 2.0), False),
+    "softening": (presets.FAST_SOFTENING, 4.0, [10.0, 7.0, 5.0, 3.0], (0.0, 1e3), True),
 }
+OWN_DT = {"softening"}  # Δt follows the parameter: each grid value runs as a batch of its own
 WALLS = ("left hopper", "right hopper", "gate")
 FITTED = ("C→D mean", "left hopper", "right hopper")  # what the loss and the goal (< 5 %) cover
 MEASURES = ("C→D mean", *WALLS, "bed height (m)")
@@ -146,7 +152,7 @@ def figure(out: Path, s: dict, runs: dict, log: bool) -> Path:
     axs[0].axhline(0, color="k", lw=0.5)
     if log:
         axs[0].set_xscale("log")
-    what = " (particle–particle μ)" if s["parameter"] == "friction" else ""
+    what = {"friction": " (particle–particle μ)", "softening": " (Table 4.1's k_n, k_t over it)"}.get(s["parameter"], "")
     axs[0].set_xlabel(f"{s['parameter']} of the fast variant{what}")
     axs[0].set_ylabel(f"fast − {s['target_run']} (% of it)")
     axs[0].set_title(f"mean wall pressure at rest and bed height, against {s['target_run']}" + (
@@ -178,11 +184,12 @@ def markdown(s: dict) -> str:
 
     rows(f"{s['target_run']} (target)", s["target"], f"{s['target_wall_time_s']:.0f}")
     for g in s["grid"]:
-        rows(f"fast, {s['parameter']} = {g['value']:g} (grid, one batch)", g)
+        own = f"its own batch, {g['wall_time_s']:.0f} s a case, {g['speedup']:.2f}×" if "speedup" in g else "one batch"
+        rows(f"fast, {s['parameter']} = {g['value']:g} (grid, {own})", g)
     rows(f"fast, fitted {s['parameter']} = {s['fitted']['value']:.3g}", s["fitted"], f"{s['fitted_wall_time_s']:.0f}")
-    L += ["", f"Fitted {s['parameter']} = {s['fitted']['value']:.4g}; the grid's batch took {s['grid_wall_time_s']:.0f} s "
-          f"for {len(s['grid']) * S} cases. Speed-up kept (verbatim's wall time over the fitted run's, one case each, "
-          f"packing 0): {s['speedup']:.2f}×. Goal (< 5 % on {', '.join(FITTED)}): "
+    L += ["", f"Fitted {s['parameter']} = {s['fitted']['value']:.4g}; the grid's {s.get('grid_batches', 1)} batch(es) took "
+          f"{s['grid_wall_time_s']:.0f} s for {len(s['grid']) * S} cases. Speed-up kept (verbatim's wall time "
+          f"over the fitted run's, one case each, packing 0): {s['speedup']:.2f}×. Goal (< 5 % on {', '.join(FITTED)}): "
           f"{'met' if s['goal_met'] else 'not met'}."]
     return "\n".join(L) + "\n"
 
@@ -222,9 +229,20 @@ def main(argv=None):
     tdone = run_cases(out, "target", tcases, a)
     target = {"measures": mean_measures([measures(d, window) for d, _ in tdone]),
               "per_seed": [{"measures": measures(d, window)} for d, _ in tdone]}
-    done = run_cases(out, "grid", [("fast", float(x), s) for x in a.grid for s in seeds], a)
+    if a.parameter in OWN_DT:  # one batch per value (its Δt), so each value has its wall time
+        done, walls = [], []
+        for x in a.grid:
+            done += run_cases(out, "grid", [("fast", float(x), s) for s in seeds], a)
+            walls.append(done[-1][1]["batch_wall_time_s"])
+    else:
+        done = run_cases(out, "grid", [("fast", float(x), s) for x in a.grid for s in seeds], a)
+        walls = [done[0][1]["batch_wall_time_s"]]
     grid = [evaluate(x, done[i * a.seeds:(i + 1) * a.seeds], target["measures"], window)
             for i, x in enumerate(a.grid)]
+    v_wall = tdone[0][1]["batch_wall_time_s"] / len(tdone)
+    if a.parameter in OWN_DT:
+        for g, w, (_, info) in zip(grid, walls, done[::a.seeds]):
+            g |= {"wall_time_s": w / a.seeds, "speedup": v_wall * a.seeds / w, "dt": info["dt"]}
     x_fit = float(f"{refine(np.array(a.grid), np.array([g['loss'] for g in grid]), log):.3g}")
     losses = ", ".join(f"{g['value']:g}: {g['loss']:.3f}" for g in grid)
     print(f"fitted {a.parameter} = {x_fit:.4g} (grid losses: {losses})")
@@ -239,12 +257,11 @@ def main(argv=None):
     runs = {label: tdone[0][0]} | {f"fast, {a.parameter} = {x:g}": done[i * a.seeds][0] for i, x in enumerate(a.grid)
                                    if math.isclose(x, default)} | {f"fast, fitted {a.parameter} = {x_fit:.3g}": ran[0][0]}
 
-    v_wall = tdone[0][1]["batch_wall_time_s"] / len(tdone)
     s = {"target_run": f"fast at {a.parameter} = {twin:g} (a twin)" if a.quick else "verbatim", "parameter": a.parameter,
          "n": a.n, "rate": a.rate, "t_end": a.t_end, "window": list(window), "seeds": a.seeds, "target": target,
          "target_wall_time_s": v_wall, "target_steps": tdone[0][1]["steps"], "target_dt": tdone[0][1]["dt"],
          "fast_steps": ran[0][1]["steps"], "fast_dt": ran[0][1]["dt"], "grid": grid,
-         "grid_wall_time_s": done[0][1]["batch_wall_time_s"], "fitted": fitted,
+         "grid_wall_time_s": float(sum(walls)), "grid_batches": len(walls), "fitted": fitted,
          "fitted_wall_time_s": ran[0][1]["batch_wall_time_s"], "speedup": v_wall / ran[0][1]["batch_wall_time_s"],
          "goal_met": bool(all(abs(fitted["error"][k]) < 0.05 for k in FITTED))}
     if a.seeds > 1:

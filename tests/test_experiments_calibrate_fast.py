@@ -1,5 +1,5 @@
 """The practical calibration (experiments/calibrate_fast.py): a parameter of the fast variant
-(its friction or its restitution) fitted against verbatim's wall pressures by a batched grid,
+(its friction, its restitution or its softening) fitted against verbatim's wall pressures by a batched grid,
 on the quick 40-disc silo."""
 import json
 
@@ -34,7 +34,7 @@ def test_means_over_packings_and_their_errors():
     err = mod.errors(m, a)
     assert err == dict.fromkeys(mod.MEASURES, 1.0) and mod.loss(err) == pytest.approx(1.0)
 
-@pytest.mark.parametrize("parameter", ["friction", "restitution"])
+@pytest.mark.parametrize("parameter", ["friction", "restitution", "softening"])
 def test_calibrate_fast_quick(tmp_path, parameter):
     """The quick run is a twin (the target made by fast at the twin's value): the grid finds
     that value, its batch member reproduces the single target run, and the fitted run repeats it."""
@@ -55,3 +55,7 @@ def test_calibrate_fast_quick(tmp_path, parameter):
     assert s["fitted"]["value"] == twin
     assert s["fitted"]["loss"] < 1e-12 and s["goal_met"]
     assert s["target_dt"] == s["fast_dt"] and s["target_steps"] == s["fast_steps"]
+    if parameter == "softening":  # each value its own batch at its own Δt ∝ √(softening / k_n)
+        assert s["grid_batches"] == 2
+        assert grid[twin]["dt"] / grid[default]["dt"] == pytest.approx(np.sqrt(twin / default), rel=0.05)
+        assert grid[default]["speedup"] > grid[twin]["speedup"] > 0
