@@ -70,7 +70,7 @@ def main(argv=None):
         st = r.state
         p = runner.prefix_slots(s.scene, s.params, st, a.steps)
         on, off = timed(runner, s, st, a.steps, True, a.repeats), timed(runner, s, st, a.steps, False, a.repeats)
-        act = int(st.active.sum())
+        act = int(st.particles.active.sum())
         rows.append({"t_s": float(st.time), "active": act, "prefix_slots": p or a.n, "ms_per_step_prefix": on * 1e3,
                      "ms_per_step_full": off * 1e3, "speedup": off / on, "particle_steps_per_s_prefix": act / on,
                      "particle_steps_per_s_full": act / off})
@@ -114,8 +114,8 @@ def skins(a, runner, presets) -> dict:
         rows.append({"skin_m": skin, "K": int(st.contacts.idx.shape[1]),
                      "cell_capacity": int(st.contacts.nbrs.cell_list_capacity),
                      "steps": r.steps, "rebuilds": rebuilds, "rebuilds_per_1000_steps": 1000 * rebuilds / r.steps,
-                     "run_wall_s": wall, "active": int(st.active.sum()), "ms_per_step_prefix_end": on * 1e3,
-                     "particle_steps_per_s_prefix_end": int(st.active.sum()) / on, "ms_per_step_full_end": off * 1e3})
+                     "run_wall_s": wall, "active": int(st.particles.active.sum()), "ms_per_step_prefix_end": on * 1e3,
+                     "particle_steps_per_s_prefix_end": int(st.particles.active.sum()) / on, "ms_per_step_full_end": off * 1e3})
         print(json.dumps(rows[-1]), flush=True)
     res = {"preset": "thesis-fill", "variant": "fast", "angle": 45.0, "rate_ml_s": a.rate, "n": a.n,
            "t_end": a.t_end, "steps_timed": a.steps, "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},

@@ -77,7 +77,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
         law = lambda c: dict({k: float(getattr(c, k)) for k in ("kn", "kt", "damping", "damping_t", "mu")},  # noqa: E731
                              damping_is_ratio=bool(c.damping_is_ratio), model=c.model)
         np.savez(dump, position=np.asarray(st.position), velocity=np.asarray(st.velocity),
-                 omega=np.asarray(st.omega), radius=np.asarray(st.radius), mass=np.asarray(st.mass),
+                 omega=np.asarray(st.omega), radius=np.asarray(st.particles.radius), mass=np.asarray(st.particles.mass),
                  wall_a=np.asarray(params.wall_a), wall_b=np.asarray(params.wall_b), gravity=np.asarray(params.gravity),
                  dt=scene.dt, skin=scene.skin, thickness=scene.thickness,
                  pp=json.dumps(law(params.pp)), pw=json.dumps(law(params.pw)))
@@ -98,13 +98,14 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
         st = st2
         advanced += steps
     best = min(times)
+    m = np.asarray(st.particles.mass)
     return {
         "n": n, "dtype": dtype, "friction": friction, "steps_per_chunk": steps,
         "compile_s": t_compile, "best_chunk_s": best, "median_chunk_s": sorted(times)[len(times) // 2],
         "particle_steps_per_s": n * steps / best,
         "particle_steps_per_s_median": n * steps / sorted(times)[len(times) // 2],
         "steps_advanced": advanced, "neighbor_slots": int(st.contacts.idx.shape[1]), "rebuilds": int(st.contacts.n_rebuilds),
-        "y_centre_of_mass": float(np.sum(np.asarray(st.mass) * np.asarray(st.position)[:, 1]) / np.sum(np.asarray(st.mass))),
+        "y_centre_of_mass": float(np.sum(m * np.asarray(st.position)[:, 1]) / np.sum(m)),
         "dt": scene.dt,
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -132,28 +133,33 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     fns = engine.make_step(scene)
     implicit = engine.integrate.implicit_damping(scene.integrator)
     loop = lambda f: jax.jit(lambda p, s: jax.lax.fori_loop(0, steps, lambda i, x: f(p, x), s))  # noqa: E731
-    nudge = lambda s, v: s.replace(integ=s.integ.replace(u=s.integ.u + 1e-300 * v))  # noqa: E731
+    nudge = lambda s, v: s.replace(particles=s.particles.replace(  # noqa: E731
+        integ=s.particles.integ.replace(u=s.particles.integ.u + 1e-300 * v)))
 
     # every output a step uses is kept (forces, new springs, overlap ratios), so that XLA
     # cannot drop part of the work as unused
     def force(p, s):
-        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.contacts.hist_pp, s.contacts.hist_pw))
+        i = s.particles.integ
+        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(i.q, i.u, (s.contacts.hist_pp, s.contacts.hist_pw))
         return nudge(s, f).replace(contacts=s.contacts.replace(hist_pp=hp, hist_pw=hw),
                                    checks=s.checks.replace(max_overlap_seen=jnp.max(aux.overlap_ratio)))
 
     def pairs(p, s):
-        F, tau, hp, ratio, _ = engine.pair_terms(scene, p, s, s.integ.q, s.integ.u, s.contacts.hist_pp, implicit)
+        i = s.particles.integ
+        F, tau, hp, ratio, _ = engine.pair_terms(scene, p, s, i.q, i.u, s.contacts.hist_pp, implicit)
         return nudge(s, jnp.concatenate([F, tau[:, None]], 1)).replace(
             contacts=s.contacts.replace(hist_pp=hp), checks=s.checks.replace(max_overlap_seen=jnp.max(ratio)))
 
     def walls(p, s):
-        F, tau, hw, ratio, _ = engine.wall_terms(scene, p, s, s.integ.q, s.integ.u, s.contacts.hist_pw, implicit)
+        i = s.particles.integ
+        F, tau, hw, ratio, _ = engine.wall_terms(scene, p, s, i.q, i.u, s.contacts.hist_pw, implicit)
         return nudge(s, jnp.concatenate([F, tau[:, None]], 1)).replace(
             contacts=s.contacts.replace(hist_pw=hw), checks=s.checks.replace(max_overlap_seen=jnp.max(ratio)))
 
     def force_and_sums(p, s):
-        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(s.integ.q, s.integ.u, (s.contacts.hist_pp, s.contacts.hist_pw))
-        acc = s.sensors.acc + engine.wall_sums(scene, aux, s.integ.u, implicit)
+        i = s.particles.integ
+        f, (hp, hw), aux = engine.DEMDynamics(scene, p, s).force(i.q, i.u, (s.contacts.hist_pp, s.contacts.hist_pw))
+        acc = s.sensors.acc + engine.wall_sums(scene, aux, i.u, implicit)
         return nudge(s, f).replace(contacts=s.contacts.replace(hist_pp=hp, hist_pw=hw),
                                    checks=s.checks.replace(max_overlap_seen=jnp.max(aux.overlap_ratio)),
                                    sensors=s.sensors.replace(acc=acc))
@@ -166,7 +172,7 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     if scene.n_walls:
         pieces["wall_terms"] = (loop(walls), (params, st), steps)
         pieces["force_and_wall_sums"] = (loop(force_and_sums), (params, st), steps)
-    pieces["needs_rebuild"] = (loop(lambda p, s: nudge(s, fns.needs_rebuild(s).astype(s.integ.u.dtype))),
+    pieces["needs_rebuild"] = (loop(lambda p, s: nudge(s, fns.needs_rebuild(s).astype(s.particles.integ.u.dtype))),
                                (params, st), steps)
     if scene.neighbor == "cell-list":
         origin = jnp.asarray(scene.origin, st.position.dtype)
@@ -188,7 +194,7 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
             t0 = time.perf_counter()
             jax.block_until_ready(f(*args))
             best[k] = min(best[k], (time.perf_counter() - t0) / calls)
-    row = {"n": scene.n, "active": int(np.sum(np.asarray(st.active))), "K": int(st.contacts.idx.shape[1])}
+    row = {"n": scene.n, "active": int(np.sum(np.asarray(st.particles.active))), "K": int(st.contacts.idx.shape[1])}
     row.update({f"{k}_ms": 1e3 * v for k, v in best.items()})
     if scene.n_walls:
         row["wall_sums_ms"] = row.pop("force_and_wall_sums_ms") - row["force_ms"]
@@ -266,7 +272,7 @@ def walls_ab(scene, params, st, steps: int, rounds: int) -> dict:
             times[k].append(1e3 * (time.perf_counter() - t0) / steps)
             states[k] = new
     c = st.contacts
-    out = {"n": scene.n, "active": int(np.sum(np.asarray(st.active))), "walls": scene.n_walls,
+    out = {"n": scene.n, "active": int(np.sum(np.asarray(st.particles.active))), "walls": scene.n_walls,
            "rows": int(c.near.shape[0]), "near_now": int(c.near_count), "K": int(c.idx.shape[1]),
            "steps_per_chunk": steps, "rounds": rounds}
     for k, t in times.items():

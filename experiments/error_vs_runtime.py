@@ -182,7 +182,7 @@ class Column:
             fn = engine.wall_sums(scene, aux, u, False)[:, 0]
             return (u / R, f * dyn.inv_mass, 1e3 * fn)
 
-        y0 = (st.integ.q / R, st.integ.u, jnp.zeros(scene.n_bins))
+        y0 = (st.particles.integ.q / R, st.particles.integ.u, jnp.zeros(scene.n_bins))
         ts = jnp.arange(self.n_samples + 1) * self.sample
         ctrl = diffrax.PIDController(rtol=rtol, atol=rtol)
         t0 = time.perf_counter()
@@ -238,9 +238,9 @@ class Discharge:
             raise Refused(str(e).splitlines()[0]) from None
         b = self.bed()
         f = lambda a: np.asarray(a)  # noqa: E731
-        st = engine.init_state(s.scene, s.params, f(b.position), f(b.velocity), f(b.omega), f(b.radius),
-                               scenes.SOYBEAN_DENSITY, active=f(b.active), species=f(b.species),
-                               layer=f(b.layer), angle=f(b.angle), park=s.state.park, neighbor_slots=10)
+        st = engine.init_state(s.scene, s.params, f(b.position), f(b.velocity), f(b.omega), f(b.particles.radius),
+                               scenes.SOYBEAN_DENSITY, active=f(b.particles.active), species=f(b.particles.species),
+                               layer=f(b.particles.layer), angle=f(b.angle), park=s.state.particles.park, neighbor_slots=10)
         return s.scene, s.params, st, int(round(self.sample / s.scene.dt)), self.n_samples
 
     def reference(self):
@@ -265,11 +265,11 @@ def run_one(sc, integ, dt, dtype, repeats=3):
         if best > 0.5:
             break
     overflow = bool(end.contacts.nbrs.did_buffer_overflow) if end.contacts.nbrs is not None else False
-    return {"position": np.asarray(end.position, float), "active": np.asarray(end.active),
+    return {"position": np.asarray(end.position, float), "active": np.asarray(end.particles.active),
             "wall_force": np.asarray(rec["walls/normal_force"], float), "wall_time_s": best,
             "compile_s": t_compile, "steps": sps * ns, "dt": float(scene.dt),
             "fail_code": int(end.checks.fail_code), "overflow": overflow,
-            "particle_steps": int(np.sum(np.asarray(st.active))) * sps * ns}
+            "particle_steps": int(np.sum(np.asarray(st.particles.active))) * sps * ns}
 
 
 def errors(res, ref):

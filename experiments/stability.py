@@ -109,22 +109,22 @@ def physical_state(scene, params, st, kick_v, kick_w, kn, zeta, dt, g=G, mu=0.3)
     v = kick_speed(kn, g) * s
     vel = jnp.asarray(kick_v) * v
     om = jnp.asarray(kick_w) * v
-    u = st.integ.u.at[:, 0:2].set(vel).at[:, 2].set(om)
-    q = st.integ.q
-    f = jnp.zeros_like(q).at[:, 1].set(st.mass * params.gravity[1])  # touching: gravity only
-    minv = 1.0 / jnp.stack([st.mass, st.mass, st.inertia], 1)
+    u = st.particles.integ.u.at[:, 0:2].set(vel).at[:, 2].set(om)
+    q = st.particles.integ.q
+    f = jnp.zeros_like(q).at[:, 1].set(st.particles.mass * params.gravity[1])  # touching: gravity only
+    minv = 1.0 / jnp.stack([st.particles.mass, st.particles.mass, st.particles.inertia], 1)
     if scene.integrator == "centred":
         integ = integrate.IntegratorState(q, u, f, q - scene.dt * u, u - scene.dt * f * minv)
     else:
         integ = integrate.IntegratorState(q, u, f, q, u)
-    return params, st.replace(integ=integ)
+    return params, st.replace(particles=st.particles.replace(integ=integ))
 
 
 def energy_scale(st, kn, s, kick_v, kick_w, g=G):
     """E_s in the scaled units of a run with time scaling ``s`` (s² times the physical one)."""
     v = kick_speed(kn, g)
-    m = np.asarray(st.mass)
-    inertia = np.asarray(st.inertia)
+    m = np.asarray(st.particles.mass)
+    inertia = np.asarray(st.particles.inertia)
     ke = 0.5 * np.sum(m * np.sum((kick_v * v) ** 2, 1) + inertia * (kick_w * v) ** 2)
     grav = len(m) * MASS * g * (MASS * g / kn)
     return (ke + grav) * s * s

@@ -36,13 +36,13 @@ def measure(angle: float, n: int, bed_cache: Path, progress: bool) -> dict:
     p = s.params_closed
     delta, touch = (np.asarray(v) for v in engine.wall_contacts(s.scene, p, st))
     a, b = np.asarray(p.wall_a), np.asarray(p.wall_b)
-    R = np.asarray(st.radius)
-    act = np.asarray(st.active)
+    R = np.asarray(st.particles.radius)
+    act = np.asarray(st.particles.active)
     raw = (R[:, None] - geometry.wall_distance(np.asarray(st.position), a, b) > 0) & act[:, None]
     kn = float(p.pw.kn)
     counted = kn * np.where(touch, delta, 0.0).sum(0)
     naive = kn * np.where(raw, np.maximum(R[:, None] - geometry.wall_distance(np.asarray(st.position), a, b), 0), 0).sum(0)
-    weight = float(np.sum(np.asarray(st.mass)[act])) * 9.81
+    weight = float(np.sum(np.asarray(st.particles.mass)[act])) * 9.81
     twice = np.flatnonzero(raw.sum(1) > touch.sum(1))
     return {"angle": angle, "n": int(act.sum()), "weight_N": weight,
             "walls": list(silo.WALL_NAMES), "normal_force_N": counted.tolist(),

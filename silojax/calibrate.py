@@ -364,7 +364,7 @@ def pressure_series(problem: Problem, params: Any, state: Any) -> tuple[jax.Arra
         step = runner.batched_step(scene, params_axis=None)
     else:
         step = fns.step
-    area = jnp.asarray(problem.area, state.integ.q.dtype)
+    area = jnp.asarray(problem.area, state.particles.integ.q.dtype)
 
     def one_sample(st, _):
         st = sensors.cleared(st)
@@ -700,7 +700,7 @@ def time_step_for_bounds(setup: Any, groups: Iterable[Iterable[str]], lower: Ite
     automatic Δt there, snapped to divide the sample interval."""
     scene, state = setup.scene, setup.state
     pp, pw = stiffest_laws(setup.params, groups, lower, upper, ratios)
-    masses = np.unique(np.round(np.asarray(state.mass).reshape(-1), 15))
+    masses = np.unique(np.round(np.asarray(state.particles.mass).reshape(-1), 15))
     rep = stability.stability_report(scene.integrator, scene.dt, pp, pw, masses,
                                      has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
     if rep["stable"]:

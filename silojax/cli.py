@@ -77,14 +77,14 @@ def cmd_info(args: argparse.Namespace) -> int:
 
     s = _load(args.scene, args)
     st = s.state
-    R = np.asarray(st.radius)
-    m = np.asarray(st.mass)
+    R = np.asarray(st.particles.radius)
+    m = np.asarray(st.particles.mass)
     print(f"scene {args.scene}: {s.scene.n} particles, {s.scene.n_walls} walls "
           f"({s.scene.n_bins} sensor bins), neighbours: {s.scene.neighbor}, integrator: {s.scene.integrator}")
     for r in np.unique(R):
         sel = R == r
         print(f"  radius {r:.5g} m: {sel.sum()} particles, mass {m[sel][0]:.4e} kg, "
-              f"inertia {np.asarray(st.inertia)[sel][0]:.4e} kg m^2")
+              f"inertia {np.asarray(st.particles.inertia)[sel][0]:.4e} kg m^2")
     print(f"  t_end = {s.t_end} s, output every {s.sample_every} s, thickness {s.scene.thickness} m")
     dc = s.config.get("discharge")
     if dc:

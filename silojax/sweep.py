@@ -116,26 +116,29 @@ def pad_particles(scene: Scene, params: Params, st: State, like: State) -> State
     which touch nothing, are never inserted (``InletState.end`` stays the case's own count),
     and add only exact zeros to every sum. The neighbour list is made anew for ``scene``
     with every spring carried over."""
-    n0, n = int(st.radius.shape[0]), scene.n
+    n0, n = int(st.particles.radius.shape[0]), scene.n
     if n0 == n:
         return st
     k = n - n0
     cat = lambda a, b: jnp.concatenate([a, b.astype(a.dtype)])  # noqa: E731
-    park = like.park[n0:]
+    ps, lp = st.particles, like.particles
+    park = lp.park[n0:]
     q = jnp.concatenate([park, jnp.zeros((k, 1), park.dtype)], 1)
     zero3 = jnp.zeros_like(q)
-    integ = st.integ.replace(q=cat(st.integ.q, q), u=cat(st.integ.u, zero3), f=cat(st.integ.f, zero3),
-                             q_prev=cat(st.integ.q_prev, q), u_prev=cat(st.integ.u_prev, zero3))
+    integ = ps.integ.replace(q=cat(ps.integ.q, q), u=cat(ps.integ.u, zero3), f=cat(ps.integ.f, zero3),
+                             q_prev=cat(ps.integ.q_prev, q), u_prev=cat(ps.integ.u_prev, zero3))
     c = st.contacts
     K = c.idx.shape[1]
     contacts = c.replace(idx=cat(jnp.where(c.idx >= n0, n, c.idx), jnp.full((k, K), n)), ref_pos=cat(c.ref_pos, park),
                          hist_pp=cat(c.hist_pp, jnp.zeros((k, K))),
                          hist_pw=cat(c.hist_pw, jnp.zeros((k,) + c.hist_pw.shape[1:])))
+    particles = ps.replace(
+        integ=integ, radius=cat(ps.radius, lp.radius[n0:]), mass=cat(ps.mass, lp.mass[n0:]),
+        inertia=cat(ps.inertia, lp.inertia[n0:]), species=cat(ps.species, lp.species[n0:]),
+        layer=cat(ps.layer, jnp.zeros(k, jnp.int32)), active=cat(ps.active, jnp.zeros(k, bool)),
+        park=cat(ps.park, park))
     out = st.replace(
-        integ=integ, radius=cat(st.radius, like.radius[n0:]), mass=cat(st.mass, like.mass[n0:]),
-        inertia=cat(st.inertia, like.inertia[n0:]), species=cat(st.species, like.species[n0:]),
-        layer=cat(st.layer, jnp.zeros(k, jnp.int32)), active=cat(st.active, jnp.zeros(k, bool)),
-        park=cat(st.park, park), contacts=contacts,
+        particles=particles, contacts=contacts,
         outlet=None if st.outlet is None else st.outlet.replace(waiting=cat(st.outlet.waiting, jnp.zeros(k, bool))))
     cap = int(like.contacts.nbrs.cell_list_capacity or 0) if like.contacts.nbrs is not None else 0
     return runner.remade_neighbor_list(scene, params, out, K, cap)
@@ -467,7 +470,7 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
                 if r.status != "running" and log:
                     log(f"case {r.name}: {r.status}: {r.reason}")
             live = ~hold  # as runner.run counts: steps × the mean of the chunk's end counts
-            act = 0.5 * (np.asarray(start.active)[:size].sum(-1) + np.asarray(new.active)[:size].sum(-1))
+            act = 0.5 * (np.asarray(start.particles.active)[:size].sum(-1) + np.asarray(new.particles.active)[:size].sum(-1))
             out.particle_steps += float(np.sum(act[live])) * ns * sps
             out.steps += ns * sps
             hold = np.array([r.status != "running" for r in res])

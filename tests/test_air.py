@@ -269,8 +269,8 @@ def test_dem_scene_with_air_drags_particles_along_and_without_it_compiles_none(t
     s = load_scene(p)
     assert s.scene.air and s.params.air is not None
     res = s.run(progress=False)
-    x = np.asarray(res.state.integ.q[:, :2])
-    v = np.asarray(res.state.integ.u[:, :2])
+    x = np.asarray(res.state.particles.integ.q[:, :2])
+    v = np.asarray(res.state.particles.integ.u[:, :2])
     assert v[0, 1] < -0.1                                    # carried down with the air
     m = 2.0 * math.pi * 0.003**2 * s.scene.thickness
 
@@ -289,7 +289,7 @@ def test_dem_scene_with_air_drags_particles_along_and_without_it_compiles_none(t
     p.write_text(AIR_DEM.format(t_end=0.05, air=""))
     s0 = load_scene(p)
     assert not s0.scene.air and s0.params.air is None
-    assert float(np.abs(np.asarray(s0.run(progress=False).state.integ.u)).max()) == 0.0
+    assert float(np.abs(np.asarray(s0.run(progress=False).state.particles.integ.u)).max()) == 0.0
     p.write_text(AIR_DEM.format(t_end=0.05, air='[air]\nfield = "potential"'))
     with pytest.raises(SceneError, match="air.field"):
         load_scene(p)

@@ -65,7 +65,7 @@ def test_restitution_duration_overlap(where):
         zeta = materials.zeta_from_restitution(e)
         law_e = law.replace(damping=jnp.asarray(zeta))
         p = params.replace(pp=law_e) if where == "pair" else params.replace(pw=law_e)
-        st_e = engine.init_state(scene, p, pos, vel, radius=R, density=RHO, park=st.park)
+        st_e = engine.init_state(scene, p, pos, vel, radius=R, density=RHO, park=st.particles.park)
         end, delta = run_collision(scene, p, st_e, n_steps, ov)
         delta = np.asarray(delta)
         e_ref, tc_ref, dmax_ref = analytic(KN, m_eff, zeta, v0)

@@ -71,11 +71,12 @@ def test_vmap_over_params_equals_separate_runs():
     for b, p in enumerate(plist):
         one = runner.rollout(scene, p, st0, n)
         for got in (batched, plain_vmap):
-            np.testing.assert_allclose(np.asarray(got.integ.q[b]), np.asarray(one.integ.q), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(got.particles.integ.q[b]), np.asarray(one.particles.integ.q),
+                                       rtol=0, atol=1e-12)
             np.testing.assert_allclose(np.asarray(got.sensors.acc[b]), np.asarray(one.sensors.acc),
                                        rtol=1e-10, atol=1e-12)
     # the members differ from each other: the batch really varied the params
-    assert float(jnp.max(jnp.abs(batched.integ.q[0] - batched.integ.q[2]))) > 1e-7
+    assert float(jnp.max(jnp.abs(batched.particles.integ.q[0] - batched.particles.integ.q[2]))) > 1e-7
 
 
 def test_grad_through_implicit_dashpot_is_finite_and_right():
@@ -87,7 +88,7 @@ def test_grad_through_implicit_dashpot_is_finite_and_right():
 
     def f(kn, zeta):
         p = prm.replace(pw=prm.pw.replace(kn=kn, damping=zeta))
-        return runner.rollout(sc, p, s0, 300).integ.q[0, 1]
+        return runner.rollout(sc, p, s0, 300).particles.integ.q[0, 1]
 
     g = jax.grad(f, argnums=(0, 1))(prm.pw.kn, prm.pw.damping)
     assert all(bool(jnp.isfinite(x)) for x in g)

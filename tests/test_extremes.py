@@ -170,7 +170,7 @@ def test_overlap_check_ignores_parked_particles_and_open_walls():
     scene, park = engine.make_scene(2, 1e-6, radius=R, positions=pos)
     params = engine.make_params(scene, law, law, (0.0, 0.0))
     st = engine.init_state(scene, params, pos, radius=R, active=[True, False], park=park)
-    assert not bool(st.active[1])
+    assert not bool(st.particles.active[1])
     wa, wb = np.array([[-1.0, 0.001]]), np.array([[1.0, 0.001]])  # a gate through slot 0
     scene, _ = engine.make_scene(2, 1e-6, radius=R, positions=pos, wall_a=wa, wall_b=wb)
     gate = engine.make_params(scene, law, law, (0.0, 0.0), wa, wb, wall_on=[False])
@@ -211,7 +211,7 @@ def test_allowed_overlap_releases_the_predicted_speed_in_zero_gravity():
     assert int(end.checks.fail_code) == 0
     v_rel = float(end.velocity[1, 0] - end.velocity[0, 0])
     assert v_rel == pytest.approx(d0 * math.sqrt(1e4 / (M / 2)), rel=1e-4)
-    assert float(jnp.sum(end.mass[:, None] * end.velocity)) == pytest.approx(0.0, abs=1e-15)
+    assert float(jnp.sum(end.particles.mass[:, None] * end.velocity)) == pytest.approx(0.0, abs=1e-15)
 
 
 # --------------------------------------------------------------------------- 5. k_n = 1e9

@@ -18,7 +18,7 @@ def _scene(kn=1e4, dt=1e-5):
 def test_rollout_refuses_an_unstable_step():
     scene, params, st = _scene()
     bound = stability.stability_report(scene.integrator, scene.dt, params.pp, params.pw,
-                                       [float(st.mass[0])], has_pairs=False)["dt_stable"]
+                                       [float(st.particles.mass[0])], has_pairs=False)["dt_stable"]
     assert scene.dt < bound  # this one runs
     runner.rollout(scene, params, st, 5)
     stiff = params.replace(pw=params.pw.replace(kn=jnp.asarray(1e4 * (4 * bound / scene.dt) ** 2)))

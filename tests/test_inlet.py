@@ -16,9 +16,9 @@ SMALL = dict(outlet=0.02, width=0.1, height=0.2, variant="fast", band_height=0.0
 
 
 def _pair_gaps(st):
-    act = np.asarray(st.active)
+    act = np.asarray(st.particles.active)
     x = np.asarray(st.position)[act]
-    R = np.asarray(st.radius)[act]
+    R = np.asarray(st.particles.radius)[act]
     d = np.linalg.norm(x[:, None] - x[None], axis=-1) - (R[:, None] + R[None])
     return d[np.triu_indices(len(x), 1)]
 
@@ -53,12 +53,12 @@ def test_rate_accounting_and_containment():
         inside = geometry.inside_polygon(d["particles/position"][k][act], poly)
         assert inside.all(), f"sample {k}: {np.sum(~inside)} particles outside the silo"
     # sum of inserted volumes equals the volumes of the active particles
-    act = np.asarray(res.state.active)
-    vol = np.pi * np.asarray(res.state.radius)[act] ** 2 * s.scene.thickness
+    act = np.asarray(res.state.particles.active)
+    vol = np.pi * np.asarray(res.state.particles.radius)[act] ** 2 * s.scene.thickness
     assert vol.sum() == pytest.approx(vin[-1], rel=1e-12)
     assert np.all(_pair_gaps(res.state) > -0.2 * 0.003)  # a bed, not a blow-up
     # the filled bed at rest: vertical wall forces (normal + friction) carry its weight to 1 %
-    weight = float(np.sum(np.asarray(res.state.mass)[act])) * 9.81
+    weight = float(np.sum(np.asarray(res.state.particles.mass)[act])) * 9.81
     carried = -float(d["walls/force"][-1][:, 1].sum())
     assert carried == pytest.approx(weight, rel=0.01)
     assert d["energy/kinetic_translational"][-1] < 1e-6 * weight * 0.1
@@ -83,8 +83,8 @@ def test_never_inserts_overlapping_and_throttles():
         st = ins(params, st)
         gaps = _pair_gaps(st)
         assert gaps.size == 0 or gaps.min() > 0
-    act = np.asarray(st.active)
-    x, R = np.asarray(st.position)[act], np.asarray(st.radius)[act]
+    act = np.asarray(st.particles.active)
+    x, R = np.asarray(st.position)[act], np.asarray(st.particles.radius)[act]
     a, b = np.asarray(params.wall_a), np.asarray(params.wall_b)
     for w in range(len(a)):
         e = b[w] - a[w]
@@ -163,8 +163,8 @@ def test_vmap_over_angles_and_rates_equals_single_runs():
     for i, p in enumerate(plist):
         one = fn(p, st0)
         bi = jax.tree.map(lambda x: x[i], batched)
-        np.testing.assert_array_equal(np.asarray(bi.active), np.asarray(one.active))
-        np.testing.assert_allclose(np.asarray(bi.integ.q), np.asarray(one.integ.q), rtol=0, atol=1e-10)
+        np.testing.assert_array_equal(np.asarray(bi.particles.active), np.asarray(one.particles.active))
+        np.testing.assert_allclose(np.asarray(bi.particles.integ.q), np.asarray(one.particles.integ.q), rtol=0, atol=1e-10)
         np.testing.assert_allclose(np.asarray(bi.sensors.acc), np.asarray(one.sensors.acc), rtol=1e-10, atol=1e-10)
         counts.append(int(one.inlet.inserted))
         assert int(one.checks.fail_code) == 0
@@ -173,7 +173,7 @@ def test_vmap_over_angles_and_rates_equals_single_runs():
     assert float(jnp.abs(batched.sensors.acc[:, :, 0]).sum()) > 0
     # the batched runner (one rebuild/insert decision per batch) agrees too
     rb = runner.batched_rollout(scene, pb, sb, n_steps)
-    np.testing.assert_allclose(np.asarray(rb.integ.q), np.asarray(batched.integ.q), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(rb.particles.integ.q), np.asarray(batched.particles.integ.q), rtol=0, atol=1e-10)
 
 
 def test_silo_too_small_and_stop_time():
@@ -201,7 +201,7 @@ def test_resume_mid_fill_equals_uninterrupted(tmp_path):
     rest = presets.silo_fill(45.0, 60.0, t_end=0.16, **kw).run(out=tmp_path / "a.h5", checkpoint=ck,
                                                               resume=True, progress=False, log=None)
     assert int(rest.state.inlet.inserted) == int(full.state.inlet.inserted) > 0
-    np.testing.assert_array_equal(np.asarray(rest.state.integ.q), np.asarray(full.state.integ.q))
+    np.testing.assert_array_equal(np.asarray(rest.state.particles.integ.q), np.asarray(full.state.particles.integ.q))
     np.testing.assert_array_equal(np.asarray(rest.state.inlet.key), np.asarray(full.state.inlet.key))
     from silojax.io import read_results
 
@@ -217,7 +217,8 @@ def test_bed_height_ignores_a_lone_bouncer():
     _, _, st = build(pos, 0.003)
     assert float(sensors.bed_height(st)) == pytest.approx(0.006, rel=1e-12)
     assert float(sensors.bed_height(st, below=0.002)) == 0.0
-    moving = st.replace(integ=st.integ.replace(u=st.integ.u.at[:5, 1].set(-1.0)))
+    p = st.particles
+    moving = st.replace(particles=p.replace(integ=p.integ.replace(u=p.integ.u.at[:5, 1].set(-1.0))))
     assert float(sensors.bed_height(moving)) == pytest.approx(0.006)  # 5 at rest + the lone one
 
 

@@ -72,10 +72,10 @@ def test_momentum_conserved_isolated_cluster():
     radius = rng.uniform(0.004, 0.006, 25)
     scene, params, st = build(pos, radius, velocity=vel, omega=om, pp=law, dt=1e-6, max_overlap=1.0,
                               allow_overlap=True)
-    p0 = np.sum(np.asarray(st.mass)[:, None] * np.asarray(st.velocity), 0)
+    p0 = np.sum(np.asarray(st.particles.mass)[:, None] * np.asarray(st.velocity), 0)
     end = runner.rollout(scene, params, st, 3000)
-    p1 = np.sum(np.asarray(end.mass)[:, None] * np.asarray(end.velocity), 0)
-    scale = np.sum(np.asarray(st.mass) * np.linalg.norm(np.asarray(st.velocity), axis=1))
+    p1 = np.sum(np.asarray(end.particles.mass)[:, None] * np.asarray(end.velocity), 0)
+    scale = np.sum(np.asarray(st.particles.mass) * np.linalg.norm(np.asarray(st.velocity), axis=1))
     assert np.max(np.abs(p1 - p0)) < 1e-12 * scale
     assert float(jnp.max(jnp.abs(end.velocity - st.velocity))) > 1e-3  # contacts did act
 
@@ -172,7 +172,7 @@ def test_thesis_damping_runs_stably_with_implicit_dashpot():
     assert float(end.checks.cg_residual) < 1e-6
     # the bed rests on the floor: its weight is carried by the walls
     scene2, params2, st2 = scene, params, end
-    W = float(jnp.sum(st2.mass)) * 9.81
+    W = float(jnp.sum(st2.particles.mass)) * 9.81
     fy = float(jnp.sum(runner.rollout(scene2, params2, sensors.cleared(st2), 200).sensors.acc[:, 3])) / 200
     assert -fy == pytest.approx(W, rel=0.02)
 

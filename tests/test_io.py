@@ -85,7 +85,7 @@ def test_resume_equals_uninterrupted(tmp_path, small_bin):
                checkpoint=ck, chunk_steps=1, progress=False)
     resumed = runner.run(scene, params, st, 0.03, sample_every=0.005, out=tmp_path / "part.h5",
                          checkpoint=ck, resume=True, chunk_steps=1, progress=False)
-    for a, b in zip(np.asarray(full.state.integ.q), np.asarray(resumed.state.integ.q)):
+    for a, b in zip(np.asarray(full.state.particles.integ.q), np.asarray(resumed.state.particles.integ.q)):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(np.asarray(full.state.contacts.hist_pp), np.asarray(resumed.state.contacts.hist_pp))
     fa, fb = io.read_results(tmp_path / "full.h5"), io.read_results(tmp_path / "part.h5")
@@ -95,10 +95,11 @@ def test_resume_equals_uninterrupted(tmp_path, small_bin):
 
 
 def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bin):
-    """The in-run checks', the wall sensors' and the contacts' fields were State's own before
-    ``State.checks``, ``State.sensors`` and ``State.contacts``: a checkpoint with the old keys
-    (``.fail_code``, ``.sensor_acc``, ``.nbr_idx``, ``.hist_pp``, the jax-md list under
-    ``.nbrs.``) loads into the new structure with its values."""
+    """The in-run checks', the wall sensors', the contacts' and the particles' fields were
+    State's own before ``State.checks``, ``State.sensors``, ``State.contacts`` and
+    ``State.particles``: a checkpoint with the old keys (``.fail_code``, ``.sensor_acc``,
+    ``.nbr_idx``, ``.hist_pp``, the jax-md list under ``.nbrs.``, ``.radius``, the
+    integrator's levels under ``.integ.``) loads into the new structure with its values."""
     scene, params, st = small_bin
     end = runner.run(scene, params, st, 0.005, sample_every=0.005, progress=False).state
     # springs, a build count and list positions unlike the template's, so that each must come from the file
@@ -111,7 +112,7 @@ def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bi
     was = {".sensors.acc": ".sensor_acc", ".sensors.steps": ".sensor_steps", ".contacts.idx": ".nbr_idx"}
 
     def old_key(k):
-        for sub in (".checks.", ".contacts."):
+        for sub in (".checks.", ".contacts.", ".particles."):
             if k.startswith(sub):
                 return was.get(k, "." + k[len(sub):])
         return was.get(k, k)
@@ -119,6 +120,7 @@ def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bi
     old = {old_key(k): v for k, v in leaves.items()}
     assert ".fail_step" in old and ".sensor_acc" in old and ".checks.fail_step" not in old
     assert ".nbr_idx" in old and ".hist_pp" in old and ".nbrs.idx" in old and ".contacts.nbrs.idx" not in old
+    assert ".radius" in old and ".park" in old and ".integ.q" in old and ".particles.integ.q" not in old
     io.save_checkpoint(tmp_path / "old.npz", old, runner.checkpoint_meta(scene, end, 1))
     back, _ = runner.load_checkpoint(tmp_path / "old.npz", st)
     assert int(back.checks.fail_step) == int(end.checks.fail_step) == 0 and int(back.step) == int(end.step) > 0
@@ -128,6 +130,9 @@ def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bi
     assert int(back.sensors.steps) == int(end.sensors.steps) > 0 and np.abs(np.asarray(end.sensors.acc)).sum() > 0
     for a, b in zip(jax.tree.leaves(back.contacts), jax.tree.leaves(end.contacts)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves(back.particles), jax.tree.leaves(end.particles)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.array_equal(np.asarray(back.particles.integ.q), np.asarray(st.particles.integ.q))
     assert int(back.contacts.n_rebuilds) == int(st.contacts.n_rebuilds) + 7
     assert not np.array_equal(np.asarray(back.contacts.nbrs.reference_position),
                               np.asarray(st.contacts.nbrs.reference_position))
@@ -187,10 +192,10 @@ def test_unstable_run_stops_with_diagnosis(tmp_path):
     e = ei.value
     assert e.step >= 1 and e.particle in (0, 1)
     assert "step" in str(e) and "particle" in str(e) and e.check in str(e)
-    assert bool(jnp.all(jnp.isfinite(e.state.integ.q)))
+    assert bool(jnp.all(jnp.isfinite(e.state.particles.integ.q)))
     assert int(e.state.step) == e.step - 1
     restored, _ = runner.load_checkpoint(ck, st)
-    np.testing.assert_array_equal(np.asarray(restored.integ.q), np.asarray(e.state.integ.q))
+    np.testing.assert_array_equal(np.asarray(restored.particles.integ.q), np.asarray(e.state.particles.integ.q))
 
 
 def test_blow_up_with_cell_list_is_reported_not_reallocated(tmp_path):
@@ -211,10 +216,10 @@ def test_resume_refuses_another_scene(tmp_path, small_bin):
 
 def test_float32_cell_list_rebuilds_and_keeps_time(small_bin):
     scene, params, st = scenes.vertical_bin(60, width=0.05, neighbor="cell-list", dtype="float32", skin=2e-4)
-    assert st.integ.q.dtype == jnp.float32
+    assert st.particles.integ.q.dtype == jnp.float32
     end = runner.rollout(scene, params, st, 3000)
     assert int(end.contacts.n_rebuilds) > 0 and int(end.checks.fail_code) == 0
-    assert end.integ.q.dtype == jnp.float32
+    assert end.particles.integ.q.dtype == jnp.float32
     assert float(end.time) == pytest.approx(3000 * scene.dt, rel=1e-6)
 
 

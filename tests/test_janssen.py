@@ -49,7 +49,7 @@ def settled_bin():
 def test_bed_at_rest_and_walls_carry_its_weight(settled_bin):
     scene, params, res, H = settled_bin
     ke = res.samples["energy/kinetic_translational"]
-    weight = float(np.sum(np.asarray(res.state.mass))) * G
+    weight = float(np.sum(np.asarray(res.state.particles.mass))) * G
     # at rest: kinetic energy ≪ weight × bed height. After the floor is lowered the bed slides
     # down in slips; the last one can come late: measured 8.3e-7, 8.6e-6 (a slip, about
     # 1 cm/s rms) and 1.1e-8 J in the three samples of the final 0.15 s, 2.1e-8 of W h at the
@@ -66,8 +66,8 @@ def test_bed_at_rest_and_walls_carry_its_weight(settled_bin):
 def test_janssen_profile(settled_bin):
     scene, params, res, H = settled_bin
     st = res.state
-    top = np.sort(np.asarray(st.position)[:, 1] + np.asarray(st.radius))[-5:].mean()
-    rho_b = float(np.sum(np.asarray(st.mass))) / (W * (top - float(params.wall_a[1, 1])) * scene.thickness)
+    top = np.sort(np.asarray(st.position)[:, 1] + np.asarray(st.particles.radius))[-5:].mean()
+    rho_b = float(np.sum(np.asarray(st.particles.mass))) / (W * (top - float(params.wall_a[1, 1])) * scene.thickness)
     fn, ft = res.samples["walls/normal_force"][-1], res.samples["walls/tangential_force"][-1]
     left, right = slice(0, NB), slice(NB + 1, 2 * NB + 1)
     mu_m = (abs(ft[left].sum()) + abs(ft[right].sum())) / (fn[left].sum() + fn[right].sum())

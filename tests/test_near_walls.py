@@ -26,8 +26,8 @@ def bed():
 
 def test_the_list_holds_every_particle_that_can_reach_a_wall(bed):
     scene, params, st = bed
-    rows, count = neighbors.near_walls(st.position, st.radius, st.active, params.wall_a, params.wall_b, scene.skin,
-                                       st.contacts.near.shape[0])
+    rows, count = neighbors.near_walls(st.position, st.particles.radius, st.particles.active, params.wall_a, params.wall_b,
+                                       scene.skin, st.contacts.near.shape[0])
     rows, count = np.asarray(rows), int(count)
     n = scene.n
     delta, touch = (np.asarray(v) for v in engine.wall_contacts(scene, params, st))
@@ -39,7 +39,7 @@ def test_the_list_holds_every_particle_that_can_reach_a_wall(bed):
     # the rows are the particles within R + skin of a wall
     d = np.asarray(engine.geometry.wall_distance(np.asarray(st.position), np.asarray(params.wall_a),
                                                  np.asarray(params.wall_b))).min(1)
-    want = np.flatnonzero(np.asarray(st.active) & (d < np.asarray(st.radius) + scene.skin))
+    want = np.flatnonzero(np.asarray(st.particles.active) & (d < np.asarray(st.particles.radius) + scene.skin))
     np.testing.assert_array_equal(rows[:count], want)
 
 
@@ -52,8 +52,9 @@ def test_a_run_with_the_list_equals_one_over_every_particle(bed, integrator):
         import dataclasses
 
         scene = dataclasses.replace(scene, integrator=integrator)
-        st = st.replace(integ=engine._first_force(scene, params, st))
-    st = st.replace(integ=st.integ.replace(u=st.integ.u.at[:, 0].add(0.05)))  # sliding along the floor too
+        st = st.replace(particles=st.particles.replace(integ=engine._first_force(scene, params, st)))
+    p = st.particles
+    st = st.replace(particles=p.replace(integ=p.integ.replace(u=p.integ.u.at[:, 0].add(0.05))))  # sliding along the floor too
     a = runner.rollout(scene, params, st, 1000)
     b = runner.rollout(scene, params, dense(st), 1000)
     assert int(a.contacts.n_rebuilds) > int(st.contacts.n_rebuilds)  # the list was remade on the way
@@ -63,7 +64,7 @@ def test_a_run_with_the_list_equals_one_over_every_particle(bed, integrator):
     # the dense sums fuse a multiply-add that a scatter-add does not; the sliding contacts grow
     # that to 1e-9 rad/s in ω by 1,000 steps, with the positions 2e-15 m apart)
     tol = 1e-10 if integrator == "velocity-verlet" else 1e-8
-    np.testing.assert_allclose(np.asarray(a.integ.u), np.asarray(b.integ.u), rtol=0, atol=tol)
+    np.testing.assert_allclose(np.asarray(a.particles.integ.u), np.asarray(b.particles.integ.u), rtol=0, atol=tol)
     np.testing.assert_allclose(np.asarray(a.contacts.hist_pw), np.asarray(b.contacts.hist_pw), rtol=0, atol=1e-14)
     acc_a, acc_b = np.asarray(a.sensors.acc), np.asarray(b.sensors.acc)
     assert np.abs(acc_b).max() > 0

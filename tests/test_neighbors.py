@@ -33,7 +33,7 @@ def test_overflow_and_history_match_all_pairs():
     # Slot order differs between the tables, so sums round differently; stick–slip switches
     # amplify that in the angles (7e-8 rad with ample capacity and few rebuilds, measured).
     # A spring lost at a rebuild would show as ~1e-2 rad.
-    q_got, q_ref = np.asarray(got.state.integ.q), np.asarray(ref.state.integ.q)
+    q_got, q_ref = np.asarray(got.state.particles.integ.q), np.asarray(ref.state.particles.integ.q)
     np.testing.assert_allclose(q_got[:, :2], q_ref[:, :2], rtol=0, atol=1e-9)
     np.testing.assert_allclose(q_got[:, 2], q_ref[:, 2], rtol=0, atol=1e-6)
     np.testing.assert_allclose(got.samples["walls/normal_force"], ref.samples["walls/normal_force"],

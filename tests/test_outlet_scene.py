@@ -133,5 +133,5 @@ def test_settle_zero_starts_from_the_listed_particles(tmp_path):
     st = s.make_bed(progress=False, log=None)
     np.testing.assert_array_equal(np.asarray(st.position), np.asarray(s.state.position))
     y = np.asarray(st.position)[:, 1]
-    np.testing.assert_array_equal(np.asarray(st.layer), np.floor(y / 0.05).astype(int) % 2)
+    np.testing.assert_array_equal(np.asarray(st.particles.layer), np.floor(y / 0.05).astype(int) % 2)
     assert not (tmp_path / "beds").exists()  # nothing settled, nothing cached

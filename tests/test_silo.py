@@ -124,7 +124,7 @@ def test_static_bed_in_silo_walls_carry_the_weight(tmp_path):
     s = load_scene(p)
     assert s.scene.n_walls == 5 and s.scene.wall_bins == (10, 10, 10, 10, 10)
     res = s.run(progress=False)
-    weight = float(np.sum(np.asarray(res.state.mass))) * 9.81
+    weight = float(np.sum(np.asarray(res.state.particles.mass))) * 9.81
     fy = res.samples["walls/force"][-1][:, 1].sum()
     assert -fy == pytest.approx(weight, rel=1e-2)
     P = res.samples["walls/pressure"][-1]

@@ -43,7 +43,8 @@ def test_steps_equal_step_looped_through_a_fill(fill):
         _leaves_equal(steps(params, st, n), looped(params, st, n))
     a, b = steps(params, st, 2500), looped(params, st, 2500)
     _leaves_equal(a, b)
-    assert int(a.contacts.n_rebuilds) > int(st.contacts.n_rebuilds) + 5 and int(a.active.sum()) > int(st.active.sum()) + 3
+    assert int(a.contacts.n_rebuilds) > int(st.contacts.n_rebuilds) + 5
+    assert int(a.particles.active.sum()) > int(st.particles.active.sum()) + 3
 
 
 def test_steps_equal_step_looped_through_a_discharge(tmp_path):
@@ -70,8 +71,9 @@ def test_batched_steps_equal_batched_step_looped_with_held_and_failing_members(f
     # same; member 1 is held at its state before the failing advance, which may be after that
     # step's rebuild (batched_steps' docstring), so its contacts are left out
     mid = steps(pb, sb, 2000, jnp.asarray([False, False]))
-    i = int(np.flatnonzero(np.asarray(mid.active[1]))[0])
-    mid = mid.replace(integ=mid.integ.replace(u=mid.integ.u.at[1, i, 0].set(50.0)))
+    i = int(np.flatnonzero(np.asarray(mid.particles.active[1]))[0])
+    p = mid.particles
+    mid = mid.replace(particles=p.replace(integ=p.integ.replace(u=p.integ.u.at[1, i, 0].set(50.0))))
     h = jnp.asarray([False, False])
     a, c = steps(pb, mid, 1500, h), looped(pb, mid, 1500, h)
     assert int(a.checks.fail_code[1]) != 0 and int(a.checks.fail_code[0]) == 0

@@ -115,7 +115,9 @@ def test_a_failing_case_is_held_and_the_others_go_on(tmp_path):
     setups, values = sw.scene_file_cases(path)
     st = setups[1].state
     top = int(np.argmax(np.asarray(st.position[:, 1])))
-    setups[1] = dataclasses.replace(setups[1], state=st.replace(integ=st.integ.replace(u=st.integ.u.at[top, 1].set(10.0))))
+    p = st.particles
+    setups[1] = dataclasses.replace(setups[1], state=st.replace(particles=p.replace(
+        integ=p.integ.replace(u=p.integ.u.at[top, 1].set(10.0)))))
     res = sw.run(sw.batch(setups, values), tmp_path / "sweep", progress=False, log=None, guard=False)
     good, failed = res.cases
     assert good.status == "done" and failed.status == "failed"

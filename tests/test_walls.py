@@ -30,8 +30,8 @@ def wall_forces(walls, centres, wall_on=None):
     dyn = engine.DEMDynamics(scene, params, st)
 
     def one(c):
-        q = st.integ.q.at[0, :2].set(c)
-        f, _, aux = dyn.force(q, st.integ.u, (st.contacts.hist_pp, st.contacts.hist_pw))
+        q = st.particles.integ.q.at[0, :2].set(c)
+        f, _, aux = dyn.force(q, st.particles.integ.u, (st.contacts.hist_pp, st.contacts.hist_pw))
         return f[0, :2], aux.wall["touch"][0]
 
     f, touch = jax.vmap(one)(jnp.asarray(centres))
@@ -259,9 +259,9 @@ def test_a_wall_without_sensor_bins_adds_to_no_other_walls_bins():
     law = materials.make_law(KN, model="frictionless")
     for bins, want in (((2, 0, 2), np.zeros(4)), ((2, 1, 2), None)):
         scene, params, st = build([(0.0, R - delta)], R, walls=walls, bins=bins, pw=law, allow_overlap=True)
-        _, _, aux = engine.DEMDynamics(scene, params, st).force(st.integ.q, st.integ.u,
+        _, _, aux = engine.DEMDynamics(scene, params, st).force(st.particles.integ.q, st.particles.integ.u,
                                                                 (st.contacts.hist_pp, st.contacts.hist_pw))
-        acc = np.asarray(engine.wall_sums(scene, aux, st.integ.u, False))
+        acc = np.asarray(engine.wall_sums(scene, aux, st.particles.integ.u, False))
         assert acc.shape == (sum(bins), 4)
         if want is None:  # the floor's one bin: F_n = k_n δ, and on the floor F_y = -k_n δ
             np.testing.assert_allclose(acc[2], [KN * delta, 0.0, 0.0, -KN * delta], rtol=1e-9, atol=1e-12)

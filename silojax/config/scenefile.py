@@ -572,7 +572,7 @@ def _discharge_setup(cfg: dict, scene, params, state, gate: int, rep: dict):
     closed = params.replace(wall_on=jnp.ones(scene.n_walls, bool))
     params = params.replace(wall_on=jnp.arange(scene.n_walls) != gate)
     op = params.outlet
-    cfg["discharge"] = discharge.record(oc["mode"], op.y_cut, op.lower, op.upper, np.sum(np.asarray(state.active)),
+    cfg["discharge"] = discharge.record(oc["mode"], op.y_cut, op.lower, op.upper, np.sum(np.asarray(state.particles.active)),
                                         oc["arch_window"])
     # everything that shapes the settled bed, and nothing that does not (the mode, t_end)
     bed_config = {k: v for k, v in cfg.items() if k not in ("outlet", "discharge", "scene", "output")}

@@ -3,8 +3,8 @@
 From the records up:
 
 - ``model``: ``Scene`` (static choices: sizes, integrator, neighbour strategy; compiled
-  in), ``Params`` (traced numbers: contact laws, gravity, walls) and ``State`` (the
-  particles and everything a step carries forward);
+  in), ``Params`` (traced numbers: contact laws, gravity, walls) and ``State`` (its
+  ``Particles`` and everything else a step carries forward);
 - ``materials`` (``ContactLaw``: k, η from a restitution, μ), ``contact`` (pair and wall
   force laws), ``neighbors`` (jax-md's neighbour lists, the tangential springs' remap),
   ``integrate`` (velocity Verlet, the implicit dashpot's CG solve), ``drag`` (air drag from

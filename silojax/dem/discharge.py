@@ -15,7 +15,7 @@ steps an *outlet block* runs:
   surface from rest. ``in silo + waiting = initial`` at every step; ``waiting`` is almost
   always 0 (the band is far above the bed).
 
-  A re-entered particle takes the colour ``REENTERED`` (``State.layer``), not its old band's:
+  A re-entered particle takes the colour ``REENTERED`` (``State.particles.layer``), not its old band's:
   recirculated material sits on top of the bands, and a third colour keeps the bands'
   interfaces readable and shows where the recirculated grains go.
 
@@ -33,7 +33,7 @@ from silojax.core.pytree import pytree_dataclass, to_device
 from silojax.dem import inlet
 
 MODES = ("varied", "constant")
-REENTERED = -1  # State.layer of a particle that came back in at the top
+REENTERED = -1  # State.particles.layer of a particle that came back in at the top
 
 
 @pytree_dataclass
@@ -94,18 +94,18 @@ def due(scene: object, st: object) -> jax.Array:
 def block(scene: object, params: object, st: object) -> object:
     """One outlet block: remove what has fallen out, then (constant mode) put particles back."""
     op, os_ = params.outlet, st.outlet
-    q = st.integ.q
-    out = st.active & (q[:, 1] < op.y_cut)
-    vol = inlet.particle_volume(scene, st.radius)
+    q = st.particles.integ.q
+    out = st.particles.active & (q[:, 1] < op.y_cut)
+    vol = inlet.particle_volume(scene, st.particles.radius)
     n_out = jnp.sum(out.astype(jnp.int32))
-    park = jnp.concatenate([st.park, q[:, 2:]], 1)
-    integ = st.integ.replace(q=jnp.where(out[:, None], park, q),
-                             u=jnp.where(out[:, None], 0.0, st.integ.u))
-    active = st.active & ~out
+    park = jnp.concatenate([st.particles.park, q[:, 2:]], 1)
+    integ = st.particles.integ.replace(q=jnp.where(out[:, None], park, q),
+                                       u=jnp.where(out[:, None], 0.0, st.particles.integ.u))
+    active = st.particles.active & ~out
     waiting = os_.waiting | (out & op.reenter)
     key, sub = jax.random.split(os_.key)
-    draws = jax.random.uniform(sub, (scene.outlet_tries, 2), dtype=st.radius.dtype)
-    R, layer = st.radius, st.layer
+    draws = jax.random.uniform(sub, (scene.outlet_tries, 2), dtype=st.particles.radius.dtype)
+    R, layer = st.particles.radius, st.particles.layer
 
     def attempt(j: jax.Array, c: tuple) -> tuple:
         integ, active, waiting, layer, back, failed = c
@@ -113,7 +113,7 @@ def block(scene: object, params: object, st: object) -> object:
         want = waiting[k]
         cand = inlet.band_point(op.lower, op.upper, R[k], draws[j])
         ok = want & inlet.is_free(params, integ.q[:, :2], active, R, cand, R[k])
-        integ = inlet.place(scene, st.mass, params.gravity, integ, k, cand, op.velocity, ok)
+        integ = inlet.place(scene, st.particles.mass, params.gravity, integ, k, cand, op.velocity, ok)
         return (integ, active.at[k].set(active[k] | ok), waiting.at[k].set(waiting[k] & ~ok),
                 layer.at[k].set(jnp.where(ok, REENTERED, layer[k])), back + ok, failed + (want & ~ok))
 
@@ -122,7 +122,7 @@ def block(scene: object, params: object, st: object) -> object:
         jnp.any(waiting), lambda c: jax.lax.fori_loop(0, scene.outlet_tries, attempt, c), lambda c: c, c0)
     new = OutletState(
         removed=(os_.removed + n_out).astype(jnp.int32),
-        removed_mass=os_.removed_mass + jnp.sum(jnp.where(out, st.mass, 0.0)),
+        removed_mass=os_.removed_mass + jnp.sum(jnp.where(out, st.particles.mass, 0.0)),
         removed_volume=os_.removed_volume + jnp.sum(jnp.where(out, vol, 0.0)),
         reentered=back.astype(jnp.int32), waiting=waiting,
         last_exit=jnp.where(n_out > 0, st.time, os_.last_exit), key=key,
@@ -131,6 +131,7 @@ def block(scene: object, params: object, st: object) -> object:
     # stale slots pointing at it see it far away): its reference position moves with it, so
     # a removal does not force a rebuild. A re-entered disc keeps the parking spot as its
     # reference, so its jump into the band does.
-    ref = jnp.where(out[:, None], st.park, st.contacts.ref_pos)
+    ref = jnp.where(out[:, None], st.particles.park, st.contacts.ref_pos)
     contacts = st.contacts.replace(ref_pos=ref, hist_pw=jnp.where(out[:, None], 0.0, st.contacts.hist_pw))
-    return st.replace(integ=integ, active=active, layer=layer, outlet=new, contacts=contacts)
+    return st.replace(particles=st.particles.replace(integ=integ, active=active, layer=layer), outlet=new,
+                      contacts=contacts)

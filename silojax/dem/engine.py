@@ -33,7 +33,7 @@ from silojax.dem.discharge import OutletParams
 from silojax.dem.drag import AirField
 from silojax.dem.inlet import InletParams
 from silojax.dem.materials import ContactLaw
-from silojax.dem.model import Checks, Contacts, Params, Scene, Sensors, State, disc_mass, layout, real_dtype
+from silojax.dem.model import Checks, Contacts, Params, Particles, Scene, Sensors, State, disc_mass, layout, real_dtype
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
 # Largest initial overlap δ/min(R_i, R_j) (pairs) or δ/R_i (walls) ``init_state`` accepts.
@@ -98,8 +98,8 @@ def _pair_overlap(st: State, x, y, xj, yj, Rj):
     no mask of the partner is needed.
     """
     nx, ny, dist = contact.frame_xy(x[None, :] - xj, y[None, :] - yj)
-    delta = st.radius[None, :] + Rj - dist
-    return nx, ny, dist, delta, st.active[None, :] & (delta > 0)
+    delta = st.particles.radius[None, :] + Rj - dist
+    return nx, ny, dist, delta, st.particles.active[None, :] & (delta > 0)
 
 
 def wall_joints(a: ArrayLike, b: ArrayLike, tol: float = 1e-9) -> tuple:
@@ -178,7 +178,7 @@ def wall_contacts(scene: Scene, params: Params, st: State) -> tuple[jax.Array, j
     """Overlap δ (m) and contact mask of every particle–wall pair, [N, W] each, as the force
     counts them (a disc at a joint once)."""
     x = st.position
-    *_, delta, touch = _wall_overlap(params, st.radius, st.active, x[:, 0:1], x[:, 1:2], scene.wall_joints)
+    *_, delta, touch = _wall_overlap(params, st.particles.radius, st.particles.active, x[:, 0:1], x[:, 1:2], scene.wall_joints)
     return delta, touch
 
 
@@ -191,7 +191,7 @@ def _pair_kinematics(params: Params, st: State, q, u):
     slots badly vectorised; over [K, N] each is a loop over N. Measured at 7,500 discs, a
     sum over the slots of a product: 60-73 µs against 127-130 µs."""
     x, y, vx, vy, w = q[:, 0], q[:, 1], u[:, 0], u[:, 1], u[:, 2]
-    R, m = st.radius, st.mass
+    R, m = st.particles.radius, st.particles.mass
     xj, yj, vxj, vyj, wj, Rj, mj = _gather(
         st, ((x, _FAR), (y, _FAR), (vx, 0.0), (vy, 0.0), (w, 0.0), (R, 0.0), (m, 1.0)))
     nx, ny, dist, delta, touch = _pair_overlap(st, x, y, xj, yj, Rj)
@@ -214,9 +214,9 @@ def pair_contacts(scene: Scene, params: Params, st: State, capacity: int) -> dic
     F_t from the tangential law and the contact's spring (``_apply_law``, the force's own
     code). A pair sits in both discs' slot lists; the row of i < j is kept.
     """
-    nx, ny, delta, touch, vn, vt, eta = _pair_kinematics(params, st, st.integ.q, st.integ.u)
+    nx, ny, delta, touch, vn, vt, eta = _pair_kinematics(params, st, st.particles.integ.q, st.particles.integ.u)
     _, _, fn, ft, _, _ = _apply_law(scene, params.pp, delta, vn, vt, eta, st.contacts.hist_pp.T, touch, nx, ny,
-                                    st.radius, False, axis=0)
+                                    st.particles.radius, False, axis=0)
     fn, ft, touch = fn.T, ft.T, touch.T  # [N, K], as the table
     n, k = st.contacts.idx.shape
     once = touch & (st.contacts.idx > jnp.arange(n, dtype=st.contacts.idx.dtype)[:, None])
@@ -239,7 +239,7 @@ def pair_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Arr
     work is slot-major (``_pair_kinematics``); the springs go in and out as stored."""
     nx, ny, delta, touch, vn, vt, eta = _pair_kinematics(params, st, q, u)
     F, tau, fn, ft, xi, ratio = _apply_law(scene, params.pp, delta, vn, vt, eta, hist_pp.T, touch,
-                                           nx, ny, st.radius, implicit, axis=0)
+                                           nx, ny, st.particles.radius, implicit, axis=0)
     # (each pair sits in both discs' lists, so δ/R_i over i's slots covers δ/min(R_i, R_j))
     damp = (nx, ny, jnp.where(touch, eta, 0.0))
     return F, tau, xi.T, ratio, damp
@@ -263,7 +263,7 @@ def wall_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Arr
     of unit radius and mass (no contact, and no 0/0 for the gradient to meet). The wall
     terms (``wall``) stay on the rows, with ``rows`` saying which (None: all N)."""
     rows = st.contacts.near
-    R, m, act, hist = st.radius, st.mass, st.active, hist_pw
+    R, m, act, hist = st.particles.radius, st.particles.mass, st.particles.active, hist_pw
     if rows is not None:
         q, u = _take_rows(q, rows, _FAR), _take_rows(u, rows, 0.0)
         R, m, act, hist = (_take_rows(R, rows, 1.0), _take_rows(m, rows, 1.0), _take_rows(act, rows, False),
@@ -284,7 +284,7 @@ def wall_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Arr
     wall = dict(nx=nx, ny=ny, s=s, fn=fn, ft_along=ft_along, ft=ft,
                 eta=jnp.where(touch, eta, 0.0), touch=touch, rows=rows)
     if rows is not None:  # back to the particles' rows (empty rows are dropped)
-        n = st.radius.shape[0]
+        n = st.particles.radius.shape[0]
         F = jnp.zeros((n, 2), F.dtype).at[rows].set(F, mode="drop")
         tau = jnp.zeros((n,), tau.dtype).at[rows].set(tau, mode="drop")
         ratio = jnp.zeros((n,), ratio.dtype).at[rows].set(ratio, mode="drop")
@@ -314,8 +314,8 @@ class DEMDynamics:
     def __init__(self, scene: Scene, params: Params, st: State):
         self.scene, self.params, self.st = scene, params, st
         self.implicit = integrate.implicit_damping(scene.integrator)
-        act = st.active
-        m3 = jnp.stack([st.mass, st.mass, st.inertia], axis=1)
+        act = st.particles.active
+        m3 = jnp.stack([st.particles.mass, st.particles.mass, st.particles.inertia], axis=1)
         self.mass = jnp.where(act[:, None], m3, 1.0)
         self.inv_mass = jnp.where(act[:, None], 1.0 / self.mass, 0.0)
 
@@ -333,10 +333,10 @@ class DEMDynamics:
         if scene.n_walls:
             Fw, tw, hist_pw, rw, wall = wall_terms(scene, params, st, q, u, hist_pw, self.implicit)
             F, tau, ratio = F + Fw, tau + tw, jnp.maximum(ratio, rw)
-        F = F + st.mass[:, None] * params.gravity[None, :]
+        F = F + st.particles.mass[:, None] * params.gravity[None, :]
         if scene.air:
-            F = F + drag.drag(params.air, q[:, :2], u[:, :2], st.radius, scene.thickness)
-        f = jnp.concatenate([F, tau[:, None]], axis=1) * st.active[:, None]
+            F = F + drag.drag(params.air, q[:, :2], u[:, :2], st.particles.radius, scene.thickness)
+        f = jnp.concatenate([F, tau[:, None]], axis=1) * st.particles.active[:, None]
         return f, (hist_pp, hist_pw), ForceAux(damp, wall, ratio)
 
     # --- implicit normal dashpot: (M + Δt C) u = rhs, C = Σ η n nᵀ over contacts -------
@@ -377,7 +377,7 @@ class DEMDynamics:
     def solve(self, aux: ForceAux, rhs: jax.Array, dt: float) -> tuple[jax.Array, ForceAux]:
         """(u, aux): the implicit dashpot's velocity from (M + Δt C) u = rhs by Jacobi-
         preconditioned CG, and ``aux`` with the solve's relative residual."""
-        act = self.st.active[:, None]
+        act = self.st.particles.active[:, None]
         b = jnp.where(act, rhs[:, :2], 0.0)
         m = self.mass[:, 0:1]
         A = lambda v: m * v + dt * self._damping_apply(aux, v)  # noqa: E731
@@ -445,9 +445,9 @@ def wall_sums(scene: Scene, aux: ForceAux, u_new: jax.Array, implicit: bool) -> 
 
 # --------------------------------------------------------------------------- step
 def kinetic_energy_per_particle(st: State, u: jax.Array | None = None) -> jax.Array:
-    u = st.integ.u if u is None else u
-    ke = 0.5 * st.mass * jnp.sum(u[:, :2] ** 2, -1) + 0.5 * st.inertia * u[:, 2] ** 2
-    return jnp.where(st.active, ke, 0.0)
+    u = st.particles.integ.u if u is None else u
+    ke = 0.5 * st.particles.mass * jnp.sum(u[:, :2] ** 2, -1) + 0.5 * st.particles.inertia * u[:, 2] ** 2
+    return jnp.where(st.particles.active, ke, 0.0)
 
 
 class StepFunctions(NamedTuple):
@@ -491,35 +491,35 @@ def make_step(scene: Scene) -> StepFunctions:
         hist = neighbors.remap_history(c.idx, c.hist_pp, nbrs.idx, scene.n)
         c = c.replace(nbrs=nbrs, idx=nbrs.idx, hist_pp=hist, ref_pos=st.position, n_rebuilds=c.n_rebuilds + 1)
         if c.near is not None:
-            rows, count = neighbors.near_walls(st.position, st.radius, st.active, params.wall_a, params.wall_b,
-                                               scene.skin, c.near.shape[0])
+            rows, count = neighbors.near_walls(st.position, st.particles.radius, st.particles.active, params.wall_a,
+                                               params.wall_b, scene.skin, c.near.shape[0])
             c = c.replace(near=rows, near_count=jnp.maximum(c.near_count, count))
         return st.replace(contacts=c)
 
     def advance(params: Params, st: State) -> State:
         dyn = DEMDynamics(scene, params, st)
-        integ, (hp, hw), aux = integrate.step(scene.integrator, st.integ, dyn,
+        integ, (hp, hw), aux = integrate.step(scene.integrator, st.particles.integ, dyn,
                                               (st.contacts.hist_pp, st.contacts.hist_pw), scene.dt)
         # keep parked particles exactly where they are
-        q = jnp.where(st.active[:, None], integ.q, jnp.concatenate([st.park, integ.q[:, 2:]], 1))
-        u = jnp.where(st.active[:, None], integ.u, 0.0)
+        q = jnp.where(st.particles.active[:, None], integ.q, jnp.concatenate([st.particles.park, integ.q[:, 2:]], 1))
+        u = jnp.where(st.particles.active[:, None], integ.u, 0.0)
         integ = integ.replace(q=q, u=u)
         acc = st.sensors.acc
         if scene.n_walls:
             acc = acc + wall_sums(scene, aux, u, implicit)
         # in-run checks: record the first failure (the runner keeps the last good state)
         finite = jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(u), -1)
-        bad_nan = st.active & ~finite
-        ratio = jnp.where(st.active, aux.overlap_ratio, 0.0)
+        bad_nan = st.particles.active & ~finite
+        ratio = jnp.where(st.particles.active, aux.overlap_ratio, 0.0)
         bad_ov = ratio > scene.max_overlap
         ke = kinetic_energy_per_particle(st, u)
         bad_ke = jnp.sum(ke) > st.checks.ke_limit
         # Parked particles take no part in contacts only while active ones stay clear of
         # the parking area (to the right of the domain): leaving towards it is a failure.
-        bad_box = st.active & (q[:, 0] > jnp.min(st.park[:, 0]) - scene.cutoff)
+        bad_box = st.particles.active & (q[:, 0] > jnp.min(st.particles.park[:, 0]) - scene.cutoff)
         if cell:
             rel = q[:, :2] - origin
-            bad_box = bad_box | (st.active & jnp.any((rel < 0) | (rel > box_hi), -1))
+            bad_box = bad_box | (st.particles.active & jnp.any((rel < 0) | (rel > box_hi), -1))
         code = jnp.where(jnp.any(bad_nan), 1, jnp.where(jnp.any(bad_ov), 2,
                          jnp.where(bad_ke, 3, jnp.where(jnp.any(bad_box), 4, 0))))
         who = jnp.where(code == 1, jnp.argmax(bad_nan), jnp.where(code == 2, jnp.argmax(ratio),
@@ -529,7 +529,8 @@ def make_step(scene: Scene) -> StepFunctions:
         new_step = st.step + 1
         res = jnp.zeros((), q.dtype) if aux.cg_residual is None else aux.cg_residual
         return st.replace(
-            integ=integ, contacts=st.contacts.replace(hist_pp=hp, hist_pw=hw), sensors=Sensors(acc, st.sensors.steps + 1),
+            particles=st.particles.replace(integ=integ), contacts=st.contacts.replace(hist_pp=hp, hist_pw=hw),
+            sensors=Sensors(acc, st.sensors.steps + 1),
             # time from the step count: summing dt drifts in float32 (dt < 1 ulp past 64 s)
             time=(new_step * scene.dt).astype(st.time.dtype), step=new_step,
             checks=c.replace(
@@ -754,9 +755,9 @@ def init_state(
     step0 = j(0, np.int64 if f_ == np.float64 else np.int32)
     i0 = j(0, np.int32)
     st = State(
-        integ=integrate.IntegratorState(j(q), j(u), j(np.zeros_like(q)), j(q), j(u)),
-        radius=j(R), mass=j(mass), inertia=j(inertia), species=j(sp), layer=j(ly), active=j(act),
-        park=j(park),
+        particles=Particles(integ=integrate.IntegratorState(j(q), j(u), j(np.zeros_like(q)), j(q), j(u)),
+                            radius=j(R), mass=j(mass), inertia=j(inertia), species=j(sp), layer=j(ly),
+                            active=j(act), park=j(park)),
         contacts=Contacts(idx=idx, nbrs=nbrs, ref_pos=j(pos), hist_pp=j(np.zeros(idx.shape, f_)),
                           hist_pw=j(np.zeros((n, scene.n_walls), f_)), n_rebuilds=i0),
         sensors=Sensors(j(np.zeros((scene.n_bins, 4), f_)), i0),
@@ -767,7 +768,7 @@ def init_state(
         outlet=discharge.init_state(n, inlet_seed, dt_) if scene.has_outlet else None,
     )
     st = with_near_walls(scene, params, st)
-    return st.replace(integ=_first_force(scene, params, st))
+    return st.replace(particles=st.particles.replace(integ=_first_force(scene, params, st)))
 
 
 def with_near_walls(scene: Scene, params: Params, st: State) -> State:
@@ -780,7 +781,7 @@ def with_near_walls(scene: Scene, params: Params, st: State) -> State:
     c = st.contacts
     if scene.neighbor != "cell-list" or not scene.n_walls:
         return st
-    pos, R, act = (np.asarray(v) for v in (st.position, st.radius, st.active))
+    pos, R, act = (np.asarray(v) for v in (st.position, st.particles.radius, st.particles.active))
     a, b = np.asarray(params.wall_a), np.asarray(params.wall_b)
     mask = np.asarray(neighbors.near_wall_mask(pos, R, act, a, b, scene.skin))
     count = int(mask.sum())
@@ -807,8 +808,8 @@ def _first_force(scene: Scene, params: Params, st: State):
     the contact law's few hundred operations each compiled on their own (seconds per scene).
     It does not count as a step of tangential history: its springs are dropped."""
     dyn = DEMDynamics(scene, params, st)
-    c = st.contacts
-    integ, _, _ = integrate.init(scene.integrator, st.integ.q, st.integ.u, dyn, (c.hist_pp, c.hist_pw), scene.dt)
+    c, i = st.contacts, st.particles.integ
+    integ, _, _ = integrate.init(scene.integrator, i.q, i.u, dyn, (c.hist_pp, c.hist_pw), scene.dt)
     return integ
 
 
@@ -881,14 +882,14 @@ def energies(scene: Scene, params: Params, st: State) -> dict:
     Elastic = ½ k_n δ² per contact (pairs and walls) + ½ k_t ξ² of the tangential springs;
     gravitational = −Σ m g·x (zero at the origin).
     """
-    x, u = st.position, st.integ.u
-    act = st.active
-    ke_t = jnp.sum(jnp.where(act, 0.5 * st.mass * jnp.sum(u[:, :2] ** 2, -1), 0.0))
-    ke_r = jnp.sum(jnp.where(act, 0.5 * st.inertia * u[:, 2] ** 2, 0.0))
-    pe_g = -jnp.sum(jnp.where(act, st.mass * (x @ params.gravity), 0.0))
+    x, u = st.position, st.particles.integ.u
+    act = st.particles.active
+    ke_t = jnp.sum(jnp.where(act, 0.5 * st.particles.mass * jnp.sum(u[:, :2] ** 2, -1), 0.0))
+    ke_r = jnp.sum(jnp.where(act, 0.5 * st.particles.inertia * u[:, 2] ** 2, 0.0))
+    pe_g = -jnp.sum(jnp.where(act, st.particles.mass * (x @ params.gravity), 0.0))
     el = jnp.zeros((), x.dtype)
     if scene.n > 1 and st.contacts.idx.shape[1] > 0:
-        xj, yj, Rj = _gather(st, ((x[:, 0], _FAR), (x[:, 1], _FAR), (st.radius, 0.0)))
+        xj, yj, Rj = _gather(st, ((x[:, 0], _FAR), (x[:, 1], _FAR), (st.particles.radius, 0.0)))
         *_, delta, touch = _pair_overlap(st, x[:, 0], x[:, 1], xj, yj, Rj)
         e = 0.5 * params.pp.kn * delta**2 + 0.5 * params.pp.kt * st.contacts.hist_pp.T**2  # [K, N]
         el = el + 0.5 * jnp.sum(jnp.where(touch, e, 0.0))  # each pair sits in two slots

@@ -180,8 +180,8 @@ def insert(scene: object, params: object, st: object) -> object:
     open_ = (t >= ip.t_start) & (t < ip.t_stop) & (ins.next < ins.end)
     owed = ins.owed + jnp.where(open_, ip.rate * dtb, 0.0)
     key, sub = jax.random.split(ins.key)
-    draws = jax.random.uniform(sub, (scene.inlet_tries, 2), dtype=st.radius.dtype)
-    R = st.radius
+    draws = jax.random.uniform(sub, (scene.inlet_tries, 2), dtype=st.particles.radius.dtype)
+    R = st.particles.radius
     vol_all = particle_volume(scene, R)
     g = params.gravity
 
@@ -192,12 +192,12 @@ def insert(scene: object, params: object, st: object) -> object:
         want = (nxt < ins.end) & (owed >= vol_all[k])
         cand = band_point(ip.lower, ip.upper, r, draws[j])
         ok = want & is_free(params, integ.q[:, :2], active, R, cand, r)
-        integ = place(scene, st.mass, g, integ, k, cand, ip.velocity, ok)
+        integ = place(scene, st.particles.mass, g, integ, k, cand, ip.velocity, ok)
         active = active.at[k].set(active[k] | ok)
         v = jnp.where(ok, vol_all[k], 0.0)
         return (integ, active, owed - v, nxt + ok, count + ok, vol_in + v, failed + (want & ~ok))
 
-    c0 = (st.integ, st.active, owed, ins.next, ins.inserted, ins.inserted_volume, ins.failed_attempts)
+    c0 = (st.particles.integ, st.particles.active, owed, ins.next, ins.inserted, ins.inserted_volume, ins.failed_attempts)
     integ, active, owed, nxt, count, vol_in, failed = jax.lax.fori_loop(0, scene.inlet_tries, attempt, c0)
     # Throttle: never more than two particles behind (no catch-up bursts).
     cap = 2.0 * jnp.max(vol_all)
@@ -205,7 +205,7 @@ def insert(scene: object, params: object, st: object) -> object:
     owed = jnp.minimum(owed, cap)
     ins = InletState(nxt.astype(jnp.int32), owed, key, count.astype(jnp.int32), vol_in,
                      ins.refused_volume + refused, failed.astype(jnp.int32), ins.end)
-    return st.replace(integ=integ, active=active, inlet=ins)
+    return st.replace(particles=st.particles.replace(integ=integ, active=active), inlet=ins)
 
 
 def fall_time(height: float, v_down: float, g: float) -> float:

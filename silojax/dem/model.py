@@ -5,13 +5,13 @@
   strategy. Changing it recompiles; it selects code at trace time.
 - ``Params`` holds every number one may vmap over or differentiate: contact laws,
   gravity, wall end points.
-- ``State`` holds particles (fixed capacity with an ``active`` mask), the integrator
-  levels, per-slot tangential springs, neighbour table, sensor accumulators, counters
-  and the first failure seen by the in-run checks.
+- ``State`` holds sub-records: ``particles`` (``Particles``: the integrator levels and each
+  disc's own arrays, fixed capacity with an ``active`` mask), ``contacts`` (neighbour table
+  and per-slot tangential springs), ``sensors`` (wall sensor accumulators), ``checks`` (the
+  first failure seen by the in-run checks), the inlet's and outlet's states, and the clock.
 
-Particle mass m = ρ π r² t and inertia I = m r²/2, with t the out-of-plane thickness
-(docs/model.md). Inactive particles sit at fixed parking spots outside the domain with zero
-inverse mass, so insertion and removal under jit are a change of mask and position.
+Inactive particles sit at fixed parking spots outside the domain with zero inverse mass, so
+insertion and removal under jit are a change of mask and position (``Particles``).
 """
 from __future__ import annotations
 
@@ -171,10 +171,15 @@ class Checks:
 
 
 @pytree_dataclass
-class State:
-    """Everything that changes in a run: the particles (their own fields here), the contacts,
-    the wall sensors, the in-run checks, the clock, and the inlet's and outlet's states
-    (``None`` in a scene without one)."""
+class Particles:
+    """The discs: the integrator's levels of their generalised coordinates (x, y, angle) and
+    each disc's own constants, one row per slot of a fixed capacity N.
+
+    Mass m = ρ π r² t (kg) and inertia I = m r²/2 (kg m²), of a disc of radius r (m) and
+    density ρ (kg/m³), t (m) thick out of the plane (``Scene.thickness``, docs/model.md).
+    An inactive slot (``active`` False) sits at its parking spot ``park`` outside the domain
+    with zero inverse mass, so insertion and removal under jit are a change of mask and
+    position."""
 
     integ: integrate.IntegratorState  # q, u, f, q_prev, u_prev : [N, 3]
     radius: jnp.ndarray  # [N] m
@@ -184,13 +189,6 @@ class State:
     layer: jnp.ndarray  # [N] int32 (colouring)
     active: jnp.ndarray  # [N] bool
     park: jnp.ndarray  # [N, 2] m, where an inactive particle waits
-    contacts: Contacts
-    sensors: Sensors
-    time: jnp.ndarray
-    step: jnp.ndarray
-    checks: Checks
-    inlet: object = None  # silojax.dem.inlet.InletState when the scene has an inlet
-    outlet: object = None  # silojax.dem.discharge.OutletState when the scene has an open outlet
 
     # Views of the integrator's generalised coordinates; ``...`` keeps a batch axis (a
     # ``batched_rollout``'s states are [B, N, ...]).
@@ -213,6 +211,44 @@ class State:
     def omega(self) -> jnp.ndarray:
         """[..., N] rad/s."""
         return self.integ.u[..., 2]
+
+
+@pytree_dataclass
+class State:
+    """Everything that changes in a run: the particles (``Particles``), the contacts, the wall
+    sensors, the clock, the in-run checks, and the inlet's and outlet's states (``None`` in a
+    scene without one). Each particle field is read and replaced through ``particles``
+    (``st.particles.radius``, ``st.replace(particles=st.particles.replace(active=...))``)."""
+
+    particles: Particles
+    contacts: Contacts
+    sensors: Sensors
+    time: jnp.ndarray
+    step: jnp.ndarray
+    checks: Checks
+    inlet: object = None  # silojax.dem.inlet.InletState when the scene has an inlet
+    outlet: object = None  # silojax.dem.discharge.OutletState when the scene has an open outlet
+
+    # Particles' views, the fields read most (``st.position``); no other particle field has an alias here.
+    @property
+    def position(self) -> jnp.ndarray:
+        """[..., N, 2] m."""
+        return self.particles.position
+
+    @property
+    def velocity(self) -> jnp.ndarray:
+        """[..., N, 2] m/s."""
+        return self.particles.velocity
+
+    @property
+    def angle(self) -> jnp.ndarray:
+        """[..., N] rad."""
+        return self.particles.angle
+
+    @property
+    def omega(self) -> jnp.ndarray:
+        """[..., N] rad/s."""
+        return self.particles.omega
 
 
 class PrecisionModeError(RuntimeError):

@@ -57,13 +57,13 @@ class RunResult:
 
     @property
     def particle_steps_per_second(self) -> float:
-        ps = self.particle_steps or int(np.sum(np.asarray(self.state.active))) * self.steps
+        ps = self.particle_steps or int(np.sum(np.asarray(self.state.particles.active))) * self.steps
         return ps / self.wall_time if self.wall_time > 0 else float("nan")
 
 
 # --------------------------------------------------------------------------- guard
 def guard_report(scene: Scene, params: Params, state: State) -> dict:
-    masses = np.unique(np.round(np.asarray(state.mass), 15))
+    masses = np.unique(np.round(np.asarray(state.particles.mass), 15))
     return stability.stability_report(scene.integrator, scene.dt, params.pp, params.pw, masses,
                                       has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
 
@@ -72,7 +72,7 @@ def precision_inputs(scene: Scene, params: Params, state: State) -> tuple[float,
     """(largest |coordinate| of the active particles, walls and bands, m; typical contact
     overlap, m) for ``stability.precision_report``: rounding grows with |x|, so the extent is
     measured from the origin of the coordinates, not the size of the domain."""
-    act = np.asarray(state.active)
+    act = np.asarray(state.particles.active)
     pts = [np.asarray(state.position)[act], np.asarray(params.wall_a), np.asarray(params.wall_b)]
     for band in (params.inlet if scene.has_inlet else None, params.outlet if scene.has_outlet else None):
         if band is not None:
@@ -81,7 +81,7 @@ def precision_inputs(scene: Scene, params: Params, state: State) -> tuple[float,
     extent = float(np.max(np.abs(pts))) if pts.size else 0.0
     kn = ([float(params.pp.kn)] if scene.n > 1 else []) + ([float(params.pw.kn)] if scene.n_walls else [])
     speed = float(np.max(np.linalg.norm(np.asarray(state.velocity)[act], axis=1), initial=0.0))
-    return extent, stability.typical_overlap(np.asarray(state.mass), np.asarray(params.gravity), kn, speed)
+    return extent, stability.typical_overlap(np.asarray(state.particles.mass), np.asarray(params.gravity), kn, speed)
 
 
 # --------------------------------------------------------------------------- samples
@@ -113,8 +113,8 @@ def particle_record(st: State) -> dict:
     """The per-particle datasets of a sample (``particles/...``), [..., N, ...]."""
     return {"particles/position": st.position, "particles/velocity": st.velocity,
             "particles/angle": st.angle, "particles/angular_velocity": st.omega,
-            "particles/radius": st.radius, "particles/species": st.species,
-            "particles/layer": st.layer, "particles/active": st.active}
+            "particles/radius": st.particles.radius, "particles/species": st.particles.species,
+            "particles/layer": st.particles.layer, "particles/active": st.particles.active}
 
 
 def contact_capacity(scene: Scene) -> int:
@@ -128,7 +128,7 @@ def contact_capacity(scene: Scene) -> int:
 def sample_record(scene: Scene, params: Params, st: State, particles: bool = True, contacts: int = 0) -> dict:
     """The datasets of one sample; ``contacts`` > 0: also the particle–particle contacts, a
     list of that many rows (``engine.pair_contacts``)."""
-    rec = {"time": st.time, "counts/active": jnp.sum(st.active.astype(jnp.int32)),
+    rec = {"time": st.time, "counts/active": jnp.sum(st.particles.active.astype(jnp.int32)),
            "counts/step": st.step, "counts/rebuilds": st.contacts.n_rebuilds}
     if particles:
         rec.update(particle_record(st))
@@ -152,7 +152,7 @@ def sample_record(scene: Scene, params: Params, st: State, particles: bool = Tru
                     "outlet/removed_volume": os_.removed_volume, "outlet/reentered": os_.reentered,
                     "outlet/waiting": jnp.sum(os_.waiting.astype(jnp.int32)),
                     "outlet/last_exit": os_.last_exit,
-                    "outlet/mass_in_silo": jnp.sum(jnp.where(st.active, st.mass, 0.0))})
+                    "outlet/mass_in_silo": jnp.sum(jnp.where(st.particles.active, st.particles.mass, 0.0))})
     rec["bed/height"] = sensors.bed_height(st, below)
     for k, v in engine.energies(scene, params, st).items():
         rec[f"energy/{k}"] = v
@@ -213,16 +213,17 @@ def check_stable(scene: Scene, params: Params, state: State, batched: bool = Fal
     one. Under a trace (``jax.grad`` or ``jax.vmap`` around a rollout) the numbers are not
     known and nothing is checked: check the stiffest parameters outside, as ``calibrate``
     does over its bounds."""
-    if not _concrete(params.pp, params.pw, state.mass):
+    if not _concrete(params.pp, params.pw, state.particles.mass):
         return
     if not batched:
         _check_once(scene, params, state)
         return
     size = int(np.shape(params.pp.kn)[0]) if np.ndim(params.pp.kn) else 1
     for i in range(size):
-        member = jax.tree.map(lambda x: x[i] if np.ndim(x) else x, (params.pp, params.pw, state.mass))
+        member = jax.tree.map(lambda x: x[i] if np.ndim(x) else x, (params.pp, params.pw, state.particles.mass))
         try:
-            _check_once(scene, params.replace(pp=member[0], pw=member[1]), state.replace(mass=member[2]))
+            _check_once(scene, params.replace(pp=member[0], pw=member[1]),
+                        state.replace(particles=state.particles.replace(mass=member[2])))
         except stability.UnstableSetup as e:
             raise stability.UnstableSetup(f"batch member {i} of {size}: {e}") from None
 
@@ -233,7 +234,7 @@ _CHECKED: dict = {}  # guard verdicts by their inputs: a loop of short rollouts 
 def _check_once(scene: Scene, params: Params, state: State) -> None:
     """``stability.check(guard_report(...))``, remembered by the numbers it depends on (the
     report costs ~0.5 s; a loop of one-step rollouts would pay it every step)."""
-    masses = tuple(np.unique(np.round(np.asarray(state.mass), 15)).tolist())
+    masses = tuple(np.unique(np.round(np.asarray(state.particles.mass), 15)).tolist())
     laws = tuple((jax.tree.structure(law), tuple(np.asarray(x).tolist() for x in jax.tree.leaves(law)))
                  for law in (params.pp, params.pw))
     key = (scene.integrator, scene.dt, scene.n_walls > 0, scene.n > 1, masses, laws)
@@ -547,7 +548,7 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
         return None
     ins, ip = st.inlet, params.inlet
     nxt, end, owed, rate, R = (np.atleast_1d(np.asarray(a)) for a in
-                               jax.device_get((ins.next, ins.end, ins.owed, ip.rate, st.radius)))
+                               jax.device_get((ins.next, ins.end, ins.owed, ip.rate, st.particles.radius)))
     R = R.reshape(-1, scene.n)
     rate = np.broadcast_to(rate, nxt.shape)
     need = 0
@@ -566,7 +567,7 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
     return p if p <= PREFIX_MAX_SHARE * scene.n else None
 
 
-_PER_PARTICLE = ("radius", "mass", "inertia", "species", "layer", "active", "park")
+# (every leaf of State.particles is per slot: [N, ...])
 _PER_PARTICLE_CONTACTS = ("ref_pos", "hist_pp", "hist_pw")
 
 
@@ -576,13 +577,12 @@ def _take(st: State, p: int) -> State:
     contacts = c.replace(idx=jnp.minimum(c.idx[:p], p), nbrs=nb, **{k: getattr(c, k)[:p] for k in _PER_PARTICLE_CONTACTS})
     if c.near is not None:  # (every row near a wall is active, so below p)
         contacts = contacts.replace(near=jnp.minimum(c.near, p))
-    return st.replace(integ=jax.tree.map(lambda a: a[:p], st.integ), contacts=contacts,
-                      inlet=st.inlet.replace(end=jnp.minimum(st.inlet.end, p)),
-                      **{k: getattr(st, k)[:p] for k in _PER_PARTICLE})
+    return st.replace(particles=jax.tree.map(lambda a: a[:p], st.particles), contacts=contacts,
+                      inlet=st.inlet.replace(end=jnp.minimum(st.inlet.end, p)))
 
 
 def _put(full: State, part: State) -> State:
-    p, n = part.radius.shape[0], full.radius.shape[0]
+    p, n = part.particles.radius.shape[0], full.particles.radius.shape[0]
     cat = lambda a, b: jnp.concatenate([b, a[p:]])  # noqa: E731
     back = lambda i: jnp.where(i >= p, n, i)  # noqa: E731
     fc, pc = full.contacts, part.contacts
@@ -592,9 +592,8 @@ def _put(full: State, part: State) -> State:
                           **{k: cat(getattr(fc, k), getattr(pc, k)) for k in _PER_PARTICLE_CONTACTS})
     if pc.near is not None:
         contacts = contacts.replace(near=back(pc.near))
-    return part.replace(integ=jax.tree.map(cat, full.integ, part.integ), contacts=contacts,
-                        inlet=part.inlet.replace(end=full.inlet.end),
-                        **{k: cat(getattr(full, k), getattr(part, k)) for k in _PER_PARTICLE})
+    return part.replace(particles=jax.tree.map(cat, full.particles, part.particles), contacts=contacts,
+                        inlet=part.inlet.replace(end=full.inlet.end))
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
@@ -687,12 +686,15 @@ ADDED_LEAVES = {".inlet.end"}
 REMADE_LEAVES = {".contacts.near", ".contacts.near_count"}
 # leaves that moved, by their key in a checkpoint written before (the in-run checks' and the
 # wall sensors' fields, once State's own, are State.checks and State.sensors since 2026-12-18;
-# the neighbour table's and the springs' are State.contacts since 2026-12-18)
+# the neighbour table's and the springs' are State.contacts since 2026-12-18; the particles'
+# own, the integrator's levels included, are State.particles since 2026-12-22)
 MOVED_LEAVES = {**{f".{k}": f".checks.{k}" for k in
                    ("ke_limit", "max_overlap_seen", "cg_residual", "fail_code", "fail_step", "fail_particle")},
                 ".sensor_acc": ".sensors.acc", ".sensor_steps": ".sensors.steps",
                 **{f".{k}": f".contacts.{k}" for k in ("nbrs", "ref_pos", "hist_pp", "hist_pw", "n_rebuilds")},
-                ".nbr_idx": ".contacts.idx"}
+                ".nbr_idx": ".contacts.idx",
+                **{f".{k}": f".particles.{k}" for k in
+                   ("integ", "radius", "mass", "inertia", "species", "layer", "active", "park")}}
 
 
 def _moved(key: str) -> str:
@@ -856,7 +858,7 @@ def run(
                     collected.setdefault(k, []).append(v)
             if scene.has_inlet:
                 _inlet_check(scene, start, new, writer, checkpoint, log)
-            n_act = 0.5 * (int(jnp.sum(start.active)) + int(jnp.sum(new.active)))
+            n_act = 0.5 * (int(jnp.sum(start.particles.active)) + int(jnp.sum(new.particles.active)))
             particle_steps += n_act * ns * sps
             state = new
             done += ns

@@ -23,8 +23,8 @@ def bed_height(st: State, below: ArrayLike = jnp.inf, v_rest: float = V_REST, ra
     0 with fewer such discs."""
     y = st.position[:, 1]
     speed2 = jnp.sum(st.velocity**2, -1)
-    sel = st.active & (speed2 < v_rest**2) & (y < below)
-    top = jnp.where(sel, y + st.radius, 0.0)
+    sel = st.particles.active & (speed2 < v_rest**2) & (y < below)
+    top = jnp.where(sel, y + st.particles.radius, 0.0)
     k = min(rank, top.shape[0])
     return jax.lax.top_k(top, k)[0][k - 1]
 

@@ -11,7 +11,7 @@ Making it:
    centimetres, instead of entering through the inlet at Q ml/s, which costs two hours
    here for 7,500 discs (experiments/README.md) and would be needed again for every α and D.
 2. ``settle``: the gate closed, the bed is run until its rms speed is below ``v_settle``.
-3. ``colour_bands``: ``State.layer`` = alternating 0/1 (grey/green) in horizontal bands of
+3. ``colour_bands``: ``State.particles.layer`` = alternating 0/1 (grey/green) in horizontal bands of
    ``band`` metres measured up from the outlet, at t = 0 of the discharge.
 
 The cache is one HDF5 file per bed holding the whole settled state (tangential springs
@@ -78,7 +78,7 @@ def key(config: dict) -> str:
 
 
 def rms_speed(st: object) -> float:
-    act = np.asarray(st.active)
+    act = np.asarray(st.particles.active)
     v = np.asarray(st.velocity)[act]
     return float(np.sqrt(np.mean(np.sum(v**2, 1)))) if len(v) else 0.0
 
@@ -113,9 +113,9 @@ def save(path: str | Path, scene: object, st: object, meta: dict) -> Path:
     path = Path(path)
     leaves = runner.state_leaves(st)
     full = dict(runner.checkpoint_meta(scene, st, 0), bed=meta)
-    act = np.asarray(st.active)
-    extra = {"bed/position": np.asarray(st.position), "bed/radius": np.asarray(st.radius),
-             "bed/species": np.asarray(st.species), "bed/layer": np.asarray(st.layer), "bed/active": act}
+    act = np.asarray(st.particles.active)
+    extra = {"bed/position": np.asarray(st.position), "bed/radius": np.asarray(st.particles.radius),
+             "bed/species": np.asarray(st.particles.species), "bed/layer": np.asarray(st.particles.layer), "bed/active": act}
     io.save_state_h5(path, leaves, full, extra)
     return path
 

@@ -339,7 +339,10 @@ class DischargeSetup(Setup):
         band = self.bed_config["band"]
 
         def banded(st: object) -> object:  # (band 0: a scene file's own layers)
-            return st.replace(layer=jnp.asarray(bed.colour_bands(st.position, st.active, band))) if band > 0 else st
+            if band <= 0:
+                return st
+            layer = jnp.asarray(bed.colour_bands(st.position, st.particles.active, band))
+            return st.replace(particles=st.particles.replace(layer=layer))
 
         if self.settle_time == 0:  # a scene file's bed as given (e.g. read from a settled run)
             st = banded(self.state)
@@ -349,12 +352,13 @@ class DischargeSetup(Setup):
             st, self.bed_report = cached
         else:
             if log:
-                log(f"bed: settling {int(np.sum(np.asarray(self.state.active)))} discs in the closed silo "
+                log(f"bed: settling {int(np.sum(np.asarray(self.state.particles.active)))} discs in the closed silo "
                     f"(at most {self.settle_time:g} s), to be cached in {path}")
             st, rep = bed.settle(self.scene, self.params_closed, self.state, t_max=self.settle_time,
                                  progress=progress, log=log, sample_every=self.sample_every)
             st = banded(st)
-            top = float(np.max(np.where(np.asarray(st.active), np.asarray(st.position[:, 1] + st.radius), -np.inf)))
+            top = float(np.max(np.where(np.asarray(st.particles.active), np.asarray(st.position[:, 1] + st.particles.radius),
+                                        -np.inf)))
             rep["bed_top"] = top
             band_low = float(self.params.outlet.lower[1])
             if top > band_low:
@@ -377,7 +381,7 @@ class DischargeSetup(Setup):
         window = self.arch_window
 
         def stop(st: object) -> str | None:
-            act = np.asarray(st.active)
+            act = np.asarray(st.particles.active)
             if not act.any():
                 return "the silo is empty"
             in_hopper = int(np.sum(act & (np.asarray(st.position[:, 1]) < h)))
