@@ -14,13 +14,18 @@ The second is the particle–particle friction μ, which sets how loosely discs 
 Δt alone too (``--parameter friction``, the default). That fit put fast's bed 2–4 % lower at
 every μ as well, so the third is the softening itself (``--parameter softening``: Table 4.1's
 k_n and k_t over it, e = 0.3 kept, so η follows k): Δt ∝ 1/√k then follows it, each value
-runs as a batch of its own, and each has its own speed-up against ``verbatim``.
+runs as a batch of its own, and each has its own speed-up against ``verbatim``. The bed
+stayed 3 % low from k/10 to k/3, so the fourth is the damping ratio ζ of both laws
+(``--parameter damping_ratio``): ``verbatim``'s dashpots are overdamped (ζ 16–37), and a
+dashpot pulls a separating pair back, which no restitution (ζ < 1) can say. The guard keeps
+fast's Δt to ζ ≈ 2.6, and beyond that its bound falls as 1/ζ (Δt 5.4e-6 s at ζ = 6, 2.3×
+the steps), so the grid stops at 6 and each value is a batch of its own.
 
 Why not by gradients: through a 3 s fill the gradient of a wall pressure is chaos
 (docs/calibration.md: a 0.1 s window already parts from finite differences; a discharge is
 1e20 off). So the fit is by batched forward runs, the other thing silojax does in one
 compiled program: the grid is one vmapped sweep, the loss is measured on each case, and the
-minimum is refined by a parabola (in log e or log softening, or in μ). With ``--seeds S`` the target and every
+minimum is refined by a parabola (in log e, log softening or log ζ, or in μ). With ``--seeds S`` the target and every
 grid case are S packings, and the loss is that of the means over them. The fitted value is
 then run again on packing 0 (its own run, its own wall time: the speed kept) and on the others.
 
@@ -28,6 +33,7 @@ then run again on packing 0 (its own run, its own wall time: the speed kept) and
     python experiments/calibrate_fast.py --seeds 2    # 1,000 discs, 3 s, friction: about an hour here
     python experiments/calibrate_fast.py --parameter restitution --grid 0.01 0.05 0.15 0.3   # the e fit: 40 min
     python experiments/calibrate_fast.py --parameter softening --seeds 2     # k/10, k/7, k/5, k/3: about an hour
+    python experiments/calibrate_fast.py --parameter damping_ratio --seeds 2 # ζ 0.358, 1, 2.5, 6: about 40 min
 
 Loss: the rms of the relative errors of the C→D mean pressure and of each hopper wall's
 mean, over the window (0.75 t_end, t_end] when both beds are at rest. Writes summary.json,
@@ -44,18 +50,22 @@ from pathlib import Path
 import numpy as np
 
 from silojax import plot, sweep
+from silojax.dem.materials import zeta_from_restitution
 from silojax.io import read_results
 from silojax.silo import presets
 from silojax.silo.pressure import cd_profile, mean_pressure
 
+ZETA_FAST = float(f"{zeta_from_restitution(presets.FAST_RESTITUTION):.3g}")  # 0.358
 QUICK = dict(outlet=0.02, width=0.1, height=0.15, band_height=0.03)
 GEOMETRY = {True: QUICK, False: {}}  # by --quick
 PARAMETERS = {  # name: (the variant's value, --quick's twin target, default grid, allowed range, log scale)
     "restitution": (presets.FAST_RESTITUTION, 0.1, [0.01, 0.05, 0.15, 0.3], (0.0, 1.0), True),
     "friction": (0.33, 0.5, [0.2, 0.33, 0.45, 0.6], (0.0, 2.0), False),
     "softening": (presets.FAST_SOFTENING, 4.0, [10.0, 7.0, 5.0, 3.0], (0.0, 1e3), True),
+    # ζ of e = 0.3 to three figures (so the grid holds the variant), then overdamped contacts
+    "damping_ratio": (ZETA_FAST, 2.0, [ZETA_FAST, 1.0, 2.5, 6.0], (0.0, 1e3), True),
 }
-OWN_DT = {"softening"}  # Δt follows the parameter: each grid value runs as a batch of its own
+OWN_DT = {"softening", "damping_ratio"}  # Δt follows the parameter: each grid value runs as a batch of its own
 WALLS = ("left hopper", "right hopper", "gate")
 FITTED = ("C→D mean", "left hopper", "right hopper")  # what the loss and the goal (< 5 %) cover
 MEASURES = ("C→D mean", *WALLS, "bed height (m)")
@@ -152,7 +162,8 @@ def figure(out: Path, s: dict, runs: dict, log: bool) -> Path:
     axs[0].axhline(0, color="k", lw=0.5)
     if log:
         axs[0].set_xscale("log")
-    what = {"friction": " (particle–particle μ)", "softening": " (Table 4.1's k_n, k_t over it)"}.get(s["parameter"], "")
+    what = {"friction": " (particle–particle μ)", "softening": " (Table 4.1's k_n, k_t over it)",
+            "damping_ratio": " (ζ, both laws)"}.get(s["parameter"], "")
     axs[0].set_xlabel(f"{s['parameter']} of the fast variant{what}")
     axs[0].set_ylabel(f"fast − {s['target_run']} (% of it)")
     axs[0].set_title(f"mean wall pressure at rest and bed height, against {s['target_run']}" + (

@@ -1,5 +1,5 @@
 """The practical calibration (experiments/calibrate_fast.py): a parameter of the fast variant
-(its friction, its restitution or its softening) fitted against verbatim's wall pressures by a batched grid,
+(its friction, its restitution, its softening or its damping ratio) fitted against verbatim's wall pressures by a batched grid,
 on the quick 40-disc silo."""
 import json
 
@@ -34,7 +34,7 @@ def test_means_over_packings_and_their_errors():
     err = mod.errors(m, a)
     assert err == dict.fromkeys(mod.MEASURES, 1.0) and mod.loss(err) == pytest.approx(1.0)
 
-@pytest.mark.parametrize("parameter", ["friction", "restitution", "softening"])
+@pytest.mark.parametrize("parameter", ["friction", "restitution", "softening", "damping_ratio"])
 def test_calibrate_fast_quick(tmp_path, parameter):
     """The quick run is a twin (the target made by fast at the twin's value): the grid finds
     that value, its batch member reproduces the single target run, and the fitted run repeats it."""
@@ -58,4 +58,5 @@ def test_calibrate_fast_quick(tmp_path, parameter):
     if parameter == "softening":  # each value its own batch at its own Δt ∝ √(softening / k_n)
         assert s["grid_batches"] == 2
         assert grid[twin]["dt"] / grid[default]["dt"] == pytest.approx(np.sqrt(twin / default), rel=0.05)
-        assert grid[default]["speedup"] > grid[twin]["speedup"] > 0
+        for g in grid.values():  # no timing asserted: the speed-up is the ratio of the recorded wall times
+            assert g["speedup"] == pytest.approx(s["target_wall_time_s"] / g["wall_time_s"], rel=1e-12)

@@ -49,18 +49,20 @@ def contact_laws(variant: str) -> tuple[materials.ContactLaw, materials.ContactL
     raise ValueError(f"variant = {variant!r}: allowed {list(VARIANTS)}")
 
 
-def fast_laws(restitution: float = FAST_RESTITUTION, friction: float | None = None,
-              softening: float = FAST_SOFTENING) -> tuple[materials.ContactLaw, materials.ContactLaw]:
+def fast_laws(restitution: float = FAST_RESTITUTION, friction: float | None = None, softening: float = FAST_SOFTENING,
+              damping_ratio: float | None = None) -> tuple[materials.ContactLaw, materials.ContactLaw]:
     """The ``fast`` variant's (particle–particle, particle–wall) laws: Table 4.1's k_n and k_t
     over ``softening`` (N/m; 10 by default), its friction, and normal damping for restitution e
-    (ζ from e, η_n = 2ζ √(k_n m_eff), so η follows k at fixed e). A restitution other than 0.3,
-    a particle–particle friction μ other than the table's, or another softening is what
-    experiments/calibrate_fast.py fits against ``verbatim``; the guard's Δt ∝ 1/√k_n then
-    follows the softening."""
+    (ζ from e, η_n = 2ζ √(k_n m_eff), so η follows k at fixed e), or, with ``damping_ratio``,
+    that ζ itself (beyond 1, where no e describes it: ``verbatim``'s ζ are 16–37). A
+    restitution other than 0.3, a particle–particle friction μ other than the table's,
+    another softening or a damping ratio is what experiments/calibrate_fast.py fits against
+    ``verbatim``; the guard's Δt ∝ 1/√k_n then follows the softening."""
     s = softening
     table = materials.thesis_table_4_1()
     mus = (table[0].mu if friction is None else friction, table[1].mu)
-    pp, pw = (materials.make_law(float(law.kn) / s, float(law.kt) / s, float(mu), restitution=restitution)
+    damping = {"restitution": restitution} if damping_ratio is None else {"damping_ratio": damping_ratio}
+    pp, pw = (materials.make_law(float(law.kn) / s, float(law.kt) / s, float(mu), **damping)
               for law, mu in zip(table, mus))
     return pp, pw
 
