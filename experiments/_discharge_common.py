@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from silojax import sweep  # noqa: E402
+from silojax import sweep
 from silojax.silo import presets
 
 # A 0.1 m wide silo with 150 discs of the Table 4.1 mix: every quick case (any angle, outlet

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from silojax.fluid import scene as fscene
 
-from silojax.fluid import scene as fscene  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def before_exits(snaps):

@@ -18,9 +18,9 @@ import json
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from silojax.fluid import scene as fscene
 
-from silojax.fluid import scene as fscene  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def best(f, *a, repeat=3):

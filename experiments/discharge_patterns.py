@@ -33,11 +33,11 @@ import argparse
 import json
 from pathlib import Path
 
-import _discharge_common as C  # noqa: E402
+import _discharge_common as C
 import numpy as np
 
 from silojax import plot, sweep
-from silojax.io import read_results  # noqa: E402
+from silojax.io import read_results
 from silojax.silo import flow
 
 

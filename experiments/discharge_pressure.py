@@ -23,12 +23,12 @@ import argparse
 import json
 from pathlib import Path
 
-import _discharge_common as C  # noqa: E402
+import _discharge_common as C
 import numpy as np
 
 from silojax import plot, sweep
-from silojax.io import read_results  # noqa: E402
-from silojax.silo import pressure  # noqa: E402
+from silojax.io import read_results
+from silojax.silo import pressure
 
 THESIS_MEAN_HOPPER_KPA = {30.0: 3.3, 60.0: 2.5}  # Fig 4.20, first 90 s, varied mass-flow
 HORIZON = {"varied": 90.0, "constant": 100.0}  # Figs 4.20 and 4.27

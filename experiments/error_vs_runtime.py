@@ -46,13 +46,13 @@ import math
 import time
 from pathlib import Path
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from silojax.dem import engine, materials, runner, stability
-from silojax.dem.model import disc_mass, distinct_masses  # noqa: E402
-from silojax.silo import presets, scenes  # noqa: E402
+from silojax.dem.model import disc_mass, distinct_masses
+from silojax.silo import presets, scenes
 
 INTEGRATORS = ("velocity-verlet", "leapfrog", "centred", "implicit-dashpot")
 DTYPES = ("float64", "float32")

@@ -32,11 +32,11 @@ import numpy as np
 
 from silojax import plot, sweep
 from silojax.dem import inlet
-from silojax.dem.model import disc_mass  # noqa: E402
-from silojax.io import read_results  # noqa: E402
-from silojax.silo import presets  # noqa: E402
-from silojax.silo.pressure import cd_bins, cd_profile, walls_named  # noqa: E402
-from silojax.silo.scenes import SOYBEAN_DENSITY  # noqa: E402
+from silojax.dem.model import disc_mass
+from silojax.io import read_results
+from silojax.silo import presets
+from silojax.silo.pressure import cd_bins, cd_profile, walls_named
+from silojax.silo.scenes import SOYBEAN_DENSITY
 
 QUICK = dict(outlet=0.02, width=0.1, height=0.15, band_height=0.03)
 

@@ -36,13 +36,13 @@ import math
 import time
 from pathlib import Path
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from silojax.dem import engine, integrate, materials, runner, stability  # noqa: E402
-from silojax.dem.model import disc_mass  # noqa: E402
-from silojax.silo.scenes import SOYBEAN_DENSITY  # noqa: E402
+from silojax.dem import engine, integrate, materials, runner, stability
+from silojax.dem.model import disc_mass
+from silojax.silo.scenes import SOYBEAN_DENSITY
 
 R = 3.75e-3
 THICK = 7.5e-3
