@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from silojax.dem import integrate, materials, neighbors
-from silojax.dem.model import distinct_masses
+from silojax.dem.model import THICKNESS, distinct_masses
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo_geometry
 
@@ -30,7 +30,7 @@ _SCENE = {
     "t_end": ("num", 0.0, INF, None),
     "dt": ("dt", 0.0, INF, "auto"),
     "gravity": ("vec2", -INF, INF, [0.0, -9.81]),
-    "thickness": ("num", 0.0, INF, 7.5e-3),
+    "thickness": ("num", 0.0, INF, THICKNESS),
     "integrator": ("str", integrate.INTEGRATORS, None, "velocity-verlet"),
     "dtype": ("str", ("float64", "float32"), None, "float64"),
     "max_overlap": ("num", 0.0, 1.0, 0.5),

@@ -33,6 +33,8 @@ if TYPE_CHECKING:  # annotations only: these modules sit beside this one, not be
     from silojax.dem.drag import AirField
     from silojax.dem.inlet import InletParams
 
+THICKNESS = 7.5e-3  # m: the thesis's disc (and silo) thickness out of the plane, every scene's default
+
 # in-run check codes (State.checks.fail_code)
 FAIL_CODES = {
     0: "ok",
@@ -63,7 +65,7 @@ class Scene:
     limit_damping: bool = False
     cg_iterations: int = 12
     max_overlap: float = 0.5
-    thickness: float = 7.5e-3
+    thickness: float = THICKNESS
     dtype: str = "float64"
     # inlet (silojax.dem.inlet): an attempt block every ``inlet_every`` steps (0: no inlet),
     # at most ``inlet_tries`` insertions per block; what a crowded band does

@@ -175,7 +175,7 @@ def particle_forces(prob: Problem, params: AirParams, X: ArrayLike, F_air: jax.A
     a, b = (jnp.asarray(s) for s in prob.wall_segments)
     F = F_air + particles.repulsion(X, r, a, b, params.stiffness_pp, params.stiffness_pw, params.force_range)
     rho = params.particle_density - (params.density if prob.buoyancy else 0.0)
-    return F.at[:, 1].add(-rho * jnp.pi * r**2 * params.gravity)
+    return F.at[:, 1].add(-particles.mass(r, rho) * params.gravity)
 
 
 def fluid_solve(prob: Problem, params: AirParams, nodes: ArrayLike, v_old: jax.Array, psi: jax.Array, V: ArrayLike,

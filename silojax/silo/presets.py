@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike
 
 from silojax.core import geometry
 from silojax.dem import engine, inlet, materials, stability
-from silojax.dem.model import distinct_masses, real_dtype
+from silojax.dem.model import THICKNESS, distinct_masses, real_dtype
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo
 from silojax.silo.scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
@@ -112,7 +112,7 @@ class SiloSpec:
     n: int = 7500  # discs (a fill: the inlet's queue; a discharge: the bed)
     radii: tuple = TABLE_4_1_RADII  # m, the size mix ...
     fractions: tuple = TABLE_4_1_FRACTIONS  # ... and its number fractions
-    thickness: float = 7.5e-3  # m, the disc (and silo) thickness
+    thickness: float = THICKNESS  # m, the disc (and silo) thickness
     seed: int = 0  # the size mix's and the inlet's random seed
     variant: str = "verbatim"  # contact laws: see the module docstring
     laws: tuple | None = None  # (particle-particle, particle-wall) ContactLaws instead of the variant's

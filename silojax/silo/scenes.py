@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from silojax.dem import engine, materials
-from silojax.dem.model import distinct_masses
+from silojax.dem.model import THICKNESS, distinct_masses
 
 TABLE_4_1_RADII = (0.003, 0.00375)
 TABLE_4_1_FRACTIONS = (3500 / 7500, 4000 / 7500)
@@ -59,7 +59,7 @@ def vertical_bin(
     skin: float = 1e-3,
     dtype: str = "float64",
     capacity_multiplier: float = 1.5,
-    thickness: float = 7.5e-3,
+    thickness: float = THICKNESS,
 ) -> tuple[object, object, object]:
     """A bin [0, width] × [0, height] with left, floor and right walls.
 
@@ -68,8 +68,9 @@ def vertical_bin(
     """
     from silojax.dem.stability import stability_report
 
-    pp = pp or materials.make_law(2.8322e4, 2.5740e4, 0.33, restitution=0.5)
-    pw = pw or materials.make_law(5.6645e4, 4.5314e4, 0.35, restitution=0.5)
+    table = (materials.make_law(float(t.kn), float(t.kt), float(t.mu), restitution=0.5)
+             for t in materials.thesis_table_4_1())
+    pp, pw = (given or law for given, law in zip((pp, pw), table))
     pitch = 2.0 * max(TABLE_4_1_RADII) * 1.02
     rows = int(np.ceil(n / int(width // pitch)))
     fill_h = rows * pitch
