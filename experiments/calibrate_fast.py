@@ -160,8 +160,10 @@ def figure(out: Path, s: dict, runs: dict, log: bool) -> Path:
     axs[0].axhspan(-5, 5, color="0.9", zorder=0, label="±5 %")
     axs[0].axvline(fit["value"], color="k", ls="--", lw=1, label=f"fitted {s['parameter']} = {fit['value']:.3g} (ringed)")
     axs[0].axhline(0, color="k", lw=0.5)
-    if log:
+    if log:  # the grid's values as the ticks: a log axis's own minor labels run into each other
         axs[0].set_xscale("log")
+        axs[0].set_xticks(x, [f"{v:g}" for v in x])
+        axs[0].minorticks_off()
     what = {"friction": " (particle–particle μ)", "softening": " (Table 4.1's k_n, k_t over it)",
             "damping_ratio": " (ζ, both laws)"}.get(s["parameter"], "")
     axs[0].set_xlabel(f"{s['parameter']} of the fast variant{what}")
