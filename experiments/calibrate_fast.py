@@ -1,6 +1,6 @@
-"""The practical calibration: fit one parameter of the ``fast`` variant, its restitution, its
-particle–particle friction or its softening, so that its wall pressures match ``verbatim``'s, and keep
-its speed.
+"""The practical calibration: fit one parameter of the ``fast`` variant (its restitution,
+particle–particle friction, softening or damping ratio) so that its wall pressures match
+``verbatim``'s, and keep its speed.
 
 ``fast`` softens Table 4.1's stiffness 10× and gives its damping as restitution e = 0.3;
 ``verbatim`` keeps the table's dashpots, damping ratios ζ ≈ 16–37 (no bounce at all). One
@@ -242,14 +242,12 @@ def main(argv=None):
     tdone = run_cases(out, "target", tcases, a)
     target = {"measures": mean_measures([measures(d, window) for d, _ in tdone]),
               "per_seed": [{"measures": measures(d, window)} for d, _ in tdone]}
-    if a.parameter in OWN_DT:  # one batch per value (its Δt), so each value has its wall time
-        done, walls = [], []
-        for x in a.grid:
-            done += run_cases(out, "grid", [("fast", float(x), s) for s in seeds], a)
-            walls.append(done[-1][1]["batch_wall_time_s"])
-    else:
-        done = run_cases(out, "grid", [("fast", float(x), s) for x in a.grid for s in seeds], a)
-        walls = [done[0][1]["batch_wall_time_s"]]
+    # one batch, or one per value where Δt follows it (so each value has its own wall time)
+    batches = [[x] for x in a.grid] if a.parameter in OWN_DT else [a.grid]
+    done, walls = [], []
+    for xs in batches:
+        done += run_cases(out, "grid", [("fast", float(x), s) for x in xs for s in seeds], a)
+        walls.append(done[-1][1]["batch_wall_time_s"])
     grid = [evaluate(x, done[i * a.seeds:(i + 1) * a.seeds], target["measures"], window)
             for i, x in enumerate(a.grid)]
     v_wall = tdone[0][1]["batch_wall_time_s"] / len(tdone)

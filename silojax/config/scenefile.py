@@ -202,7 +202,7 @@ def _law(section: str, raw: dict | None, *, required: bool, base: dict | None = 
         c = {k: (v if k in raw or (k in _DAMPING_KEYS and own_damping) else base[k]) for k, v in c.items()}
     if c["kn"] is None:
         raise SceneError(f"{section}.kn is missing: normal stiffness in N/m, allowed (0, inf)")
-    given = [k for k in ("damping", "damping_ratio", "restitution") if c[k] is not None]
+    given = [k for k in _DAMPING_KEYS if c[k] is not None]
     if len(given) > 1:
         raise SceneError(f"[{section}] gives {given}: give only one of damping | damping_ratio | restitution")
     return c

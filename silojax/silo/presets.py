@@ -52,7 +52,7 @@ def contact_laws(variant: str) -> tuple[materials.ContactLaw, materials.ContactL
 def fast_laws(restitution: float = FAST_RESTITUTION, friction: float | None = None, softening: float = FAST_SOFTENING,
               damping_ratio: float | None = None) -> tuple[materials.ContactLaw, materials.ContactLaw]:
     """The ``fast`` variant's (particle–particle, particle–wall) laws: Table 4.1's k_n and k_t
-    over ``softening`` (N/m; 10 by default), its friction, and normal damping for restitution e
+    over ``softening`` (a pure number; 10 by default), its friction, and normal damping for restitution e
     (ζ from e, η_n = 2ζ √(k_n m_eff), so η follows k at fixed e), or, with ``damping_ratio``,
     that ζ itself (beyond 1, where no e describes it: ``verbatim``'s ζ are 16–37). A
     restitution other than 0.3, a particle–particle friction μ other than the table's,
