@@ -27,13 +27,21 @@ Why not by gradients: through a 3 s fill the gradient of a wall pressure is chao
 compiled program: the grid is one vmapped sweep, the loss is measured on each case, and the
 minimum is refined by a parabola (in log e, log softening or log ζ, or in μ). With ``--seeds S`` the target and every
 grid case are S packings, and the loss is that of the means over them. The fitted value is
-then run again on packing 0 (its own run, its own wall time: the speed kept) and on the others.
+then run again on the same packings as one batch, as the target was: the target's wall time
+over its wall time is the speed kept (the same cases on the same cores).
+
+Above ζ ≈ 2.6 velocity Verlet's Δt falls as 1/ζ; ``--integrator implicit-dashpot`` takes the
+normal dashpot implicitly instead (as ``verbatim`` does), so Δt stays the softened contact's,
+at the price of ``--cg-iterations`` CG sweeps over the pairs per step (residual in the run's
+checks).
 
     python experiments/calibrate_fast.py --quick      # a twin on a 40-disc silo at 60 ml/s, 0.4 s (the tests')
     python experiments/calibrate_fast.py --seeds 2    # 1,000 discs, 3 s, friction: about an hour here
     python experiments/calibrate_fast.py --parameter restitution --grid 0.01 0.05 0.15 0.3   # the e fit: 40 min
     python experiments/calibrate_fast.py --parameter softening --seeds 2     # k/10, k/7, k/5, k/3: about an hour
     python experiments/calibrate_fast.py --parameter damping_ratio --seeds 2 # ζ 0.358, 1, 2.5, 6: about 40 min
+    python experiments/calibrate_fast.py --parameter damping_ratio --seeds 2 --grid 6 12 24 \
+        --integrator implicit-dashpot --cg-iterations 4                      # overdamped, Δt kept: about 25 min
 
 Loss: the rms of the relative errors of the C→D mean pressure and of each hopper wall's
 mean, over the window (0.75 t_end, t_end] when both beds are at rest. Writes summary.json,
@@ -50,7 +58,9 @@ from pathlib import Path
 import numpy as np
 
 from silojax import plot, sweep
+from silojax.dem import integrate
 from silojax.dem.materials import zeta_from_restitution
+from silojax.dem.model import CG_ITERATIONS
 from silojax.io import read_results
 from silojax.silo import presets
 from silojax.silo.pressure import cd_profile, mean_pressure
@@ -73,9 +83,10 @@ MEASURES = ("C→D mean", *WALLS, "bed height (m)")
 
 def setup(variant: str, parameter: str, value: float | None, seed: int, a: argparse.Namespace, geometry: dict):
     """The ``thesis-fill`` case (45°, ``--rate`` ml/s) of ``variant``; ``fast`` with ``parameter`` = value."""
-    laws = presets.fast_laws(**{parameter: value}) if variant == "fast" else None
+    fast = {"laws": presets.fast_laws(**{parameter: value}), "integrator": a.integrator,
+            "cg_iterations": a.cg_iterations} if variant == "fast" else {}
     return presets.silo_fill(45.0, a.rate, variant=variant, n=a.n, t_end=a.t_end, sample_every=a.every,
-                             seed=seed, laws=laws, **geometry)
+                             seed=seed, **fast, **geometry)
 
 
 def run_cases(outdir: Path, tag: str, cases: list, a: argparse.Namespace) -> list:
@@ -131,6 +142,57 @@ def refine(x: np.ndarray, J: np.ndarray, log: bool = True) -> float:
     return float(g(np.clip(-c1 / (2 * c2), u[0], u[2])))
 
 
+def spread(groups: list) -> tuple[dict, int]:
+    """The packing-to-packing spread of each measure: its relative standard deviation pooled
+    over ``groups`` (each the per-packing measures of one value, S ≥ 2 packings),
+
+        σ² = Σ_g Σ_i (x_gi / x̄_g − 1)² / Σ_g (S_g − 1),
+
+    and the degrees of freedom Σ_g (S_g − 1); ({}, 0) where no group has two packings. Pooling
+    takes the spread as the same at every value of the grid."""
+    groups = [g for g in groups if len(g) > 1]
+    dof = sum(len(g) - 1 for g in groups)
+    if not dof:
+        return {}, 0
+    sig = {k: float(np.sqrt(sum(np.sum((np.array([m[k] for m in g]) / np.mean([m[k] for m in g]) - 1) ** 2)
+                                for g in groups) / dof)) for k in MEASURES}
+    return sig, dof
+
+
+def error_noise(sig: dict, seeds: int) -> dict:
+    """The standard error (1σ) of each relative error of two means over ``seeds`` packings each,
+    fast's and the target's, both with spread ``sig``: σ √(2 / S)."""
+    return {k: v * math.sqrt(2.0 / seeds) for k, v in sig.items()}
+
+
+def verdict(err: dict, se: dict, goal: float = 0.05) -> str:
+    """The goal |error| < ``goal`` on each of ``FITTED``, judged against the noise ``se`` (1σ):
+    "met" when every |error| + 2σ is under it, "missed" when some |error| − 2σ is over it,
+    and "within the noise" between the two (or "met"/"missed" alone without ``se``)."""
+    if not se:
+        return "met" if all(abs(err[k]) < goal for k in FITTED) else "missed"
+    if all(abs(err[k]) + 2 * se[k] < goal for k in FITTED):
+        return "met"
+    if any(abs(err[k]) - 2 * se[k] > goal for k in FITTED):
+        return "missed"
+    return "within the noise"
+
+
+def packings_needed(err: dict, sig: dict, goal: float = 0.05) -> float | None:
+    """How many packings each (fast's and the target's) would make the goal "met" at these
+    errors: the least S with |error| + 2σ√(2/S) < ``goal`` on each of ``FITTED``; inf where an
+    |error| is at the goal or over it, None without a spread."""
+    if not sig:
+        return None
+    if any(abs(err[k]) >= goal for k in FITTED):
+        return math.inf
+    bound = max(2 * (2 * sig[k] / (goal - abs(err[k]))) ** 2 for k in FITTED)  # S must exceed it
+    S = max(1, math.floor(bound))
+    while verdict(err, error_noise(sig, S), goal) != "met":  # the verdict's own test, not round-off's
+        S += 1
+    return float(S)
+
+
 def evaluate(value: float, done: list, target: dict, window: tuple) -> dict:
     """One value's packings (``done``: [(results, report)] of seeds 0, 1, ...) against the
     target's means over its packings: per packing and for the means over them."""
@@ -182,7 +244,8 @@ def markdown(s: dict) -> str:
     L = [f"Target: {s['target_run']}, {s['n']} discs, 45°, {s['rate']:g} ml/s, {s['t_end']:g} s, {S} packing(s); means "
          f"over t in ({s['window'][0]:.3g}, {s['window'][1]:.3g}] s. Fitted: the fast variant's {s['parameter']}. "
          f"Loss: rms relative error of {', '.join(FITTED)}" + (f" of the means over the {S} packings." if S > 1 else "."),
-         "", "| run | " + " | ".join(f"{k} (Pa)" for k in ("C→D mean", *WALLS)) + " | bed height (m) | loss | wall time (s) |",
+         "", "| run | " + " | ".join(f"{k} (Pa)" for k in ("C→D mean", *WALLS))
+         + " | bed height (m) | loss | wall time a case (s) |",
          "|---|" + "---|" * (len(WALLS) + 4)]
 
     def row(label, m, err, wall=""):
@@ -198,12 +261,22 @@ def markdown(s: dict) -> str:
     rows(f"{s['target_run']} (target)", s["target"], f"{s['target_wall_time_s']:.0f}")
     for g in s["grid"]:
         own = f"its own batch, {g['wall_time_s']:.0f} s a case, {g['speedup']:.2f}×" if "speedup" in g else "one batch"
-        rows(f"fast, {s['parameter']} = {g['value']:g} (grid, {own})", g)
-    rows(f"fast, fitted {s['parameter']} = {s['fitted']['value']:.3g}", s["fitted"], f"{s['fitted_wall_time_s']:.0f}")
+        rows(f"fast, {s['parameter']} = {g['value']:g} (grid, {own})" + (f"; {g['verdict']}" if S > 1 else ""), g)
+    rows(f"fast, fitted {s['parameter']} = {s['fitted']['value']:.3g}" + (f"; {s['goal']}" if S > 1 else ""),
+         s["fitted"], f"{s['fitted_wall_time_s'] / S:.0f}")
     L += ["", f"Fitted {s['parameter']} = {s['fitted']['value']:.4g}; the grid's {s.get('grid_batches', 1)} batch(es) took "
-          f"{s['grid_wall_time_s']:.0f} s for {len(s['grid']) * S} cases. Speed-up kept (verbatim's wall time "
-          f"over the fitted run's, one case each, packing 0): {s['speedup']:.2f}×. Goal (< 5 % on {', '.join(FITTED)}): "
-          f"{'met' if s['goal_met'] else 'not met'}."]
+          f"{s['grid_wall_time_s']:.0f} s for {len(s['grid']) * S} cases. Speed-up kept (the target's batch of "
+          f"{S} over the fitted value's, the same packings on the same cores): {s['speedup']:.2f}×. "
+          f"Goal (< 5 % on {', '.join(FITTED)}): {'met' if s['goal_met'] else 'not met'} by the errors alone."]
+    if s.get("spread"):
+        sp = ", ".join(f"{k} {100 * v:.1f} %" for k, v in s["spread"].items())
+        se = ", ".join(f"{k} ±{100 * s['error_se'][k]:.1f} %" for k in FITTED)
+        need = s["packings_needed"]
+        L += ["", f"Noise: one packing's spread (relative standard deviation, pooled over the grid's values and the "
+              f"target, {s['spread_dof']} degrees of freedom): {sp}. So each error above of means over {S} packings "
+              f"carries (1σ) {se}. Against that noise the goal is {s['goal']} at the fitted value"
+              + ("." if need is None else " (no number of packings makes it met: an error is at 5 % or over)."
+                 if math.isinf(need) else f"; {need:.0f} packings each would decide it at these errors.")]
     return "\n".join(L) + "\n"
 
 
@@ -218,6 +291,11 @@ def main(argv=None):
     ap.add_argument("--every", type=float, default=0.05)
     ap.add_argument("--rate", type=float, default=172.0, help="inlet rate, ml/s")
     ap.add_argument("--grid", type=float, nargs="+", default=None, help="values tried (default: by parameter)")
+    ap.add_argument("--integrator", choices=integrate.INTEGRATORS, default=None,
+                    help="the fast cases' integrator (default: the guard's, velocity Verlet); implicit-dashpot "
+                         "takes the dashpot implicitly, so Δt no longer falls as 1/ζ")
+    ap.add_argument("--cg-iterations", type=int, default=CG_ITERATIONS,
+                    help="the fast cases' CG iterations per step under implicit-dashpot")
     ap.add_argument("--out", default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--force", action="store_true", help="re-run cases whose results exist")
@@ -231,7 +309,8 @@ def main(argv=None):
         raise SystemExit(f"--grid {a.grid}: {a.parameter} values are allowed in ({lo:g}, {hi:g})")
     if a.seeds < 1:
         raise SystemExit(f"--seeds {a.seeds}: allowed 1 or more")
-    out = Path(a.out or f"results/calibrate_fast/{'quick' if a.quick else 'full'}_{a.parameter}")
+    implicit = "" if a.integrator is None else f"_{a.integrator}_cg{a.cg_iterations}"
+    out = Path(a.out or f"results/calibrate_fast/{'quick' if a.quick else 'full'}_{a.parameter}{implicit}")
     out.mkdir(parents=True, exist_ok=True)
     window = (0.75 * a.t_end, a.t_end)
     seeds = range(a.seeds)
@@ -254,16 +333,20 @@ def main(argv=None):
     if a.parameter in OWN_DT:
         for g, w, (_, info) in zip(grid, walls, done[::a.seeds]):
             g |= {"wall_time_s": w / a.seeds, "speedup": v_wall * a.seeds / w, "dt": info["dt"]}
+    # the noise of every error: the packings' spread, pooled over the grid's values and the target's
+    sig, dof = spread([[p["measures"] for p in g["per_seed"]] for g in [*grid, target]])
+    se = error_noise(sig, a.seeds)
+    for g in grid:
+        g["verdict"] = verdict(g["error"], se)
     x_fit = float(f"{refine(np.array(a.grid), np.array([g['loss'] for g in grid]), log):.3g}")
     losses = ", ".join(f"{g['value']:g}: {g['loss']:.3f}" for g in grid)
     print(f"fitted {a.parameter} = {x_fit:.4g} (grid losses: {losses})")
 
-    # the fitted value in a run of its own on packing 0 (its wall time is the speed kept), then
-    # on the other packings as one batch
-    ran = run_cases(out, "fitted", [("fast", x_fit, 0)], a)
-    if a.seeds > 1:
-        ran += run_cases(out, "fitted_others", [("fast", x_fit, s) for s in seeds[1:]], a)
+    # the fitted value on the same packings as one batch, as the target ran: its wall time
+    # against the target's is the speed kept, the same cases on the same cores
+    ran = run_cases(out, "fitted", [("fast", x_fit, s) for s in seeds], a)
     fitted = evaluate(x_fit, ran, target["measures"], window)
+    fitted["verdict"] = verdict(fitted["error"], se)
     label = "target" if a.quick else "verbatim"
     runs = {label: tdone[0][0]} | {f"fast, {a.parameter} = {x:g}": done[i * a.seeds][0] for i, x in enumerate(a.grid)
                                    if math.isclose(x, default)} | {f"fast, fitted {a.parameter} = {x_fit:.3g}": ran[0][0]}
@@ -273,8 +356,10 @@ def main(argv=None):
          "target_wall_time_s": v_wall, "target_steps": tdone[0][1]["steps"], "target_dt": tdone[0][1]["dt"],
          "fast_steps": ran[0][1]["steps"], "fast_dt": ran[0][1]["dt"], "grid": grid,
          "grid_wall_time_s": float(sum(walls)), "grid_batches": len(walls), "fitted": fitted,
-         "fitted_wall_time_s": ran[0][1]["batch_wall_time_s"], "speedup": v_wall / ran[0][1]["batch_wall_time_s"],
-         "goal_met": bool(all(abs(fitted["error"][k]) < 0.05 for k in FITTED))}
+         "fitted_wall_time_s": ran[0][1]["batch_wall_time_s"], "speedup": v_wall * a.seeds / ran[0][1]["batch_wall_time_s"],
+         "goal_met": bool(all(abs(fitted["error"][k]) < 0.05 for k in FITTED)),
+         "spread": sig, "spread_dof": dof, "error_se": se, "goal": fitted["verdict"],
+         "packings_needed": packings_needed(fitted["error"], sig)}
     if a.seeds > 1:
         s["target_wall_time_note"] = f"the target's {a.seeds} packings ran as one batch; its time over {a.seeds}"
     s["figure"] = str(figure(out, s, runs, log))

@@ -68,3 +68,21 @@ def test_preset_records_are_the_one_home_of_keywords_and_defaults(tmp_path):
     assert presets.defaults("thesis-discharge")["outlet"] == presets.DISCHARGE[0].outlet == 0.06
     assert presets.defaults("thesis-discharge")["t_end"] == 100.0 and presets.defaults("thesis-fill")["every"] == 0.2
     assert "outlet_tries" in presets.keywords("thesis-discharge") and "rate" not in presets.keywords("thesis-discharge")
+
+
+def test_a_preset_sets_the_implicit_dashpots_cg_iterations_and_checks_them(tmp_path):
+    """``cg_iterations`` reaches the scene and the record (a scene file's [scene] key of the
+    same range), and a value outside the range is an error naming it."""
+    from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE
+    from silojax.silo import presets
+
+    kw = dict(n=40, variant="fast", t_end=0.05, sample_every=0.01, integrator="implicit-dashpot")
+    assert presets.silo_fill(30.0, 100.0, **kw).scene.cg_iterations == CG_ITERATIONS
+    s = presets.silo_fill(30.0, 100.0, cg_iterations=4, **kw)
+    assert s.scene.cg_iterations == 4 and s.config["scene"]["cg_iterations"] == 4
+    d = presets.silo_discharge(45.0, n=30, width=0.1, height=0.3, variant="fast", t_end=0.05, outlet=0.03,
+                               cg_iterations=5, bed_cache=tmp_path)
+    assert d.scene.cg_iterations == 5
+    for bad in (0, CG_ITERATIONS_RANGE[1] + 1, 2.5):
+        with pytest.raises(ValueError, match=rf"cg_iterations = {bad}: allowed integers in \[1, 200\]"):
+            presets.silo_fill(30.0, 100.0, cg_iterations=bad, **kw)

@@ -60,3 +60,33 @@ def test_calibrate_fast_quick(tmp_path, parameter):
         assert grid[twin]["dt"] / grid[default]["dt"] == pytest.approx(np.sqrt(twin / default), rel=0.05)
         for g in grid.values():  # no timing asserted: the speed-up is the ratio of the recorded wall times
             assert g["speedup"] == pytest.approx(s["target_wall_time_s"] / g["wall_time_s"], rel=1e-12)
+
+
+def test_the_noise_of_an_error_is_the_packings_spread():
+    """The pooled spread is the sample standard deviation of x / x̄ (one group: numpy's, ddof 1);
+    the error of two means over S packings carries σ√(2/S); the goal's verdict weighs the error
+    against 2σ, and the packings that would decide it follow from the same bound."""
+    mod = load_experiment("calibrate_fast")
+    xs = [0.9, 1.0, 1.2]
+    group = [dict.fromkeys(mod.MEASURES, x) for x in xs]
+    sig, dof = mod.spread([group, group[:1]])  # a one-packing group adds nothing
+    r = np.array(xs) / np.mean(xs)
+    assert dof == 2 and sig["left hopper"] == pytest.approx(np.std(r, ddof=1), rel=1e-12)
+    two = [dict.fromkeys(mod.MEASURES, 1.0), dict.fromkeys(mod.MEASURES, 1.1)]
+    sig2, dof2 = mod.spread([group, two])  # pooled: the squared deviations over the dof
+    d2 = np.sum((np.array([1.0, 1.1]) / 1.05 - 1) ** 2)
+    assert dof2 == 3 and sig2["gate"] == pytest.approx(np.sqrt((np.sum((r - 1) ** 2) + d2) / 3), rel=1e-12)
+    assert mod.spread([group[:1]]) == ({}, 0)
+    se = mod.error_noise(dict.fromkeys(mod.MEASURES, 0.06), 2)
+    assert se["C→D mean"] == pytest.approx(0.06)
+    err = dict.fromkeys(mod.MEASURES, 0.0)
+    assert mod.verdict(err, dict.fromkeys(mod.MEASURES, 0.02)) == "met"  # 0 + 2·2 % < 5 %
+    assert mod.verdict(err, se) == "within the noise"  # 2·6 % > 5 %
+    assert mod.verdict(dict.fromkeys(mod.MEASURES, 0.2), se) == "missed"  # 20 % − 12 % > 5 %
+    assert mod.verdict(err, {}) == "met" and mod.verdict(dict.fromkeys(mod.MEASURES, 0.06), {}) == "missed"
+    # |e| = 1 %, σ = 5 %: 2σ√(2/S) < 4 % needs S > 2·(10/4)² = 12.5
+    e1, s5 = dict.fromkeys(mod.MEASURES, 0.01), dict.fromkeys(mod.MEASURES, 0.05)
+    assert mod.packings_needed(e1, s5) == 13
+    assert mod.verdict(e1, mod.error_noise(s5, 13)) == "met" and mod.verdict(e1, mod.error_noise(s5, 12)) != "met"
+    assert mod.packings_needed(dict.fromkeys(mod.MEASURES, 0.05), sig) == float("inf")
+    assert mod.packings_needed(err, {}) is None

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from silojax.dem import integrate, materials, neighbors
-from silojax.dem.model import THICKNESS, distinct_masses
+from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE, THICKNESS, distinct_masses
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo_geometry
 
@@ -36,7 +36,7 @@ _SCENE = {
     "max_overlap": ("num", 0.0, 1.0, 0.5),
     "allow_overlap": ("bool", None, None, False),  # start with overlaps > engine.MAX_INITIAL_OVERLAP
     "limit_damping": ("bool", None, None, False),
-    "cg_iterations": ("int", 1, 200, 12),
+    "cg_iterations": ("int", *CG_ITERATIONS_RANGE, CG_ITERATIONS),
     "name": ("any", None, None, "scene"),
 }
 _CONTACT = {

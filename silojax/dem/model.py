@@ -34,6 +34,10 @@ if TYPE_CHECKING:  # annotations only: these modules sit beside this one, not be
     from silojax.dem.inlet import InletParams
 
 THICKNESS = 7.5e-3  # m: the thesis's disc (and silo) thickness out of the plane, every scene's default
+# the implicit dashpot's CG iterations per step (``implicit-dashpot`` only): the default, and
+# the range a scene file or a preset accepts; the residual each run reached is in its checks
+CG_ITERATIONS = 12
+CG_ITERATIONS_RANGE = (1, 200)
 
 # in-run check codes (State.checks.fail_code)
 FAIL_CODES = {
@@ -63,7 +67,7 @@ class Scene:
     origin: tuple = (0.0, 0.0)
     box: tuple = (1.0, 1.0)
     limit_damping: bool = False
-    cg_iterations: int = 12
+    cg_iterations: int = CG_ITERATIONS
     max_overlap: float = 0.5
     thickness: float = THICKNESS
     dtype: str = "float64"

@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike
 
 from silojax.core import geometry
 from silojax.dem import engine, inlet, materials, stability
-from silojax.dem.model import THICKNESS, distinct_masses, real_dtype
+from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE, THICKNESS, distinct_masses, real_dtype
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo
 from silojax.silo.scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
@@ -126,6 +126,7 @@ class RunOptions:
     t_end: float = 130.0  # s
     dt: float | str = "auto"  # s, or "auto" (see time_step)
     integrator: str | None = None  # None: the variant's (see time_step)
+    cg_iterations: int = CG_ITERATIONS  # the implicit dashpot's CG iterations per step
     sample_every: float | None = None  # s; None: SAMPLE_EVERY, or t_end if shorter
     dtype: str = "float64"
     skin: float = 1.5e-3  # m, the neighbour list's skin
@@ -221,6 +222,9 @@ def _silo_common(g: SiloSpec, run: RunOptions, headroom: float) -> SiloBase:
     """What the silo presets share: checked inputs, the size mix, contact laws, integrator
     and Δt, walls and sensor bins. ``headroom``: the band at the top the bed must stay below."""
     _check_range("t_end", run.t_end, 0.0, 1e7)
+    lo, hi = CG_ITERATIONS_RANGE
+    if not (isinstance(run.cg_iterations, int) and lo <= run.cg_iterations <= hi):
+        raise ValueError(f"cg_iterations = {run.cg_iterations!r}: allowed integers in [{lo}, {hi}]")
     sample_every = min(SAMPLE_EVERY, run.t_end) if run.sample_every is None else run.sample_every
     _check_range("sample_every", sample_every, 0.0, run.t_end)
     if not (isinstance(g.n, int) and g.n >= 1):
@@ -270,7 +274,8 @@ def fill(g: SiloSpec, q: InletBand, run: RunOptions) -> Setup:
     scene, park = engine.make_scene(
         g.n, dt_used, radius=base.radius, positions=centre, wall_a=base.wall_a, wall_b=base.wall_b,
         wall_bins=base.bins, neighbor=run.neighbor, skin=run.skin, domain=((0.0, 0.0), (g.width, g.height)),
-        integrator=base.integrator, dtype=run.dtype, thickness=g.thickness, inlet_every=every,
+        integrator=base.integrator, cg_iterations=run.cg_iterations, dtype=run.dtype, thickness=g.thickness,
+        inlet_every=every,
         inlet_tries=q.tries, inlet_blocked=q.blocked)
     ip = inlet.make_params(q.rate, lower, upper, q.velocity, t_stop=q.stop, dtype=real_dtype(scene))
     params = engine.make_params(scene, base.pp, base.pw, (0.0, -9.81), base.wall_a, base.wall_b, ip)
@@ -285,7 +290,8 @@ def fill(g: SiloSpec, q: InletBand, run: RunOptions) -> Setup:
         "inlet": {"rate": q.rate, "lower": list(lower), "upper": list(upper),  # the scene file's [inlet] keys
                   "velocity": list(q.velocity), "count": g.n, "t_stop": q.stop, "seed": g.seed,
                   "blocked": q.blocked, "estimate": band, "time_to_insert_all": fill_time},
-        "scene": {"t_end": run.t_end, "dt_used": dt_used, "integrator": base.integrator, "dtype": run.dtype,
+        "scene": {"t_end": run.t_end, "dt_used": dt_used, "integrator": base.integrator,
+                  "cg_iterations": run.cg_iterations, "dtype": run.dtype,
                   "thickness": g.thickness},
         "contact": materials.scene_table(base.pp), "wall_contact": materials.scene_table(base.pw),
         "walls": _walls_record(base),
@@ -426,7 +432,7 @@ def discharge(g: SiloSpec, o: OutletSpec, run: RunOptions) -> DischargeSetup:
         g.n, dt_used, radius=base.radius, positions=pos, wall_a=base.wall_a, wall_b=base.wall_b,
         wall_bins=base.bins, neighbor=run.neighbor, skin=run.skin,
         domain=((0.0, y_cut - 4 * max(g.radii)), (g.width, top)), integrator=base.integrator,
-        dtype=run.dtype, thickness=g.thickness, outlet_every=every, outlet_tries=o.tries)
+        cg_iterations=run.cg_iterations, dtype=run.dtype, thickness=g.thickness, outlet_every=every, outlet_tries=o.tries)
     lower, upper = (0.0, g.height - o.reentry_height), (g.width, g.height)
     op = outflow.make_params(o.mode, y_cut, lower, upper, dtype=real_dtype(scene))
     closed = engine.make_params(scene, base.pp, base.pw, (0.0, -9.81), base.wall_a, base.wall_b,
@@ -451,7 +457,8 @@ def discharge(g: SiloSpec, o: OutletSpec, run: RunOptions) -> DischargeSetup:
         "silo": {"width": g.width, "height": g.height, "angle": g.angle, "outlet": g.outlet, "gate": False,
                  "hopper_height": h},
         "discharge": outflow.record(o.mode, y_cut, lower, upper, g.n, o.arch_window),
-        "scene": {"t_end": run.t_end, "dt_used": dt_used, "integrator": base.integrator, "dtype": run.dtype,
+        "scene": {"t_end": run.t_end, "dt_used": dt_used, "integrator": base.integrator,
+                  "cg_iterations": run.cg_iterations, "dtype": run.dtype,
                   "thickness": g.thickness, "density": SOYBEAN_DENSITY},
         "contact": materials.scene_table(base.pp), "wall_contact": materials.scene_table(base.pw),
         "walls": _walls_record(base),
