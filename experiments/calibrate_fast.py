@@ -19,7 +19,11 @@ stayed 3 % low from k/10 to k/3, so the fourth is the damping ratio ζ of both l
 (``--parameter damping_ratio``): ``verbatim``'s dashpots are overdamped (ζ 16–37), and a
 dashpot pulls a separating pair back, which no restitution (ζ < 1) can say. The guard keeps
 fast's Δt to ζ ≈ 2.6, and beyond that its bound falls as 1/ζ (Δt 5.4e-6 s at ζ = 6, 2.3×
-the steps), so the grid stops at 6 and each value is a batch of its own.
+the steps), so the grid stops at 6 and each value is a batch of its own. Under the implicit
+dashpot (below) ζ = 6 matched best and ζ = 12 left the bed 13 % higher (loose, at rest by
+2.6 s). An overdamped contact relaxes over τ = η/k = 2ζ/ω₀, and softening k by 10 at a fixed
+ζ makes τ √10 longer than the table's. So the fifth is the dashpot itself (``--parameter dashpot``): Table 4.1's η_n
+over it, which at 10 (the softening) keeps the table's τ, with ζ the table's over √10.
 
 Why not by gradients: through a 3 s fill the gradient of a wall pressure is chaos
 (docs/calibration.md: a 0.1 s window already parts from finite differences; a discharge is
@@ -28,7 +32,8 @@ compiled program: the grid is one vmapped sweep, the loss is measured on each ca
 minimum is refined by a parabola (in log e, log softening or log ζ, or in μ). With ``--seeds S`` the target and every
 grid case are S packings, and the loss is that of the means over them. The fitted value is
 then run again on the same packings as one batch, as the target was: the target's wall time
-over its wall time is the speed kept (the same cases on the same cores).
+over its wall time is the speed kept (the same cases on the same cores). Where Δt follows the
+parameter and the fitted value is a grid value, that value's batch is already this run.
 
 Above ζ ≈ 2.6 velocity Verlet's Δt falls as 1/ζ; ``--integrator implicit-dashpot`` takes the
 normal dashpot implicitly instead (as ``verbatim`` does), so Δt stays the softened contact's,
@@ -40,8 +45,10 @@ checks).
     python experiments/calibrate_fast.py --parameter restitution --grid 0.01 0.05 0.15 0.3   # the e fit: 40 min
     python experiments/calibrate_fast.py --parameter softening --seeds 2     # k/10, k/7, k/5, k/3: about an hour
     python experiments/calibrate_fast.py --parameter damping_ratio --seeds 2 # ζ 0.358, 1, 2.5, 6: about 40 min
-    python experiments/calibrate_fast.py --parameter damping_ratio --seeds 2 --grid 6 12 24 \
-        --integrator implicit-dashpot --cg-iterations 4                      # overdamped, Δt kept: about 25 min
+    python experiments/calibrate_fast.py --parameter damping_ratio --seeds 2 --grid 4 6 8 12 \
+        --integrator implicit-dashpot --cg-iterations 4                      # overdamped, Δt kept: about 35 min
+    python experiments/calibrate_fast.py --parameter dashpot --seeds 2 --grid 10 \
+        --integrator implicit-dashpot --cg-iterations 4                      # Table 4.1's η/k kept: about 15 min
 
 Loss: the rms of the relative errors of the C→D mean pressure and of each hopper wall's
 mean, over the window (0.75 t_end, t_end] when both beds are at rest. Writes summary.json,
@@ -74,8 +81,10 @@ PARAMETERS = {  # name: (the variant's value, --quick's twin target, default gri
     "softening": (presets.FAST_SOFTENING, 4.0, [10.0, 7.0, 5.0, 3.0], (0.0, 1e3), True),
     # ζ of e = 0.3 to three figures (so the grid holds the variant), then overdamped contacts
     "damping_ratio": (ZETA_FAST, 2.0, [ZETA_FAST, 1.0, 2.5, 6.0], (0.0, 1e3), True),
+    # Table 4.1's dashpots over this number (at the softening, 10: the table's relaxation time η/k)
+    "dashpot": (presets.FAST_SOFTENING, 20.0, [5.0, 10.0, 20.0], (0.0, 1e3), True),
 }
-OWN_DT = {"softening", "damping_ratio"}  # Δt follows the parameter: each grid value runs as a batch of its own
+OWN_DT = {"softening", "damping_ratio", "dashpot"}  # Δt follows the parameter: each grid value runs as a batch of its own
 WALLS = ("left hopper", "right hopper", "gate")
 FITTED = ("C→D mean", "left hopper", "right hopper")  # what the loss and the goal (< 5 %) cover
 MEASURES = ("C→D mean", *WALLS, "bed height (m)")
@@ -227,7 +236,7 @@ def figure(out: Path, s: dict, runs: dict, log: bool) -> Path:
         axs[0].set_xticks(x, [f"{v:g}" for v in x])
         axs[0].minorticks_off()
     what = {"friction": " (particle–particle μ)", "softening": " (Table 4.1's k_n, k_t over it)",
-            "damping_ratio": " (ζ, both laws)"}.get(s["parameter"], "")
+            "damping_ratio": " (ζ, both laws)", "dashpot": " (Table 4.1's η_n over it)"}.get(s["parameter"], "")
     axs[0].set_xlabel(f"{s['parameter']} of the fast variant{what}")
     axs[0].set_ylabel(f"fast − {s['target_run']} (% of it)")
     axs[0].set_title(f"mean wall pressure at rest and bed height, against {s['target_run']}" + (
@@ -262,7 +271,8 @@ def markdown(s: dict) -> str:
     for g in s["grid"]:
         own = f"its own batch, {g['wall_time_s']:.0f} s a case, {g['speedup']:.2f}×" if "speedup" in g else "one batch"
         rows(f"fast, {s['parameter']} = {g['value']:g} (grid, {own})" + (f"; {g['verdict']}" if S > 1 else ""), g)
-    rows(f"fast, fitted {s['parameter']} = {s['fitted']['value']:.3g}" + (f"; {s['goal']}" if S > 1 else ""),
+    again = " (the grid's batch)" if s.get("fitted_from_grid") else ""
+    rows(f"fast, fitted {s['parameter']} = {s['fitted']['value']:.3g}{again}" + (f"; {s['goal']}" if S > 1 else ""),
          s["fitted"], f"{s['fitted_wall_time_s'] / S:.0f}")
     L += ["", f"Fitted {s['parameter']} = {s['fitted']['value']:.4g}; the grid's {s.get('grid_batches', 1)} batch(es) took "
           f"{s['grid_wall_time_s']:.0f} s for {len(s['grid']) * S} cases. Speed-up kept (the target's batch of "
@@ -343,8 +353,14 @@ def main(argv=None):
     print(f"fitted {a.parameter} = {x_fit:.4g} (grid losses: {losses})")
 
     # the fitted value on the same packings as one batch, as the target ran: its wall time
-    # against the target's is the speed kept, the same cases on the same cores
-    ran = run_cases(out, "fitted", [("fast", x_fit, s) for s in seeds], a)
+    # against the target's is the speed kept, the same cases on the same cores. A grid value
+    # that ran as a batch of its own is that batch already (the same cases in the same
+    # program: the same numbers), so it is not run again.
+    again = [i for i, x in enumerate(a.grid) if x == x_fit] if a.parameter in OWN_DT else []
+    if again:
+        ran = done[again[0] * a.seeds:(again[0] + 1) * a.seeds]
+    else:
+        ran = run_cases(out, "fitted", [("fast", x_fit, s) for s in seeds], a)
     fitted = evaluate(x_fit, ran, target["measures"], window)
     fitted["verdict"] = verdict(fitted["error"], se)
     label = "target" if a.quick else "verbatim"
@@ -356,7 +372,8 @@ def main(argv=None):
          "target_wall_time_s": v_wall, "target_steps": tdone[0][1]["steps"], "target_dt": tdone[0][1]["dt"],
          "fast_steps": ran[0][1]["steps"], "fast_dt": ran[0][1]["dt"], "grid": grid,
          "grid_wall_time_s": float(sum(walls)), "grid_batches": len(walls), "fitted": fitted,
-         "fitted_wall_time_s": ran[0][1]["batch_wall_time_s"], "speedup": v_wall * a.seeds / ran[0][1]["batch_wall_time_s"],
+         "fitted_from_grid": bool(again), "fitted_wall_time_s": ran[0][1]["batch_wall_time_s"],
+         "speedup": v_wall * a.seeds / ran[0][1]["batch_wall_time_s"],
          "goal_met": bool(all(abs(fitted["error"][k]) < 0.05 for k in FITTED)),
          "spread": sig, "spread_dof": dof, "error_se": se, "goal": fitted["verdict"],
          "packings_needed": packings_needed(fitted["error"], sig)}

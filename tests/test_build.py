@@ -86,3 +86,22 @@ def test_a_preset_sets_the_implicit_dashpots_cg_iterations_and_checks_them(tmp_p
     for bad in (0, CG_ITERATIONS_RANGE[1] + 1, 2.5):
         with pytest.raises(ValueError, match=rf"cg_iterations = {bad}: allowed integers in \[1, 200\]"):
             presets.silo_fill(30.0, 100.0, cg_iterations=bad, **kw)
+
+
+def test_fast_laws_soften_the_dashpot_with_the_springs_at_the_tables_relaxation_time():
+    """``fast_laws(dashpot=s)``: Table 4.1's η_n over s, so at s = the softening each law's
+    relaxation time η_n / k_n is the table's, and its damping ratio the table's over √s."""
+    from silojax.dem import materials
+    from silojax.silo import presets
+
+    table = materials.thesis_table_4_1()
+    laws = presets.fast_laws(dashpot=10.0)
+    m = 3e-4  # kg, any mass: ζ = η / (2 √(k m)) for each
+    for law, t in zip(laws, table):
+        assert not law.damping_is_ratio
+        assert float(law.damping) / float(law.kn) == pytest.approx(float(t.damping) / float(t.kn), rel=1e-12)
+        zeta = lambda L: float(L.damping) / (2 * np.sqrt(float(L.kn) * m))  # noqa: E731
+        assert zeta(law) == pytest.approx(zeta(t) / np.sqrt(10.0), rel=1e-12)
+    assert float(presets.fast_laws(dashpot=20.0)[0].damping) == pytest.approx(float(table[0].damping) / 20, rel=1e-12)
+    with pytest.raises(ValueError, match="damping_ratio or dashpot, not both"):
+        presets.fast_laws(damping_ratio=2.0, dashpot=10.0)

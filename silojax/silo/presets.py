@@ -50,20 +50,32 @@ def contact_laws(variant: str) -> tuple[materials.ContactLaw, materials.ContactL
 
 
 def fast_laws(restitution: float = FAST_RESTITUTION, friction: float | None = None, softening: float = FAST_SOFTENING,
-              damping_ratio: float | None = None) -> tuple[materials.ContactLaw, materials.ContactLaw]:
+              damping_ratio: float | None = None,
+              dashpot: float | None = None) -> tuple[materials.ContactLaw, materials.ContactLaw]:
     """The ``fast`` variant's (particle–particle, particle–wall) laws: Table 4.1's k_n and k_t
-    over ``softening`` (a pure number; 10 by default), its friction, and normal damping for restitution e
-    (ζ from e, η_n = 2ζ √(k_n m_eff), so η follows k at fixed e), or, with ``damping_ratio``,
-    that ζ itself (beyond 1, where no e describes it: ``verbatim``'s ζ are 16–37). A
-    restitution other than 0.3, a particle–particle friction μ other than the table's,
-    another softening or a damping ratio is what experiments/calibrate_fast.py fits against
-    ``verbatim``; the guard's Δt ∝ 1/√k_n then follows the softening."""
+    over ``softening`` (a pure number; 10 by default), its friction, and one of three normal dampings:
+
+    - restitution e (ζ from e, η_n = 2ζ √(k_n m_eff), so η follows k at fixed e), the default;
+    - ``damping_ratio``: that ζ itself (beyond 1, where no e describes it: ``verbatim``'s ζ
+      are 16–37);
+    - ``dashpot``: Table 4.1's dashpot η_n (N·s/m) over this pure number. At ``dashpot`` =
+      ``softening`` the contact's relaxation time τ = η_n / k_n is the table's (4.6 ms between
+      discs, 2.5 ms on a wall): an overdamped contact creeps as ``verbatim``'s does, and ζ is
+      the table's over √softening.
+
+    A restitution other than 0.3, a particle–particle friction μ other than the table's,
+    another softening, a damping ratio or a dashpot is what experiments/calibrate_fast.py fits
+    against ``verbatim``; the guard's Δt ∝ 1/√k_n then follows the softening."""
     s = softening
     table = materials.thesis_table_4_1()
     mus = (table[0].mu if friction is None else friction, table[1].mu)
-    damping = {"restitution": restitution} if damping_ratio is None else {"damping_ratio": damping_ratio}
-    pp, pw = (materials.make_law(float(law.kn) / s, float(law.kt) / s, float(mu), **damping)
-              for law, mu in zip(table, mus))
+    if damping_ratio is not None and dashpot is not None:
+        raise ValueError("fast_laws: give damping_ratio or dashpot, not both")
+    damping = ({"restitution": restitution} if damping_ratio is None else {"damping_ratio": damping_ratio},) * 2
+    if dashpot is not None:
+        damping = tuple({"damping": float(law.damping) / dashpot} for law in table)
+    pp, pw = (materials.make_law(float(law.kn) / s, float(law.kt) / s, float(mu), **d)
+              for law, mu, d in zip(table, mus, damping))
     return pp, pw
 
 
