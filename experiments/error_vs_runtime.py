@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from silojax.dem import engine, materials, runner, stability
-from silojax.dem.model import disc_mass, distinct_masses
+from silojax.dem.model import Discs, Walls, disc_mass, distinct_masses
 from silojax.silo import presets, scenes
 
 INTEGRATORS = ("velocity-verlet", "leapfrog", "centred", "implicit-dashpot")
@@ -101,13 +101,10 @@ class Collision:
 
     def build(self, integ, dt, dtype):
         _guard(integ, dt, self.law, self.law, [self.m], has_pairs=False)
-        pos = np.array([[0.0, R + self.gap]])
-        wa, wb = np.array([[-1.0, 0.0]]), np.array([[1.0, 0.0]])
-        scene, park = engine.make_scene(1, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
-                                        integrator=integ, dtype=dtype, thickness=THICK)
-        params = engine.make_params(scene, self.law, self.law, (0.0, 0.0), wa, wb)
-        st = engine.init_state(scene, params, pos, [[0.0, -self.v0]], radius=R,
-                               density=scenes.SOYBEAN_DENSITY, park=park)
+        disc = Discs([[0.0, R + self.gap]], R, scenes.SOYBEAN_DENSITY, velocity=[[0.0, -self.v0]])
+        floor = Walls(np.array([[-1.0, 0.0]]), np.array([[1.0, 0.0]]))
+        scene, params, st = engine.make_run(disc, (self.law, self.law), dt, walls=floor, gravity=(0.0, 0.0),
+                                            integrator=integ, dtype=dtype, thickness=THICK)
         return scene, params, st, int(round(self.sample / dt)), self.n_samples
 
     def _v(self, t):
@@ -152,19 +149,16 @@ class Column:
         ks = [20, 80] if quick else [20, 40, 80, 160, 320, 640, 1280]
         ks = [int(round(k * self.sample / 0.002)) for k in ks]  # Δt from 1e-4 s down
         self.ladder = [self.sample / k for k in ks]
-        self.walls = (np.array([[0.0, 0.0], [self.width, 0.0], [0.0, 0.3]]),
-                      np.array([[self.width, 0.0], [self.width, 0.3], [0.0, 0.0]]))
+        self.walls = Walls(np.array([[0.0, 0.0], [self.width, 0.0], [0.0, 0.3]]),
+                           np.array([[self.width, 0.0], [self.width, 0.3], [0.0, 0.0]]), bins=(5, 5, 5))
         self.masses = list(distinct_masses(scenes.SOYBEAN_DENSITY, radius, THICK))
 
     def build(self, integ, dt, dtype):
         _guard(integ, dt, self.pp, self.pw, self.masses)
-        wa, wb = self.walls
-        scene, park = engine.make_scene(self.n, dt, radius=self.radius, positions=self.pos, wall_a=wa,
-                                        wall_b=wb, wall_bins=(5, 5, 5), neighbor="all-pairs",
-                                        integrator=integ, dtype=dtype, thickness=THICK)
-        params = engine.make_params(scene, self.pp, self.pw, (0.0, -9.81), wa, wb)
-        st = engine.init_state(scene, params, self.pos, self.vel, radius=self.radius,
-                               density=scenes.SOYBEAN_DENSITY, park=park)
+        discs = Discs(self.pos, self.radius, scenes.SOYBEAN_DENSITY, velocity=self.vel)
+        scene, params, st = engine.make_run(discs, (self.pp, self.pw), dt, walls=self.walls,
+                                            gravity=(0.0, -9.81), neighbor="all-pairs", integrator=integ, dtype=dtype,
+                                            thickness=THICK)
         return scene, params, st, int(round(self.sample / dt)), self.n_samples
 
     def reference(self, rtol=1e-10):

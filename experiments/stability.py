@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from silojax.dem import engine, integrate, materials, runner, stability
-from silojax.dem.model import disc_mass
+from silojax.dem.model import Discs, Walls, disc_mass
 from silojax.silo.scenes import SOYBEAN_DENSITY
 
 R = 3.75e-3
@@ -81,15 +81,10 @@ def guard_bound(integrator, kn, zeta):
 def base_setup(integrator, dt=DT_REF, seed=0, cols=6, rows=3):
     """Scene, template params and the unit kick (velocities, spins) of the test bed."""
     pos, walls = lattice(cols, rows)
-    wa = np.array([w[0] for w in walls], float)
-    wb = np.array([w[1] for w in walls], float)
     n = len(pos)
-    scene, park = engine.make_scene(n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
-                                    neighbor="all-pairs", integrator=integrator, thickness=THICK)
-    pp, pw = laws(1e4, 0.1)
-    params = engine.make_params(scene, pp, pw, (0.0, -G), wa, wb)
-    st = engine.init_state(scene, params, pos, radius=R, density=SOYBEAN_DENSITY, park=park,
-                           ke_limit=np.inf)
+    scene, params, st = engine.make_run(Discs(pos, R, SOYBEAN_DENSITY), laws(1e4, 0.1), dt,
+                                        walls=Walls.from_segments(walls), gravity=(0.0, -G), ke_limit=np.inf,
+                                        neighbor="all-pairs", integrator=integrator, thickness=THICK)
     rng = np.random.default_rng(seed)
     kick_v = rng.normal(0, 1, (n, 2))
     kick_w = rng.normal(0, 1, n) / R

@@ -24,11 +24,11 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
 import importlib.util  # noqa: E402
 import sys  # noqa: E402
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import silojax  # noqa: E402
 from silojax.dem import engine, materials  # noqa: E402
+from silojax.dem.model import Discs, Walls  # noqa: E402
 
 # Explicitly, as every entry point does: float64, synchronous CPU dispatch and XLA's classic CPU
 # emitters (silojax.configure).
@@ -52,19 +52,12 @@ def load_experiment(name: str):
 def build(positions, radius, *, density=1000.0, velocity=None, omega=None, pp=None, pw=None,
           walls=(), bins=None, gravity=(0.0, 0.0), dt=1e-6, integrator="velocity-verlet",
           neighbor="auto", skin=1e-3, allow_overlap=False, **kw):
-    pos = np.asarray(positions, float).reshape(-1, 2)
-    n = len(pos)
-    wa = np.array([w[0] for w in walls], float).reshape(-1, 2)
-    wb = np.array([w[1] for w in walls], float).reshape(-1, 2)
-    scene, park = engine.make_scene(n, dt, radius=radius, positions=pos, wall_a=wa, wall_b=wb,
-                                    wall_bins=bins, neighbor=neighbor, skin=skin,
-                                    integrator=integrator, **kw)
+    """(scene, params, state) of discs at ``positions`` inside ``walls`` [((ax, ay), (bx, by)), ...];
+    ``kw`` are the scene's (``engine.make_scene``). Default law: frictionless, k_n = 1e4 N/m."""
     pp = pp or materials.make_law(1e4, model="frictionless")
-    pw = pw or pp
-    params = engine.make_params(scene, pp, pw, gravity, wa, wb)
-    st = engine.init_state(scene, params, pos, velocity, omega, radius, density, park=park,
-                           allow_overlap=allow_overlap)
-    return scene, params, st
+    return engine.make_run(Discs(positions, radius, density, velocity, omega), (pp, pw or pp), dt,
+                           walls=Walls.from_segments(walls, bins), gravity=gravity, allow_overlap=allow_overlap,
+                           neighbor=neighbor, skin=skin, integrator=integrator, **kw)
 
 
 @pytest.fixture

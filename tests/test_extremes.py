@@ -21,7 +21,7 @@ from conftest import build
 from silojax import io
 from silojax.core import geometry
 from silojax.dem import engine, inlet, materials, runner, sensors, stability
-from silojax.dem.model import real_dtype
+from silojax.dem.model import Discs, Walls, real_dtype
 from silojax.silo import bed, flow, presets
 from silojax.silo import geometry as silo
 
@@ -167,13 +167,11 @@ def test_overlap_check_ignores_parked_particles_and_open_walls():
     active one, or an open gate through a disc, is no overlap."""
     law = materials.make_law(1e4, model="frictionless")
     pos = np.array([[0.0, 0.003], [0.0, 0.003]])  # slot 1 (parked) on top of slot 0
-    scene, park = engine.make_scene(2, 1e-6, radius=R, positions=pos)
-    params = engine.make_params(scene, law, law, (0.0, 0.0))
-    st = engine.init_state(scene, params, pos, radius=R, active=[True, False], park=park)
+    discs = Discs(pos, R, active=[True, False])
+    *_, st = engine.make_run(discs, (law, law), 1e-6, gravity=(0.0, 0.0))
     assert not bool(st.particles.active[1])
     wa, wb = np.array([[-1.0, 0.001]]), np.array([[1.0, 0.001]])  # a gate through slot 0
-    scene, _ = engine.make_scene(2, 1e-6, radius=R, positions=pos, wall_a=wa, wall_b=wb)
-    gate = engine.make_params(scene, law, law, (0.0, 0.0), wa, wb, wall_on=[False])
+    _, gate, _ = engine.make_run(discs, (law, law), 1e-6, walls=Walls(wa, wb, on=[False]), gravity=(0.0, 0.0))
     for p, hit in ((gate, None), (gate.replace(wall_on=jnp.asarray([True])), "wall")):
         rep = engine.initial_overlaps(p, pos, np.full(2, R), np.full(2, M), [True, False])
         assert rep["kind"] == hit
@@ -188,8 +186,7 @@ def test_overlap_check_is_neighbour_based_at_10000_discs():
     k = np.arange(10000)
     pos = np.stack([(k % 100) * 2.2 * R, (k // 100) * 2.2 * R], 1)
     pos[4321] = pos[4320] + [1.6 * R, 0.0]  # overlaps slot 4320 by 0.4 R (and no other)
-    scene, _ = engine.make_scene(1, 1e-6, radius=R, positions=pos[:1], neighbor="all-pairs")
-    params = engine.make_params(scene, FAST_PP, FAST_PW, (0.0, -G))
+    _, params, _ = engine.make_run(Discs(pos[:1], R), (FAST_PP, FAST_PW), 1e-6, gravity=(0.0, -G), neighbor="all-pairs")
     t0 = time.perf_counter()
     rep = engine.initial_overlaps(params, pos, np.full(10000, R), np.full(10000, M), np.ones(10000, bool))
     assert time.perf_counter() - t0 < 1.0
@@ -350,9 +347,8 @@ def pair_forces(dtype, pairs, kn=1e5):
     (``engine.DEMDynamics.force``) with positions stored in ``dtype``."""
     p0 = [[0.0, 0.0], [0.1, 0.0]]
     law = materials.make_law(kn, model="frictionless", damping=0.0)
-    scene, park = engine.make_scene(2, 1e-6, radius=R, positions=p0, neighbor="all-pairs", dtype=dtype)
-    params = engine.make_params(scene, law, law, (0.0, 0.0))
-    st = engine.init_state(scene, params, p0, radius=R, density=RHO, park=park)
+    scene, params, st = engine.make_run(Discs(p0, R, RHO), (law, law), 1e-6, gravity=(0.0, 0.0), neighbor="all-pairs",
+                                        dtype=dtype)
 
     def force(p):
         q = jnp.concatenate([p, jnp.zeros((2, 1), p.dtype)], 1)

@@ -14,6 +14,7 @@ import pytest
 from scipy.optimize import curve_fit
 
 from silojax.dem import engine, materials, runner
+from silojax.dem.model import Discs, Walls
 from silojax.silo import scenes
 
 W, N, G, MU_W, NB = 0.05, 600, 9.81, 0.35, 40
@@ -31,10 +32,8 @@ def settled_bin():
     wb = np.array([[0, -0.02], [W + 0.01, 0], [W, H]])  # which can then be lowered
     pp = materials.make_law(2.8322e4, 2.5740e4, 0.33, restitution=0.5)
     pw = materials.make_law(5.6645e4, 4.5314e4, MU_W, restitution=0.5)
-    scene, park = engine.make_scene(N, DT, radius=R, positions=pos, wall_a=wa, wall_b=wb,
-                                    wall_bins=(NB, 1, NB), neighbor="cell-list")
-    params = engine.make_params(scene, pp, pw, (0, -G), wa, wb)
-    st = engine.init_state(scene, params, pos, radius=R, density=scenes.SOYBEAN_DENSITY, species=sp, park=park)
+    scene, params, st = engine.make_run(Discs(pos, R, scenes.SOYBEAN_DENSITY, species=sp), (pp, pw), DT,
+                                        walls=Walls(wa, wb, (NB, 1, NB)), gravity=(0, -G), neighbor="cell-list")
     res = runner.run(scene, params, st, 0.35, sample_every=0.05, progress=False, log=None)
     for _ in range(5):  # the wall end points are traced params: move the floor down 0.1 mm
         params = params.replace(wall_a=params.wall_a.at[1, 1].add(-1e-4),

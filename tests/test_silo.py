@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from silojax.dem import engine, materials, runner
+from silojax.dem.model import Discs, Walls
 from silojax.silo import geometry as silo
 
 
@@ -30,10 +31,9 @@ def test_appendix_lengths():
 def test_bins_tile_the_walls_exactly():
     bins = silo.wall_bins(8, 10, 10)
     a, b = silo.silo_walls(0.4, 1.2, 45.0, 0.08)
-    scene, _ = engine.make_scene(1, 1e-5, radius=0.003, positions=[[0.2, 0.5]], wall_a=a, wall_b=b,
-                                 wall_bins=bins, neighbor="all-pairs")
     law = materials.make_law(1e4)
-    params = engine.make_params(scene, law, law, wall_a=a, wall_b=b)
+    scene, params, _ = engine.make_run(Discs([[0.2, 0.5]], 0.003), (law, law), 1e-5, walls=Walls(a, b, bins),
+                                       neighbor="all-pairs")
     st = runner.wall_static(scene, params)
     bs, be, bw = st["walls/bin_start"], st["walls/bin_end"], st["walls/bin_wall"]
     for w in range(5):

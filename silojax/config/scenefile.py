@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from silojax.dem import integrate, materials, neighbors
-from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE, THICKNESS, distinct_masses
+from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE, THICKNESS, Discs, Walls, distinct_masses
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo_geometry
 
@@ -440,8 +440,8 @@ def setup(cfg: dict) -> Setup:
     R = np.array([p["radius"] for p in P])
     rho = np.array([p["density"] for p in P])
     walls = cfg["walls"]
-    wa = np.array([w["start"] for w in walls]).reshape(-1, 2)
-    wb = np.array([w["end"] for w in walls]).reshape(-1, 2)
+    bounds = Walls(np.array([w["start"] for w in walls]).reshape(-1, 2), np.array([w["end"] for w in walls]).reshape(-1, 2),
+                   tuple(w["segments"] for w in walls))
     pp, pw = _make_law(cfg["contact"]), _make_law(cfg["wall_contact"])
     masses = distinct_masses(rho, R, sc["thickness"])
     rep = stability.stability_report(sc["integrator"], sc["dt"], pp, pw, masses,
@@ -464,36 +464,14 @@ def setup(cfg: dict) -> Setup:
             raise SceneError(str(e)) from None
         cfg["inlet"]["estimate"] = band
     outlet_kw, op, gate = _discharge(cfg, pos, R, n_active, dt) if "outlet" in cfg else ({}, None, None)
-    scene, park = engine.make_scene(
-        n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
-        wall_bins=tuple(w["segments"] for w in walls), neighbor=nb["strategy"], skin=nb["skin"],
-        capacity_multiplier=nb["capacity_multiplier"], integrator=sc["integrator"],
-        limit_damping=sc["limit_damping"], cg_iterations=sc["cg_iterations"],
-        max_overlap=sc["max_overlap"], thickness=sc["thickness"], dtype=sc["dtype"], air="air" in cfg,
-        **inlet_kw, **outlet_kw)
+    # (the inlet's and the outlet's numbers are made in float64; make_run casts them to the scene's type)
     ip = None
     if ic is not None:
-        from silojax.dem.model import real_dtype
-
-        ip = inlet.make_params(ic["rate"], ic["lower"], ic["upper"], ic["velocity"], ic["t_start"],
-                               ic["t_stop"], dtype=real_dtype(scene))
-    air_field = None
-    if "air" in cfg:
-        from silojax.fluid import background
-
-        a, g = cfg["air"], cfg["silo"]
-        air_field, info = background.silo_field(g["width"], g["height"], g["angle"], g["outlet"],
-                                                inflow=a["inflow"], density=a["density"],
-                                                viscosity=a["viscosity"], kind=a["field"], h=a["h"],
-                                                grid=a["grid"])
-        cfg["air"]["computed"] = info
+        ip = inlet.make_params(ic["rate"], ic["lower"], ic["upper"], ic["velocity"], ic["t_start"], ic["t_stop"])
     if op is not None:
         from silojax.dem import discharge
-        from silojax.dem.model import real_dtype
 
-        op = discharge.make_params(*op, dtype=real_dtype(scene))
-    params = engine.make_params(scene, pp, pw, sc["gravity"], wa, wb, ip, op, air_field=air_field)
-    active = np.arange(n) < n_active
+        op = discharge.make_params(*op)
     if "silo" in cfg:  # a closed silo: every particle starts inside its walls
         from silojax.silo import geometry as silo
 
@@ -507,13 +485,27 @@ def setup(cfg: dict) -> Setup:
     notes = []
     if "silo" not in cfg and n_active:
         notes += _outside_walls(cfg["walls"], pos[:n_active])
+    air_field = None
+    if "air" in cfg:
+        from silojax.fluid import background
+
+        a, g = cfg["air"], cfg["silo"]
+        air_field, info = background.silo_field(g["width"], g["height"], g["angle"], g["outlet"],
+                                                inflow=a["inflow"], density=a["density"],
+                                                viscosity=a["viscosity"], kind=a["field"], h=a["h"],
+                                                grid=a["grid"])
+        cfg["air"]["computed"] = info
+    discs = Discs(pos, R, rho, velocity=np.array([p["velocity"] for p in P]),
+                  omega=np.array([p["angular_velocity"] for p in P]), active=np.arange(n) < n_active,
+                  species=np.array([p["species"] for p in P]), layer=np.array([p["layer"] for p in P]))
+    scene_kw = dict(neighbor=nb["strategy"], skin=nb["skin"], capacity_multiplier=nb["capacity_multiplier"],
+                    integrator=sc["integrator"], limit_damping=sc["limit_damping"], cg_iterations=sc["cg_iterations"],
+                    max_overlap=sc["max_overlap"], thickness=sc["thickness"], dtype=sc["dtype"], **inlet_kw,
+                    **outlet_kw)
     try:
-        state = engine.init_state(
-            scene, params, pos, np.array([p["velocity"] for p in P]),
-            np.array([p["angular_velocity"] for p in P]), R, rho, active=active,
-            species=np.array([p["species"] for p in P]), layer=np.array([p["layer"] for p in P]),
-            park=park, inlet_seed=ic["seed"] if ic else 0, neighbor_slots=10 if ic else 0,
-            allow_overlap=sc["allow_overlap"])
+        scene, params, state = engine.make_run(
+            discs, (pp, pw), dt, walls=bounds, gravity=sc["gravity"], inlet=ip, outlet=op, air=air_field,
+            seed=ic["seed"] if ic else 0, neighbor_slots=10 if ic else 0, allow_overlap=sc["allow_overlap"], **scene_kw)
     except engine.InitialOverlapError as e:
         raise SceneError(str(e)) from None
     cfg = json.loads(json.dumps(cfg))

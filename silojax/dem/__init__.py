@@ -4,14 +4,16 @@ From the records up:
 
 - ``model``: ``Scene`` (static choices: sizes, integrator, neighbour strategy; compiled
   in), ``Params`` (traced numbers: contact laws, gravity, walls) and ``State`` (its
-  ``Particles`` and everything else a step carries forward);
+  ``Particles`` and everything else a step carries forward), and the records a run is built
+  from: ``Discs`` (the discs at t = 0) and ``Walls`` (segments, sensor bins, which take part);
 - ``materials`` (``ContactLaw``: k, η from a restitution, μ), ``contact`` (pair and wall
   force laws), ``neighbors`` (jax-md's neighbour lists, the tangential springs' remap),
   ``integrate`` (velocity Verlet, the implicit dashpot's CG solve), ``drag`` (air drag from
   a tabulated field);
 - ``inlet`` and ``discharge``: the inlet that inserts discs and the outlet that removes
   them, as blocks of the step;
-- ``engine``: ``make_scene``, ``make_params``, ``init_state``, ``make_step``;
+- ``engine``: ``make_run`` (discs, walls and contact laws in; scene, params and state out),
+  composed of ``make_scene``, ``make_params`` and ``init_state``; ``make_step``;
 - ``stability``: the guard that refuses an unstable Δt before a run starts;
 - ``runner``: ``run`` (``lax.scan`` chunks driven from Python: samples, checkpoints,
   overflow), ``rollout`` and ``batched_rollout`` (pure, differentiable, vmappable);

@@ -1,5 +1,8 @@
 """The DEM step: contact forces, integration, wall sensors and in-run checks (docs/model.md).
 
+A run is built by ``make_run(discs, laws, dt, walls=...)`` -> (scene, params, state), which
+composes ``make_scene`` (static), ``make_params`` (traced) and ``init_state`` (the state at t = 0).
+
 ``make_step(scene)`` returns pure functions of (params, state):
 
     needs_rebuild(state) -> bool      any particle moved more than skin/2 (cell list only)
@@ -33,7 +36,20 @@ from silojax.dem.discharge import OutletParams
 from silojax.dem.drag import AirField
 from silojax.dem.inlet import InletParams
 from silojax.dem.materials import ContactLaw
-from silojax.dem.model import Checks, Contacts, Params, Particles, Scene, Sensors, State, disc_mass, layout, real_dtype
+from silojax.dem.model import (
+    Checks,
+    Contacts,
+    Discs,
+    Params,
+    Particles,
+    Scene,
+    Sensors,
+    State,
+    Walls,
+    disc_mass,
+    layout,
+    real_dtype,
+)
 
 _FAR = 1e6  # position of the sentinel "particle" behind empty neighbour slots (m)
 # Largest initial overlap δ/min(R_i, R_j) (pairs) or δ/R_i (walls) ``init_state`` accepts.
@@ -670,7 +686,7 @@ def check_initial_overlaps(rep: dict, limit: float = MAX_INITIAL_OVERLAP) -> Non
         f"v = δ √(k_n/m_eff) = {rep['launch_speed']:.3g} m/s (k_n = {rep['k_n']:.4g} N/m, "
         f"m_eff = {rep['m_eff']:.4g} kg). Fix: move them apart (start from a lattice with a gap), "
         "let them settle first with softer contacts, or, if the overlap is meant, pass "
-        "allow_overlap=True to engine.init_state (scene files: [scene] allow_overlap = true)")
+        "allow_overlap=True to engine.make_run or init_state (scene files: [scene] allow_overlap = true)")
 
 
 def init_state(
@@ -873,6 +889,45 @@ def make_params(scene: Scene, pp: ContactLaw, pw: ContactLaw, gravity: ArrayLike
         raise ValueError(f"an air field is needed exactly when the scene has air drag (scene.air = {scene.air})")
     air = None if air_field is None else jax.tree.map(lambda a: jnp.asarray(a, dt_), air_field)
     return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb, ip, op, on, air)
+
+
+def make_run(
+    discs: Discs,
+    laws: tuple[ContactLaw, ContactLaw],
+    dt: float,
+    *,
+    walls: Walls | None = None,
+    gravity: ArrayLike = (0.0, -9.81),
+    inlet: InletParams | None = None,
+    outlet: OutletParams | None = None,
+    air: AirField | None = None,
+    seed: int = 0,
+    neighbor_slots: int = 0,
+    allow_overlap: bool = False,
+    ke_limit: float | None = None,
+    **scene_options: Any,
+) -> tuple[Scene, Params, State]:
+    """``(scene, params, state)`` of a run of ``discs`` inside ``walls`` (None: no walls), with
+    the contact laws ``laws`` = (particle–particle, particle–wall), time step ``dt`` (s) and
+    ``gravity`` (m/s²): ``make_scene``, then ``make_params``, then ``init_state``.
+
+    ``inlet``, ``outlet`` and ``air`` are the parameters of the blocks the scene has
+    (``inlet.make_params``, ``discharge.make_params``, ``drag.AirField``), at any float type:
+    they are cast to the scene's. The scene compiles air drag exactly when ``air`` is given
+    (``Scene.air``); its inlet and outlet blocks are its keywords. ``seed`` seeds the inlet's and the outlet's random draws;
+    ``neighbor_slots``, ``allow_overlap`` and ``ke_limit`` are ``init_state``'s. Every other
+    keyword is the scene's (``make_scene``: ``neighbor``, ``skin``, ``domain``, and the
+    ``Scene`` fields such as ``integrator``, ``dtype``, ``thickness``, ``inlet_every``).
+    """
+    d, w = discs, walls if walls is not None else Walls(None, None)
+    pp, pw = laws
+    scene, park = make_scene(d.n, dt, radius=d.radius, positions=d.position, wall_a=w.a, wall_b=w.b,
+                             wall_bins=w.bins, air=air is not None, **scene_options)
+    params = make_params(scene, pp, pw, gravity, w.a, w.b, inlet, outlet, wall_on=w.on, air_field=air)
+    state = init_state(scene, params, d.position, d.velocity, d.omega, d.radius, d.density, active=d.active,
+                       species=d.species, layer=d.layer, angle=d.angle, park=park, ke_limit=ke_limit,
+                       inlet_seed=seed, neighbor_slots=neighbor_slots, allow_overlap=allow_overlap)
+    return scene, params, state
 
 
 # --------------------------------------------------------------------------- energies

@@ -129,6 +129,55 @@ class Params:
     air: AirField | None = None  # when the scene has air drag
 
 
+# The inputs ``engine.make_run`` builds a run from. Plain records of arrays as given (NumPy,
+# lists or jnp): the builder's parts (``make_scene``, ``make_params``, ``init_state``) convert
+# them, each to what it keeps. (eq=False: records of arrays compare and hash by identity.)
+@dataclass(frozen=True, eq=False)
+class Walls:
+    """Wall segments from ``a`` to ``b`` and their sensor bins.
+
+    ``a``, ``b``: [W, 2] end points, m; ``bins``: sensor bins per wall (None: one each);
+    ``on``: [W] bool, the walls that take part (an open gate is off; None: all).
+    """
+
+    a: ArrayLike
+    b: ArrayLike
+    bins: tuple | None = None
+    on: ArrayLike | None = None
+
+    @classmethod
+    def from_segments(cls, segments, bins: tuple | None = None, on: ArrayLike | None = None) -> Walls:
+        """Walls from ``[((ax, ay), (bx, by)), ...]`` (m); an empty list gives none."""
+        a = np.array([s[0] for s in segments], float).reshape(-1, 2)
+        b = np.array([s[1] for s in segments], float).reshape(-1, 2)
+        return cls(a, b, bins, on)
+
+
+@dataclass(frozen=True, eq=False)
+class Discs:
+    """The discs a run starts with, one row per slot (the scene's capacity N = len(position)).
+
+    ``position`` [N, 2] m; ``radius`` [N] or one value, m; ``density`` [N] or one value,
+    kg/m³; ``velocity`` [N, 2] m/s and ``omega`` [N] rad/s (None: at rest); ``active`` [N]
+    bool (None: all; inactive slots wait parked, an inlet's queue after the last active one);
+    ``species``, ``layer`` [N] int (None: 0); ``angle`` [N] rad (None: 0).
+    """
+
+    position: ArrayLike
+    radius: ArrayLike
+    density: ArrayLike = 1000.0
+    velocity: ArrayLike | None = None
+    omega: ArrayLike | None = None
+    active: ArrayLike | None = None
+    species: ArrayLike | None = None
+    layer: ArrayLike | None = None
+    angle: ArrayLike | None = None
+
+    @property
+    def n(self) -> int:
+        return len(np.asarray(self.position).reshape(-1, 2))
+
+
 @pytree_dataclass
 class Contacts:
     """The neighbour table and the tangential springs that live on it: what a neighbour

@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike
 
 from silojax.core import geometry
 from silojax.dem import engine, inlet, materials, stability
-from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE, THICKNESS, distinct_masses, real_dtype
+from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE, THICKNESS, Discs, Walls, distinct_masses
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo
 from silojax.silo.scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
@@ -212,9 +212,7 @@ class SiloBase(NamedTuple):
     integrator: str
     dt: float  # s, snapped to divide sample_every
     report: dict  # the stability guard's report at dt
-    wall_a: np.ndarray  # [5, 2] m
-    wall_b: np.ndarray  # [5, 2] m
-    bins: tuple  # sensor bins per wall
+    walls: Walls  # the silo's five walls (a, b: [5, 2] m) and their sensor bins
     sample_every: float  # s
 
 
@@ -244,11 +242,18 @@ def _silo_common(g: SiloSpec, run: RunOptions, headroom: float) -> SiloBase:
     a, b = silo.silo_walls(g.width, g.height, g.angle, g.outlet)
     a, b = np.asarray(a, float), np.asarray(b, float)
     bins = silo.wall_bins(*g.wall_segments)  # (vertical, hopper, gate)
-    return SiloBase(R, species, notes, pp, pw, integrator, dt_used, rep, a, b, bins, sample_every)
+    return SiloBase(R, species, notes, pp, pw, integrator, dt_used, rep, Walls(a, b, bins), sample_every)
+
+
+def _scene_options(g: SiloSpec, run: RunOptions, base: SiloBase) -> dict:
+    """The ``engine.make_run`` scene keywords both silo presets take from their records."""
+    return dict(neighbor=run.neighbor, skin=run.skin, integrator=base.integrator, cg_iterations=run.cg_iterations,
+                dtype=run.dtype, thickness=g.thickness)
 
 
 def _walls_record(base: SiloBase) -> list:
-    return [{"start": base.wall_a[i].tolist(), "end": base.wall_b[i].tolist(), "segments": base.bins[i],
+    w = base.walls
+    return [{"start": w.a[i].tolist(), "end": w.b[i].tolist(), "segments": w.bins[i],
              "name": silo.WALL_NAMES[i]} for i in range(5)]
 
 
@@ -271,17 +276,13 @@ def fill(g: SiloSpec, q: InletBand, run: RunOptions) -> Setup:
     band = inlet.check_band(q.rate, lower, upper, q.velocity, (0.0, -9.81), base.radius, g.thickness,
                             mode=q.blocked, interval=every * dt_used, tries=q.tries)
     centre = np.tile([[0.5 * g.width, g.height - 0.5 * q.band_height]], (g.n, 1))
-    scene, park = engine.make_scene(
-        g.n, dt_used, radius=base.radius, positions=centre, wall_a=base.wall_a, wall_b=base.wall_b,
-        wall_bins=base.bins, neighbor=run.neighbor, skin=run.skin, domain=((0.0, 0.0), (g.width, g.height)),
-        integrator=base.integrator, cg_iterations=run.cg_iterations, dtype=run.dtype, thickness=g.thickness,
-        inlet_every=every,
-        inlet_tries=q.tries, inlet_blocked=q.blocked)
-    ip = inlet.make_params(q.rate, lower, upper, q.velocity, t_stop=q.stop, dtype=real_dtype(scene))
-    params = engine.make_params(scene, base.pp, base.pw, (0.0, -9.81), base.wall_a, base.wall_b, ip)
-    state = engine.init_state(scene, params, centre, radius=base.radius, density=SOYBEAN_DENSITY,
-                              active=np.zeros(g.n, bool), species=base.species, park=park,
-                              inlet_seed=g.seed, neighbor_slots=10)
+    # (made in float64, the inlet's numbers are cast to the scene's float type by make_run)
+    ip = inlet.make_params(q.rate, lower, upper, q.velocity, t_stop=q.stop)
+    queue = Discs(centre, base.radius, SOYBEAN_DENSITY, active=np.zeros(g.n, bool), species=base.species)
+    scene, params, state = engine.make_run(
+        queue, (base.pp, base.pw), dt_used, walls=base.walls, inlet=ip, seed=g.seed, neighbor_slots=10,
+        domain=((0.0, 0.0), (g.width, g.height)), inlet_every=every, inlet_tries=q.tries, inlet_blocked=q.blocked,
+        **_scene_options(g, run, base))
     fill_time = (g.n * float(np.mean(geometry.disc_volume(base.radius, g.thickness))) / inlet.from_ml_s(q.rate)
                  if q.rate > 0 else math.inf)
     config = {
@@ -425,21 +426,18 @@ def discharge(g: SiloSpec, o: OutletSpec, run: RunOptions) -> DischargeSetup:
     base = _silo_common(g, run, o.reentry_height)
     dt_used = base.dt
     top = 1.5 * g.height
-    pos = bed.lattice_in_silo(base.radius, g.width, g.height, g.angle, g.outlet, base.wall_a, base.wall_b, top=top)
+    pos = bed.lattice_in_silo(base.radius, g.width, g.height, g.angle, g.outlet, base.walls.a, base.walls.b, top=top)
     y_cut = outflow.default_y_cut(max(g.radii))
     every = stability.steps_per(o.interval, dt_used)
-    scene, park = engine.make_scene(
-        g.n, dt_used, radius=base.radius, positions=pos, wall_a=base.wall_a, wall_b=base.wall_b,
-        wall_bins=base.bins, neighbor=run.neighbor, skin=run.skin,
-        domain=((0.0, y_cut - 4 * max(g.radii)), (g.width, top)), integrator=base.integrator,
-        cg_iterations=run.cg_iterations, dtype=run.dtype, thickness=g.thickness, outlet_every=every, outlet_tries=o.tries)
     lower, upper = (0.0, g.height - o.reentry_height), (g.width, g.height)
-    op = outflow.make_params(o.mode, y_cut, lower, upper, dtype=real_dtype(scene))
-    closed = engine.make_params(scene, base.pp, base.pw, (0.0, -9.81), base.wall_a, base.wall_b,
-                                outlet_params=op, wall_on=[True] * 5)
-    params = closed.replace(wall_on=jnp.asarray([True, True, False, True, True]))
-    state = engine.init_state(scene, params, pos, radius=base.radius, density=SOYBEAN_DENSITY,
-                              species=base.species, park=park, inlet_seed=g.seed, neighbor_slots=10)
+    op = outflow.make_params(o.mode, y_cut, lower, upper)  # cast to the scene's float type by make_run
+    # the run starts with the gate (wall 2) open; the bed settles with it closed (params_closed)
+    scene, params, state = engine.make_run(
+        Discs(pos, base.radius, SOYBEAN_DENSITY, species=base.species), (base.pp, base.pw), dt_used,
+        walls=replace(base.walls, on=[True, True, False, True, True]), outlet=op, seed=g.seed, neighbor_slots=10,
+        domain=((0.0, y_cut - 4 * max(g.radii)), (g.width, top)), outlet_every=every, outlet_tries=o.tries,
+        **_scene_options(g, run, base))
+    closed = params.replace(wall_on=jnp.ones(5, bool))
     h = silo.hopper_height(g.width, g.angle, g.outlet)
     # (numbers as floats: the hash of 30 and of 30.0 must be the same bed)
     bed_config = {"n": g.n, "seed": g.seed, "silo": [float(v) for v in (g.width, g.height, g.angle, g.outlet)],

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from silojax.dem import engine, materials
-from silojax.dem.model import THICKNESS, distinct_masses
+from silojax.dem.model import THICKNESS, Discs, Walls, distinct_masses
 
 TABLE_4_1_RADII = (0.003, 0.00375)
 TABLE_4_1_FRACTIONS = (3500 / 7500, 4000 / 7500)
@@ -77,17 +77,11 @@ def vertical_bin(
     height = height or 1.3 * fill_h
     pos, R, species, layer = lattice_discs(n, (0.0, 0.0), (width, fill_h + pitch), seed=seed,
                                            fractions=TABLE_4_1_FRACTIONS)
-    walls = [((0.0, height), (0.0, 0.0)), ((0.0, 0.0), (width, 0.0)), ((width, 0.0), (width, height))]
-    wa = np.array([w[0] for w in walls])
-    wb = np.array([w[1] for w in walls])
+    walls = Walls.from_segments([((0.0, height), (0.0, 0.0)), ((0.0, 0.0), (width, 0.0)), ((width, 0.0), (width, height))],
+                                bins=(wall_bins,) * 3)
     if dt == "auto":
         masses = distinct_masses(SOYBEAN_DENSITY, R, thickness)
         dt = stability_report(integrator, "auto", pp, pw, masses)["dt"]
-    scene, park = engine.make_scene(n, dt, radius=R, positions=pos, wall_a=wa, wall_b=wb,
-                                    wall_bins=(wall_bins,) * 3, neighbor=neighbor, skin=skin,
-                                    integrator=integrator, dtype=dtype,
-                                    capacity_multiplier=capacity_multiplier, thickness=thickness)
-    params = engine.make_params(scene, pp, pw, (0.0, -9.81), wa, wb)
-    state = engine.init_state(scene, params, pos, radius=R, density=SOYBEAN_DENSITY,
-                              species=species, layer=layer, park=park)
-    return scene, params, state
+    return engine.make_run(Discs(pos, R, SOYBEAN_DENSITY, species=species, layer=layer), (pp, pw), dt, walls=walls,
+                           neighbor=neighbor, skin=skin, integrator=integrator, dtype=dtype,
+                           capacity_multiplier=capacity_multiplier, thickness=thickness)
