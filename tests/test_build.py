@@ -71,8 +71,8 @@ def test_preset_records_are_the_one_home_of_keywords_and_defaults(tmp_path):
 
 
 def test_a_preset_sets_the_implicit_dashpots_cg_iterations_and_checks_them(tmp_path):
-    """``cg_iterations`` reaches the scene and the record (a scene file's [scene] key of the
-    same range), and a value outside the range is an error naming it."""
+    """``cg_iterations`` reaches the scene and, under the implicit dashpot, the record (a scene
+    file's [scene] key of the same range), and a value outside the range is an error naming it."""
     from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE
     from silojax.silo import presets
 
@@ -80,6 +80,8 @@ def test_a_preset_sets_the_implicit_dashpots_cg_iterations_and_checks_them(tmp_p
     assert presets.silo_fill(30.0, 100.0, **kw).scene.cg_iterations == CG_ITERATIONS
     s = presets.silo_fill(30.0, 100.0, cg_iterations=4, **kw)
     assert s.scene.cg_iterations == 4 and s.config["scene"]["cg_iterations"] == 4
+    # velocity Verlet has no CG: its record leaves the number out rather than state one it ignores
+    assert "cg_iterations" not in presets.silo_fill(30.0, 100.0, **{**kw, "integrator": "velocity-verlet"}).config["scene"]
     d = presets.silo_discharge(45.0, n=30, width=0.1, height=0.3, variant="fast", t_end=0.05, outlet=0.03,
                                cg_iterations=5, bed_cache=tmp_path)
     assert d.scene.cg_iterations == 5

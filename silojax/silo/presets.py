@@ -263,6 +263,12 @@ def _scene_options(g: SiloSpec, run: RunOptions, base: SiloBase) -> dict:
                 dtype=run.dtype, thickness=g.thickness)
 
 
+def _integrator_record(run: RunOptions, base: SiloBase) -> dict:
+    """The record's integrator keys: the CG iterations only where the implicit dashpot uses them."""
+    cg = {"cg_iterations": run.cg_iterations} if base.integrator == "implicit-dashpot" else {}
+    return {"integrator": base.integrator, **cg}
+
+
 def _walls_record(base: SiloBase) -> list:
     w = base.walls
     return [{"start": w.a[i].tolist(), "end": w.b[i].tolist(), "segments": w.bins[i],
@@ -303,8 +309,7 @@ def fill(g: SiloSpec, q: InletBand, run: RunOptions) -> Setup:
         "inlet": {"rate": q.rate, "lower": list(lower), "upper": list(upper),  # the scene file's [inlet] keys
                   "velocity": list(q.velocity), "count": g.n, "t_stop": q.stop, "seed": g.seed,
                   "blocked": q.blocked, "estimate": band, "time_to_insert_all": fill_time},
-        "scene": {"t_end": run.t_end, "dt_used": dt_used, "integrator": base.integrator,
-                  "cg_iterations": run.cg_iterations, "dtype": run.dtype,
+        "scene": {"t_end": run.t_end, "dt_used": dt_used, **_integrator_record(run, base), "dtype": run.dtype,
                   "thickness": g.thickness},
         "contact": materials.scene_table(base.pp), "wall_contact": materials.scene_table(base.pw),
         "walls": _walls_record(base),
@@ -467,8 +472,7 @@ def discharge(g: SiloSpec, o: OutletSpec, run: RunOptions) -> DischargeSetup:
         "silo": {"width": g.width, "height": g.height, "angle": g.angle, "outlet": g.outlet, "gate": False,
                  "hopper_height": h},
         "discharge": outflow.record(o.mode, y_cut, lower, upper, g.n, o.arch_window),
-        "scene": {"t_end": run.t_end, "dt_used": dt_used, "integrator": base.integrator,
-                  "cg_iterations": run.cg_iterations, "dtype": run.dtype,
+        "scene": {"t_end": run.t_end, "dt_used": dt_used, **_integrator_record(run, base), "dtype": run.dtype,
                   "thickness": g.thickness, "density": SOYBEAN_DENSITY},
         "contact": materials.scene_table(base.pp), "wall_contact": materials.scene_table(base.pw),
         "walls": _walls_record(base),
