@@ -23,7 +23,8 @@ the steps), so the grid stops at 6 and each value is a batch of its own. Under t
 dashpot (below) the bed came within 2 % of ``verbatim``'s at ζ = 4–8, and ζ = 12 left it 13 %
 higher (loose, at rest by 2.6 s). An overdamped contact relaxes over τ = η/k = 2ζ/ω₀, and softening k by 10 at a fixed
 ζ makes τ √10 longer than the table's. So the fifth is the dashpot itself (``--parameter dashpot``): Table 4.1's η_n
-over it, which at 10 (the softening) keeps the table's τ, with ζ the table's over √10.
+over it, which at 10 (the softening) keeps the table's τ, with ζ the table's over √10. That left the bed 10.6 %
+loose, and over 20 (ζ 2.5–5.9) it came within 2 %: the packing follows ζ, not τ.
 
 Why not by gradients: through a 3 s fill the gradient of a wall pressure is chaos
 (docs/calibration.md: a 0.1 s window already parts from finite differences; a discharge is
@@ -48,7 +49,7 @@ checks).
     python experiments/calibrate_fast.py --parameter damping_ratio --seeds 2 --grid 4 6 8 12 \
         --integrator implicit-dashpot --cg-iterations 4                      # overdamped, Δt kept: about 35 min
     python experiments/calibrate_fast.py --parameter dashpot --seeds 2 --grid 10 \
-        --integrator implicit-dashpot --cg-iterations 4                      # Table 4.1's η/k kept: about 15 min
+        --integrator implicit-dashpot --cg-iterations 4                      # Table 4.1's η/k kept: about 8 min a value
 
 Loss: the rms of the relative errors of the C→D mean pressure and of each hopper wall's
 mean, over the window (0.75 t_end, t_end] when both beds are at rest. Writes summary.json,
