@@ -3,7 +3,7 @@
 Each wall is a segment with rounded ends, and a disc over the joint of two walls meets
 both. silojax drops a wall's end contact where a wall meeting it there touches the disc
 along its face and the two are collinear, or the corner is convex as the disc sees it
-(``engine._joint_mask``): there the end adds nothing but a second count. At a concave
+(``forces._joint_mask``): there the end adds nothing but a second count. At a concave
 corner both contacts stay. The silo's five walls meet at four corners, all concave from
 inside, and its sensor bins are only bins (the force sees five segments), so the rule
 should leave a silo alone. This experiment settles a closed silo at three bottom angles and

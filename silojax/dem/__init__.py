@@ -8,12 +8,17 @@ From the records up:
   from: ``Discs`` (the discs at t = 0) and ``Walls`` (segments, sensor bins, which take part);
 - ``materials`` (``ContactLaw``: k, η from a restitution, μ), ``contact`` (pair and wall
   force laws), ``neighbors`` (jax-md's neighbour lists, the tangential springs' remap),
-  ``integrate`` (velocity Verlet, the implicit dashpot's CG solve), ``drag`` (air drag from
+  ``integrate`` (velocity Verlet, the implicit dashpot's scheme), ``drag`` (air drag from
   a tabulated field);
 - ``inlet`` and ``discharge``: the inlet that inserts discs and the outlet that removes
   them, as blocks of the step;
-- ``engine``: ``make_run`` (discs, walls and contact laws in; scene, params and state out),
-  composed of ``make_scene``, ``make_params`` and ``init_state``; ``make_step``;
+- ``forces`` (the contact laws applied to pairs and walls; ``DEMDynamics``, what the
+  integrators step), ``implicit`` (the implicit dashpot's CG solve), ``observe`` (the wall
+  bins' force sums, energies, contact lists), ``step`` (``make_step`` and the in-run
+  checks) and ``build`` (``make_run``: discs, walls and contact laws in; scene, params and
+  state out, composed of ``make_scene``, ``make_params`` and ``init_state``);
+- ``engine``: the public names of those five in one place (``engine.make_run``,
+  ``engine.make_step``, ...);
 - ``stability``: the guard that refuses an unstable Δt before a run starts;
 - ``runner``: ``run`` (``lax.scan`` chunks driven from Python: samples, checkpoints,
   overflow), ``rollout`` and ``batched_rollout`` (pure, differentiable, vmappable);
