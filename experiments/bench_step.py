@@ -128,10 +128,10 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     import numpy as np
 
     from silojax import io
-    from silojax.dem import engine, neighbors, runner, sensors
+    from silojax.dem import engine, integrate, neighbors, runner, sensors
 
     fns = engine.make_step(scene)
-    implicit = engine.integrate.implicit_damping(scene.integrator)
+    implicit = integrate.implicit_damping(scene.integrator)
     loop = lambda f: jax.jit(lambda p, s: jax.lax.fori_loop(0, steps, lambda i, x: f(p, x), s))  # noqa: E731
     nudge = lambda s, v: s.replace(particles=s.particles.replace(  # noqa: E731
         integ=s.particles.integ.replace(u=s.particles.integ.u + 1e-300 * v)))

@@ -6,7 +6,8 @@ re-runs the chunk; a checkpoint written before it remakes it at its first step."
 import numpy as np
 import pytest
 
-from silojax.dem import engine, neighbors, runner
+from silojax.core import geometry
+from silojax.dem import build, engine, neighbors, runner
 from silojax.silo import scenes
 
 
@@ -37,7 +38,7 @@ def test_the_list_holds_every_particle_that_can_reach_a_wall(bed):
     assert count == np.sum(rows < n) < st.contacts.near.shape[0] < 0.5 * n  # the list is short, and not full
     assert np.all(np.diff(rows[:count]) > 0) and np.all(rows[count:] == n)
     # the rows are the particles within R + skin of a wall
-    d = np.asarray(engine.geometry.wall_distance(np.asarray(st.position), np.asarray(params.wall_a),
+    d = np.asarray(geometry.wall_distance(np.asarray(st.position), np.asarray(params.wall_a),
                                                  np.asarray(params.wall_b))).min(1)
     want = np.flatnonzero(np.asarray(st.particles.active) & (d < np.asarray(st.particles.radius) + scene.skin))
     np.testing.assert_array_equal(rows[:count], want)
@@ -52,7 +53,7 @@ def test_a_run_with_the_list_equals_one_over_every_particle(bed, integrator):
         import dataclasses
 
         scene = dataclasses.replace(scene, integrator=integrator)
-        st = st.replace(particles=st.particles.replace(integ=engine._first_force(scene, params, st)))
+        st = st.replace(particles=st.particles.replace(integ=build._first_force(scene, params, st)))
     p = st.particles
     st = st.replace(particles=p.replace(integ=p.integ.replace(u=p.integ.u.at[:, 0].add(0.05))))  # sliding along the floor too
     a = runner.rollout(scene, params, st, 1000)

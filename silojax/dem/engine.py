@@ -29,14 +29,9 @@ the steps of each sample interval.
 """
 from __future__ import annotations
 
-# Reached as engine.geometry, engine.integrate, engine._first_force and engine._joint_mask
-# (a test, a benchmark, docs) from when engine held all of the above: kept so they still are.
-from silojax.core import geometry  # noqa: F401
-from silojax.dem import integrate  # noqa: F401
 from silojax.dem.build import (
     MAX_INITIAL_OVERLAP,
     InitialOverlapError,
-    _first_force,  # noqa: F401
     check_initial_overlaps,
     init_state,
     initial_overlaps,
@@ -49,7 +44,6 @@ from silojax.dem.build import (
 from silojax.dem.forces import (
     DEMDynamics,
     ForceAux,
-    _joint_mask,  # noqa: F401
     pair_terms,
     wall_contacts,
     wall_joints,
