@@ -90,7 +90,9 @@ def test_extreme_hopper_angles_hold_a_bed(alpha, width, height, outlet):
     assert dist.min() > 0.95 * R  # nobody pushed into (or through) a wall
     weight = 12 * M * G
     carried = -float(end.sensors.acc[:, 3].sum()) / int(end.sensors.steps)
-    assert carried == pytest.approx(weight, rel=0.02)
+    # at rest the walls carry the weight, less what the discs still accelerate: measured
+    # 4e-10 of it at 1° and 6e-6 at 89° (the 2 % asked before could not tell a lost wall bin)
+    assert carried == pytest.approx(weight, rel=1e-4)
     if alpha == 1.0:
         assert np.all(dist[:, 1:4].min(1) < 1.01 * R)  # each disc on the bottom (hopper or gate)
         assert x[:, 1].max() < R + 0.5 * (width - outlet) * math.tan(math.radians(alpha)) + 0.1 * R
