@@ -91,7 +91,7 @@ def test_extreme_hopper_angles_hold_a_bed(alpha, width, height, outlet):
     weight = 12 * M * G
     carried = -float(end.sensors.acc[:, 3].sum()) / int(end.sensors.steps)
     # at rest the walls carry the weight, less what the discs still accelerate: measured
-    # 4e-10 of it at 1° and 6e-6 at 89° (the 2 % asked before could not tell a lost wall bin)
+    # 4e-10 of it at 1° and 6e-6 at 89° (2 % would miss a quarter of a disc)
     assert carried == pytest.approx(weight, rel=1e-4)
     if alpha == 1.0:
         assert np.all(dist[:, 1:4].min(1) < 1.01 * R)  # each disc on the bottom (hopper or gate)
