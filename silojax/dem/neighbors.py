@@ -113,7 +113,9 @@ def allocate(nfn: object, position: ArrayLike, extra_slots: int = 0, min_cell_ca
     nb = nfn.allocate(position, extra_capacity=int(extra_slots))
     if nb.cell_list_capacity is None:
         return nb
-    natural = nfn.allocate(position).cell_list_capacity if extra_slots else nb.cell_list_capacity
+    # jax-md added extra_slots to the capacity the positions need: take it back off, rather
+    # than allocating a second time (op by op, about half a second of a small scene's set-up)
+    natural = nb.cell_list_capacity - int(extra_slots)
     # the 9 cells around a particle must offer at least K candidates
     cap = max(natural, int(min_cell_capacity), math.ceil(nb.idx.shape[1] / 9))
     if cap == nb.cell_list_capacity:
