@@ -20,10 +20,11 @@ stayed 3 % low from k/10 to k/3, so the fourth is the damping ratio ζ of both l
 dashpot pulls a separating pair back, which no restitution (ζ < 1) can say. The guard keeps
 fast's Δt to ζ ≈ 2.6, and beyond that its bound falls as 1/ζ (Δt 5.4e-6 s at ζ = 6, 2.3×
 the steps), so the grid stops at 6 and each value is a batch of its own. Under the implicit
-dashpot (below) the bed came within 2 % of ``verbatim``'s at ζ = 4–8, and ζ = 12 left it 13 %
-higher (loose, at rest by 2.6 s). An overdamped contact relaxes over τ = η/k = 2ζ/ω₀, and softening k by 10 at a fixed
-ζ makes τ √10 longer than the table's. So the fifth is the dashpot itself (``--parameter dashpot``): Table 4.1's η_n
-over it, which at 10 (the softening) keeps the table's τ, with ζ the table's over √10. That left the bed 10.6 %
+dashpot (below) the bed came within about 2 % of ``verbatim``'s at ζ = 4–8 (−1.8 to +2.1 %),
+and ζ = 12 left it 13 % higher (loose, at rest by 2.6 s). An overdamped contact relaxes over
+τ = η/k = 2ζ/ω₀, and softening k by 10 at a fixed ζ makes τ √10 longer than the table's. So
+the fifth is the dashpot itself (``--parameter dashpot``): Table 4.1's η_n over it, which at
+10 (the softening) keeps the table's τ, with ζ the table's over √10. That left the bed 10.6 %
 loose, and over 20 (ζ 2.5–5.9) it came within 2 %: the packing follows ζ, not τ.
 
 Why not by gradients: through a 3 s fill the gradient of a wall pressure is chaos

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+# the force's own private helpers, on purpose: a sample's contacts are counted by the same code
 from silojax.dem.forces import _FAR, ForceAux, _apply_law, _gather, _pair_kinematics, _pair_overlap, _take_rows, wall_contacts
 from silojax.dem.model import Params, Scene, State
 

@@ -255,7 +255,7 @@ def check_overflow(st: State, where: str) -> State:
     ``run`` grows the list and re-runs instead. Not checked under a trace."""
     if st.contacts.nbrs is not None and _concrete(st.contacts.nbrs) and neighbors.overflowed(st.contacts.nbrs):
         raise RuntimeError(f"{where}: the neighbour list overflowed, so contacts were dropped; "
-                           "allocate more slots (init_state(..., neighbor_slots=...)) or use runner.run, "
+                           "allocate more slots (engine.make_run(..., neighbor_slots=...)) or use runner.run, "
                            "which grows the list and re-runs")
     if _concrete(st.contacts) and engine.near_overflowed(st):
         raise RuntimeError(f"{where}: more particles came near the walls than the walls' list holds "
