@@ -76,3 +76,24 @@ def test_fitting_the_slots_keeps_the_springs_and_the_trajectory():
     assert float(jnp.max(jnp.abs(a.velocity))) > 1e-3  # the bed still moves: the check means something
     np.testing.assert_allclose(np.asarray(b.position), np.asarray(a.position), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=1e-9)
+
+
+def test_extra_slots_widen_the_table_but_not_the_cells():
+    """``neighbors.allocate`` with extra slots: K grows by them, the cell capacity is what the
+    positions need (jax-md's allocation less the extra it added, checked here against an
+    allocation without extra), raised to the 9 cells' share of K where K needs it."""
+    import math
+
+    from jax_md import partition, space
+
+    from silojax.dem import neighbors
+
+    x = np.random.default_rng(0).uniform(0.0, 0.3, (400, 2))
+    nfn = partition.neighbor_list(space.free()[0], 0.36, 0.012, format=partition.Dense)
+    plain = nfn.allocate(x)
+    for extra in (0, 3, 10, 40):
+        nb = neighbors.allocate(nfn, x, extra_slots=extra)
+        assert nb.idx.shape[1] == plain.idx.shape[1] + extra
+        assert nb.cell_list_capacity == max(plain.cell_list_capacity, math.ceil(nb.idx.shape[1] / 9))
+        np.testing.assert_array_equal(np.sort(np.asarray(nb.idx)[:, :plain.idx.shape[1]], 1),
+                                      np.sort(np.asarray(plain.idx), 1))
