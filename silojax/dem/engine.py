@@ -10,22 +10,9 @@ models, and engine gives their public names one place to be imported from.
 - ``step``: ``make_step`` and the in-run checks;
 - ``build``: ``make_run`` and its parts, the initial-overlap check.
 
-A run is built by ``make_run(discs, laws, dt, walls=...)`` -> (scene, params, state), which
-composes ``make_scene`` (static), ``make_params`` (traced) and ``init_state`` (the state at t = 0).
-
-``make_step(scene)`` returns pure functions of (params, state):
-
-    needs_rebuild(state) -> bool      any particle moved more than skin/2 (cell list only)
-    rebuild(params, state) -> state   new neighbour table (and walls' list), springs carried
-    advance(params, state) -> state   one time step
-    step(params, state) -> state      rebuild if needed, advance, then inlet/outlet blocks if due
-    steps(params, state, n) -> state  step n times, branching only where something is due
-
-Batched runs vmap ``advance`` and decide ``rebuild`` once for the batch (``runner.batched_step``).
-Equations: normal F_n = k_n δ − η_n v_n, tangential laws of ``contact.tangential_force``,
-torque τ_i = −R_i F_t (4.20), Newton–Euler m v' = F + m g, I ω' = τ (4.22–4.23). The force
-on wall bin b is the sum of −F_{i,w} over particles touching it there (4.19), averaged over
-the steps of each sample interval.
+A run is built by ``make_run(discs, laws, dt, walls=...)`` -> (scene, params, state)
+(``build``), and stepped by the pure functions ``make_step(scene)`` returns (``step``, whose
+docstring lists them with the equations they step).
 """
 from __future__ import annotations
 
