@@ -108,6 +108,9 @@ class Scene:
         if self.outlet_every < 0 or self.outlet_tries < 1:
             raise ValueError(f"scene.outlet_every = {self.outlet_every}, outlet_tries = {self.outlet_tries}: "
                              "allowed outlet_every >= 0 (0 = no outlet), outlet_tries >= 1")
+        lo, hi = CG_ITERATIONS_RANGE
+        if not (isinstance(self.cg_iterations, int) and lo <= self.cg_iterations <= hi):
+            raise ValueError(f"scene.cg_iterations = {self.cg_iterations!r}: allowed integers in [{lo}, {hi}]")
         if self.limit_damping and self.integrator == "implicit-dashpot":
             raise ValueError("scene.limit_damping = true is not available with integrator = "
                              "'implicit-dashpot' (the implicit dashpot may pull); use one or the other")

@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike
 
 from silojax.core import geometry
 from silojax.dem import engine, inlet, materials, stability
-from silojax.dem.model import CG_ITERATIONS, CG_ITERATIONS_RANGE, THICKNESS, Discs, Walls, distinct_masses
+from silojax.dem.model import CG_ITERATIONS, THICKNESS, Discs, Walls, distinct_masses
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo
 from silojax.silo.scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
@@ -71,9 +71,12 @@ def fast_laws(restitution: float = FAST_RESTITUTION, friction: float | None = No
     mus = (table[0].mu if friction is None else friction, table[1].mu)
     if damping_ratio is not None and dashpot is not None:
         raise ValueError("fast_laws: give damping_ratio or dashpot, not both")
-    damping = ({"restitution": restitution} if damping_ratio is None else {"damping_ratio": damping_ratio},) * 2
     if dashpot is not None:
         damping = tuple({"damping": float(law.damping) / dashpot} for law in table)
+    elif damping_ratio is not None:
+        damping = ({"damping_ratio": damping_ratio},) * 2
+    else:
+        damping = ({"restitution": restitution},) * 2
     pp, pw = (materials.make_law(float(law.kn) / s, float(law.kt) / s, float(mu), **d)
               for law, mu, d in zip(table, mus, damping))
     return pp, pw
@@ -232,9 +235,6 @@ def _silo_common(g: SiloSpec, run: RunOptions, headroom: float) -> SiloBase:
     """What the silo presets share: checked inputs, the size mix, contact laws, integrator
     and Δt, walls and sensor bins. ``headroom``: the band at the top the bed must stay below."""
     _check_range("t_end", run.t_end, 0.0, 1e7)
-    lo, hi = CG_ITERATIONS_RANGE
-    if not (isinstance(run.cg_iterations, int) and lo <= run.cg_iterations <= hi):
-        raise ValueError(f"cg_iterations = {run.cg_iterations!r}: allowed integers in [{lo}, {hi}]")
     sample_every = min(SAMPLE_EVERY, run.t_end) if run.sample_every is None else run.sample_every
     _check_range("sample_every", sample_every, 0.0, run.t_end)
     if not (isinstance(g.n, int) and g.n >= 1):
