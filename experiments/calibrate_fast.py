@@ -1,6 +1,6 @@
 """The practical calibration: fit one parameter of the ``fast`` variant (its restitution,
-particle–particle friction, softening or damping ratio) so that its wall pressures match
-``verbatim``'s, and keep its speed.
+particle–particle friction, softening, damping ratio or dashpot) so that its wall pressures
+match ``verbatim``'s, and keep its speed.
 
 ``fast`` softens Table 4.1's stiffness 10× and gives its damping as restitution e = 0.3;
 ``verbatim`` keeps the table's dashpots, damping ratios ζ ≈ 16–37 (no bounce at all). One
@@ -88,7 +88,8 @@ PARAMETERS = {  # name: (the variant's value, --quick's twin target, default gri
 }
 OWN_DT = {"softening", "damping_ratio", "dashpot"}  # Δt follows the parameter: each grid value runs as a batch of its own
 WALLS = ("left hopper", "right hopper", "gate")
-FITTED = ("C→D mean", "left hopper", "right hopper")  # what the loss and the goal (< 5 %) cover
+FITTED = ("C→D mean", "left hopper", "right hopper")  # what the loss and the goal cover
+GOAL = 0.05  # the goal: each of FITTED within 5 % of the target's
 MEASURES = ("C→D mean", *WALLS, "bed height (m)")
 
 
@@ -176,7 +177,7 @@ def error_noise(sig: dict, seeds: int) -> dict:
     return {k: v * math.sqrt(2.0 / seeds) for k, v in sig.items()}
 
 
-def verdict(err: dict, se: dict, goal: float = 0.05) -> str:
+def verdict(err: dict, se: dict, goal: float = GOAL) -> str:
     """The goal |error| < ``goal`` on each of ``FITTED``, judged against the noise ``se`` (1σ):
     "met" when every |error| + 2σ is under it, "missed" when some |error| − 2σ is over it,
     and "within the noise" between the two (or "met"/"missed" alone without ``se``)."""
@@ -189,7 +190,7 @@ def verdict(err: dict, se: dict, goal: float = 0.05) -> str:
     return "within the noise"
 
 
-def packings_needed(err: dict, sig: dict, goal: float = 0.05) -> float | None:
+def packings_needed(err: dict, sig: dict, goal: float = GOAL) -> float | None:
     """How many packings each (fast's and the target's) would make the goal "met" at these
     errors: the least S with |error| + 2σ√(2/S) < ``goal`` on each of ``FITTED``; inf where an
     |error| is at the goal or over it, None without a spread."""
@@ -279,7 +280,7 @@ def markdown(s: dict) -> str:
     L += ["", f"Fitted {s['parameter']} = {s['fitted']['value']:.4g}; the grid's {s.get('grid_batches', 1)} batch(es) took "
           f"{s['grid_wall_time_s']:.0f} s for {len(s['grid']) * S} cases. Speed-up kept (the target's batch of "
           f"{S} over the fitted value's, the same packings on the same cores): {s['speedup']:.2f}×. "
-          f"Goal (< 5 % on {', '.join(FITTED)}): {'met' if s['goal_met'] else 'not met'} by the errors alone."]
+          f"Goal (< {100 * GOAL:g} % on {', '.join(FITTED)}): {'met' if s['goal_met'] else 'not met'} by the errors alone."]
     if s.get("spread"):
         sp = ", ".join(f"{k} {100 * v:.1f} %" for k, v in s["spread"].items())
         se = ", ".join(f"{k} ±{100 * s['error_se'][k]:.1f} %" for k in FITTED)
@@ -287,7 +288,7 @@ def markdown(s: dict) -> str:
         L += ["", f"Noise: one packing's spread (relative standard deviation, pooled over the grid's values and the "
               f"target, {s['spread_dof']} degrees of freedom): {sp}. So each error above of means over {S} packings "
               f"carries (1σ) {se}. Against that noise the goal is {s['goal']} at the fitted value"
-              + ("." if need is None else " (no number of packings makes it met: an error is at 5 % or over)."
+              + ("." if need is None else " (no number of packings makes it met: an error is at the goal or over)."
                  if math.isinf(need) else f"; {need:.0f} packings each would decide it at these errors.")]
     return "\n".join(L) + "\n"
 
@@ -376,7 +377,7 @@ def main(argv=None):
          "grid_wall_time_s": float(sum(walls)), "grid_batches": len(walls), "fitted": fitted,
          "fitted_from_grid": bool(again), "fitted_wall_time_s": ran[0][1]["batch_wall_time_s"],
          "speedup": v_wall * a.seeds / ran[0][1]["batch_wall_time_s"],
-         "goal_met": bool(all(abs(fitted["error"][k]) < 0.05 for k in FITTED)),
+         "goal_met": verdict(fitted["error"], {}) == "met",  # by the errors alone
          "spread": sig, "spread_dof": dof, "error_se": se, "goal": fitted["verdict"],
          "packings_needed": packings_needed(fitted["error"], sig)}
     if a.seeds > 1:
