@@ -181,17 +181,22 @@ def test_overlap_check_ignores_parked_particles_and_open_walls():
 
 
 def test_overlap_check_is_neighbour_based_at_10000_discs():
-    """10,000 discs on a lattice with one planted overlap: found (indices, δ) in well under a
-    second, without an N × N matrix."""
-    import time
+    """10,000 discs on a lattice with one planted overlap: found (indices, δ) without an N × N
+    matrix. NumPy reports its buffers to ``tracemalloc``; one N × N float64 array would be 800 MB,
+    the k-d tree's pairs are a few hundred kB."""
+    import tracemalloc
 
     k = np.arange(10000)
     pos = np.stack([(k % 100) * 2.2 * R, (k // 100) * 2.2 * R], 1)
     pos[4321] = pos[4320] + [1.6 * R, 0.0]  # overlaps slot 4320 by 0.4 R (and no other)
     _, params, _ = engine.make_run(Discs(pos[:1], R), (FAST_PP, FAST_PW), 1e-6, gravity=(0.0, -G), neighbor="all-pairs")
-    t0 = time.perf_counter()
-    rep = engine.initial_overlaps(params, pos, np.full(10000, R), np.full(10000, M), np.ones(10000, bool))
-    assert time.perf_counter() - t0 < 1.0
+    tracemalloc.start()
+    try:
+        rep = engine.initial_overlaps(params, pos, np.full(10000, R), np.full(10000, M), np.ones(10000, bool))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20e6, f"{peak / 1e6:.0f} MB"  # an N × N matrix of any dtype is ≥ 100 MB
     assert (rep["i"], rep["j"], rep["n_beyond"]) == (4320, 4321, 1)
     assert rep["delta"] == pytest.approx(0.4 * R, rel=1e-9)
     assert rep["elastic"] == pytest.approx(0.5 * float(FAST_PP.kn) * (0.4 * R) ** 2, rel=1e-9)
