@@ -180,9 +180,9 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
         pieces["jaxmd_update"] = (upd, (st,), 1)
         remap = jax.jit(lambda s, idx: neighbors.remap_history(s.contacts.idx, s.contacts.hist_pp, idx, scene.n))
         pieces["history_remap"] = (remap, (st, upd(st).idx), 1)
-    if scene.has_inlet:
+    if scene.inlet_blocks is not None:
         pieces["inlet_block"] = (jax.jit(fns.insert), (params, st), 1)
-    if scene.has_outlet:
+    if scene.outlet_blocks is not None:
         pieces["outlet_block"] = (jax.jit(fns.outlet), (params, st), 1)
     pieces["sample_record"] = (jax.jit(lambda p, s: runner.sample_record(scene, p, sensors.cleared(s))), (params, st), 1)
     pieces["chunk"] = (runner.chunk_function(scene, steps, 1, True), (params, st), steps)
@@ -203,10 +203,10 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     row["chunk_ms_per_step"] = row.pop("chunk_ms")
     end = runner.steps_function(scene, steps)(params, st)
     row["rebuilds_per_step"] = (int(end.contacts.n_rebuilds) - int(st.contacts.n_rebuilds)) / steps
-    if scene.has_inlet:
-        row["inlet_blocks_per_step"] = 1.0 / scene.inlet_every
-    if scene.has_outlet:
-        row["outlet_blocks_per_step"] = 1.0 / scene.outlet_every
+    if scene.inlet_blocks is not None:
+        row["inlet_blocks_per_step"] = 1.0 / scene.inlet_blocks.every
+    if scene.outlet_blocks is not None:
+        row["outlet_blocks_per_step"] = 1.0 / scene.outlet_blocks.every
     if out_dir is not None:
         # the runner's own loop: 3 chunks of one sample; what is not compute is the host's
         ck = Path(out_dir) / "phase.checkpoint.npz"

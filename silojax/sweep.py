@@ -14,7 +14,7 @@ Between chunks, in Python:
 - a case whose in-run check fails (NaN, overlap, energy blow-up, leaving the box) is held
   at its last good state, in the step itself, and takes no further part in the batch's
   decisions; so is a case that ``until`` stops (an emptied silo, an arch) or whose inlet
-  blocked with ``inlet_blocked = "stop"``. The other cases go on. The reason goes into the
+  blocked with ``inlet.blocked = "stop"``. The other cases go on. The reason goes into the
   summary and into the case's results file (``sweep_status``, ``sweep_reason`` attributes);
 - a neighbour list that overflowed in any case is grown for all (they share one shape) and
   the chunk re-run from its start;
@@ -440,7 +440,7 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
             # an eager dispatch per leaf (seconds a chunk in a sweep of small scenes)
             fails = jax.device_get((new.checks.fail_code, new.checks.fail_step, new.checks.fail_particle))
             times = np.asarray(new.time)
-            refused = jax.device_get((start.inlet.refused_volume, new.inlet.refused_volume)) if scene.has_inlet else None
+            refused = jax.device_get((start.inlet.refused_volume, new.inlet.refused_volume)) if start.inlet is not None else None
             for i, r in enumerate(res):
                 if hold[i]:
                     continue
@@ -453,10 +453,10 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
                     r.time = float(part["time"][-1])
                 if int(fails[0][i]):
                     r.status, r.reason = "failed", _fail_reason(*(int(f[i]) for f in fails), dt)
-                elif scene.has_inlet and float(refused[1][i]) > float(refused[0][i]):
+                elif refused is not None and float(refused[1][i]) > float(refused[0][i]):
                     msg = (f"inlet throttled by t = {float(times[i]):.4g} s: "
                            f"{float(refused[1][i]) / inlet.ML:.4g} ml not inserted (band crowded)")
-                    if scene.inlet_blocked == "stop":
+                    if scene.inlet_blocks.blocked == "stop":
                         r.status, r.reason = "stopped", msg
                     elif not r.notes or not r.notes[-1].startswith("inlet throttled"):
                         r.notes.append(msg)

@@ -267,7 +267,7 @@ def test_dem_scene_with_air_drags_particles_along_and_without_it_compiles_none(t
     p = tmp_path / "air.toml"
     p.write_text(AIR_DEM.format(t_end=0.3, air='[air]\ninflow = 0.1092\nh = 0.04\ngrid = 0.01'))
     s = load_scene(p)
-    assert s.scene.air and s.params.air is not None
+    assert s.params.air is not None
     res = s.run(progress=False)
     x = np.asarray(res.state.particles.integ.q[:, :2])
     v = np.asarray(res.state.particles.integ.u[:, :2])
@@ -288,7 +288,7 @@ def test_dem_scene_with_air_drags_particles_along_and_without_it_compiles_none(t
     assert np.linalg.norm(v[0] - ref[2:]) < 1e-3 * np.linalg.norm(ref[2:])
     p.write_text(AIR_DEM.format(t_end=0.05, air=""))
     s0 = load_scene(p)
-    assert not s0.scene.air and s0.params.air is None
+    assert s0.params.air is None
     assert float(np.abs(np.asarray(s0.run(progress=False).state.particles.integ.u)).max()) == 0.0
     p.write_text(AIR_DEM.format(t_end=0.05, air='[air]\nfield = "potential"'))
     with pytest.raises(SceneError, match="air.field"):

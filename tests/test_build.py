@@ -57,13 +57,13 @@ def test_preset_records_are_the_one_home_of_keywords_and_defaults(tmp_path):
     run = presets.RunOptions(t_end=0.05, sample_every=0.01)
     by_records = presets.fill(g, presets.InletBand(rate=100.0, tries=12), run)
     by_keywords = presets.silo_fill(30.0, 100.0, n=40, variant="fast", t_end=0.05, sample_every=0.01, inlet_tries=12)
-    assert by_records.scene == by_keywords.scene and by_records.scene.inlet_tries == 12
+    assert by_records.scene == by_keywords.scene and by_records.scene.inlet_blocks.tries == 12
     assert by_records.config == by_keywords.config and by_records.config["inlet"]["rate"] == 100.0
     with pytest.raises(TypeError, match="unknown keyword.*'tries'.*allowed: .*inlet_tries"):
         presets.silo_fill(tries=3)
     d = presets.silo_discharge(45.0, n=30, width=0.1, height=0.3, variant="fast", t_end=0.05, outlet=0.03,
                                outlet_tries=2, bed_cache=tmp_path)
-    assert d.scene.outlet_tries == 2 and d.config["mode"] == "varied" and str(tmp_path) in d.bed_path
+    assert d.scene.outlet_blocks.tries == 2 and d.config["mode"] == "varied" and str(tmp_path) in d.bed_path
     assert presets.defaults("thesis-fill")["outlet"] == presets.FILL[0].outlet == 0.08
     assert presets.defaults("thesis-discharge")["outlet"] == presets.DISCHARGE[0].outlet == 0.06
     assert presets.defaults("thesis-discharge")["t_end"] == 100.0 and presets.defaults("thesis-fill")["every"] == 0.2

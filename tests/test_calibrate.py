@@ -92,7 +92,7 @@ def test_cd_profile_on_a_filling_silo():
     """The silo's hopper walls and gate (30 bins along C→D) through an inlet fill."""
     make = cal.setup_factory({"scene": "silo-fill-small"}, Path("."))
     prob = cal.build_problem(make, groups=TIED, observable="cd-profile", window=(0.3, 0.34))
-    assert len(prob.observable.labels) == 30 and prob.scene.has_inlet
+    assert len(prob.observable.labels) == 30 and prob.scene.inlet_blocks is not None
     obs, P, diag = jax.jit(lambda th: cal.simulate(prob, th))(jnp.asarray(prob.theta0))
     assert int(diag["fail_code"]) == 0 and obs.shape == (30,)
     assert float(jnp.max(obs)) > 0  # discs have reached the hopper by 0.3 s
@@ -102,7 +102,7 @@ def test_a_fill_preset_calibrates_on_its_hopper_walls():
     make = cal.setup_factory({"preset": "thesis-fill", "options": {"n": 40, "variant": "fast", "t_end": 0.5,
                                                                   "rate": 172.0}, "every": 0.01}, Path("."))
     prob = cal.build_problem(make, groups=TIED, observable="walls", walls=["gate"], window=(0.0, 0.02))
-    assert prob.scene.has_inlet and prob.observable.labels == ("gate",) and prob.steps_per_sample > 1
+    assert prob.scene.inlet_blocks is not None and prob.observable.labels == ("gate",) and prob.steps_per_sample > 1
     assert prob.values(prob.theta0)["contact.kn"] == pytest.approx(KN_PP, rel=1e-4)  # `fast`: Table 4.1 / 10
     with pytest.raises(cal.CalibrationError, match="allowed thesis-fill, thesis-discharge"):
         cal.setup_factory({"preset": "thesis-fil"}, Path("."))

@@ -138,7 +138,7 @@ def test_impossible_inlet_rate_throttles_without_overlaps():
                                                   "inlet/refused_volume"))
     assert np.all(got < 0.05 * target)  # delivered rate under 5 % of the asked one
     # the rest was refused, but for what is owed (≤ 2 discs) and one attempt block's Q Δt_b
-    slack = 2 * math.pi * 0.00375**2 * T + 5000e-6 * s.scene.inlet_every * s.scene.dt
+    slack = 2 * math.pi * 0.00375**2 * T + 5000e-6 * s.scene.inlet_blocks.every * s.scene.dt
     assert np.all(np.abs(got + refused - target) <= slack)
     said = [m for m in logs if "inlet throttled" in m]
     assert said and "no particle was placed overlapping" in said[0]

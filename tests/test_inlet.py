@@ -1,5 +1,6 @@
 """The inlet (docs/model.md filling): rate, no overlaps, throttling, mass accounting, and a
 vmapped sweep over bottom angles and inlet rates equal to the runs done one by one."""
+import dataclasses
 import warnings
 
 import jax
@@ -9,6 +10,7 @@ import pytest
 
 from silojax.core import geometry
 from silojax.dem import engine, inlet, runner, sensors
+from silojax.dem.model import Discs, InletBlocks
 from silojax.silo import geometry as silo
 from silojax.silo import presets
 
@@ -28,6 +30,29 @@ def test_size_mix_is_exact():
     assert (sp == 0).sum() == 3500 and (sp == 1).sum() == 4000
     assert set(np.unique(R)) == {0.003, 0.00375}
     assert 0.3 < np.mean(sp[:100]) < 0.7  # shuffled, not sorted
+
+
+def test_the_inlet_is_one_sub_record_in_scene_params_and_state_and_none_in_all_three_without_it():
+    """The schedule (static), the numbers (traced) and the counters (state) come and go
+    together; a scene and parameters that disagree, or a schedule out of range, are refused
+    with the field named; a scene without an inlet compiles no block (``inlet_due`` is a
+    constant False)."""
+    laws = presets.contact_laws("fast")
+    queue = Discs(np.array([[0.05, 0.05], [0.05, 0.15]]), 0.003, active=np.array([True, False]))
+    ip, sched = inlet.make_params(10.0, (0.0, 0.1), (0.1, 0.2)), InletBlocks(10, 8, "throttle")
+    scene, params, st = engine.make_run(queue, laws, 1e-5, inlet=ip, inlet_blocks=sched)
+    assert scene.inlet_blocks == sched and params.inlet is not None and int(st.inlet.next) == 1
+    plain = engine.make_run(Discs(queue.position[:1], 0.003), laws, 1e-5)
+    assert plain[0].inlet_blocks is None and plain[1].inlet is None and plain[2].inlet is None
+    assert not bool(engine.make_step(plain[0]).inlet_due(plain[2]))
+    assert bool(engine.make_step(scene).inlet_due(st))  # step 0 is a block while the queue holds a disc
+    for kw in (dict(inlet=ip), dict(inlet_blocks=sched)):
+        with pytest.raises(ValueError, match="inlet parameters are needed exactly when the scene has an inlet"):
+            engine.make_run(queue, laws, 1e-5, **kw)
+    with pytest.raises(ValueError, match=r"scene.inlet_blocks.every = 0: allowed integers >= 1"):
+        InletBlocks(0, 8, "throttle")
+    with pytest.raises(ValueError, match=r"scene.inlet_blocks.blocked = 'wait': allowed \['throttle', 'stop'\]"):
+        InletBlocks(10, 8, "wait")
 
 
 def test_rate_accounting_and_containment():
@@ -63,7 +88,7 @@ def test_rate_accounting_and_containment():
     assert carried == pytest.approx(weight, rel=0.01)
     assert d["energy/kinetic_translational"][-1] < 1e-6 * weight * 0.1
     # the queue is in: no more attempt blocks, which would only turn the random key
-    st, f, every = res.state, engine.make_step(s.scene), s.scene.inlet_every
+    st, f, every = res.state, engine.make_step(s.scene), s.scene.inlet_blocks.every
     assert int(st.inlet.next) == s.scene.n and not bool(f.inlet_due(st.replace(step=st.step - st.step % every)))
     later = jax.jit(lambda p, x: f.steps(p, x, 3 * every))(s.params, st)
     assert int(later.step) == int(st.step) + 3 * every
@@ -123,7 +148,7 @@ def test_runner_stops_when_asked():
         s = presets.silo_fill(45.0, 3000.0, n=64, t_end=0.2, sample_every=0.02, band_height=0.008,
                               outlet=0.02, width=0.1, height=0.2, variant="fast", inlet_tries=30,
                               blocked="throttle")
-    scene = s.scene.replace(inlet_blocked="stop")
+    scene = s.scene.replace(inlet_blocks=dataclasses.replace(s.scene.inlet_blocks, blocked="stop"))
     with pytest.raises(inlet.InletBlocked, match="ml not inserted") as e:
         runner.run(scene, s.params, s.state, s.t_end, sample_every=s.sample_every, progress=False, log=None)
     assert float(e.value.state.inlet.refused_volume) > 0

@@ -108,7 +108,7 @@ def test_a_mode_sweep_equals_its_single_run(runs):
 
 def test_the_bundled_discharge_scene_builds():
     s = scenefile.load_scene(scenefile.bundled("silo-discharge"))
-    assert s.config["discharge"]["mode"] == "varied" and s.scene.has_outlet
+    assert s.config["discharge"]["mode"] == "varied" and s.scene.outlet_blocks is not None
     assert s.config["discharge"]["y_cut"] == pytest.approx(-4 * 0.00375)
 
 

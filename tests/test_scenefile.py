@@ -183,7 +183,7 @@ def test_inlet_section(tmp_path):
         setup(parse(crowded))
     short = dict(raw, scene=dict(raw["scene"], t_end=0.2), output={"every": 0.05})
     s = setup(parse(short))
-    assert s.scene.n == 60 and s.scene.has_inlet and not np.asarray(s.state.particles.active).any()
+    assert s.scene.n == 60 and s.scene.inlet_blocks is not None and not np.asarray(s.state.particles.active).any()
     d = s.run(out=tmp_path / "a.h5", progress=False, log=None).samples
     target = 30e-6 * d["time"]
     assert np.all(np.abs(d["inlet/inserted_volume"] - target) <= 2 * np.pi * 0.00375**2 * 0.0075)

@@ -37,7 +37,7 @@ def test_steps_equal_step_looped_through_a_fill(fill):
     scene, params, st = fill
     fns = engine.make_step(scene)
     looped, steps = _looped(fns.step), jax.jit(fns.steps)
-    every = scene.inlet_every
+    every = scene.inlet_blocks.every
     st = looped(params, st, 3)  # a chunk that starts off an inlet block
     for n in (0, 1, every - 3, every - 2, every - 1, 2 * every + 1):
         _leaves_equal(steps(params, st, n), looped(params, st, n))

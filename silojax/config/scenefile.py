@@ -405,6 +405,7 @@ def _outlet_config(c: dict, silo_cfg: dict | None, has_inlet: bool) -> dict:
 def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
     """(scene keywords, the outlet's (mode, y_cut, lower, upper), the gate's wall index) of an ``[outlet]``."""
     from silojax.dem import discharge, stability
+    from silojax.dem.model import OutletBlocks
     from silojax.silo import geometry as silo
 
     oc, g = cfg["outlet"], cfg["silo"]
@@ -416,7 +417,7 @@ def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
     y_cut = discharge.default_y_cut(rmax) if oc["depth"] is None else -oc["depth"]
     lower, upper = (0.0, g["height"] - oc["reentry_height"]), (g["width"], g["height"])
     top = max(g["height"], float(np.max(pos[:n_active, 1] + R[:n_active])) if n_active else 0.0)
-    kw = dict(outlet_every=stability.steps_per(oc["interval"], dt), outlet_tries=oc["tries"],
+    kw = dict(outlet_blocks=OutletBlocks(stability.steps_per(oc["interval"], dt), oc["tries"]),
               domain=((0.0, y_cut - 4 * rmax), (g["width"], top)))
     gate = [w["name"] for w in cfg["walls"]].index(silo.WALL_NAMES[2])
     return kw, (oc["mode"], y_cut, lower, upper), gate
@@ -425,6 +426,7 @@ def _discharge(cfg: dict, pos, R, n_active: int, dt: float):
 def setup(cfg: dict) -> Setup:
     """Scene, params and initial state from a normalised config (``parse``)."""
     from silojax.dem import engine, inlet, stability
+    from silojax.dem.model import InletBlocks
 
     sc = cfg["scene"]
     P = list(cfg["particles"])
@@ -455,7 +457,7 @@ def setup(cfg: dict) -> Setup:
     inlet_kw = {}
     if ic is not None:
         every = stability.steps_per(ic["interval"], dt)
-        inlet_kw = dict(inlet_every=every, inlet_tries=ic["tries"], inlet_blocked=ic["blocked"])
+        inlet_kw = dict(inlet_blocks=InletBlocks(every, ic["tries"], ic["blocked"]))
         try:
             band = inlet.check_band(ic["rate"], ic["lower"], ic["upper"], ic["velocity"], sc["gravity"],
                                     R[n_active:], sc["thickness"], mode=ic["blocked"],

@@ -205,7 +205,7 @@ def init_state(
         ke0 = float(np.sum(0.5 * m64 * np.sum(vel.astype(np.float64) ** 2, -1) + 0.5 * inertia * om.astype(np.float64) ** 2))
         m_total = float(np.sum(m64))
         # air drag can bring a particle up to the air's fastest speed
-        u_air = float(np.max(np.abs(np.asarray(params.air.u))) * abs(float(params.air.scale))) if scene.air else 0.0
+        u_air = float(np.max(np.abs(np.asarray(params.air.u))) * abs(float(params.air.scale))) if params.air is not None else 0.0
         ke_limit = 10.0 * (ke0 + overlaps["elastic"] + m_total * g * span + m_total * 2.0 * u_air**2) + 1e-12
     j = to_device
     zero = j(0.0, f_)
@@ -221,8 +221,8 @@ def init_state(
         time=zero, step=step0,
         checks=Checks(ke_limit=j(ke_limit, f_), max_overlap_seen=zero, cg_residual=zero,
                       fail_code=i0, fail_step=step0, fail_particle=i0),
-        inlet=inlet.init_state(act, inlet_seed, dt_) if scene.has_inlet else None,
-        outlet=discharge.init_state(n, inlet_seed, dt_) if scene.has_outlet else None,
+        inlet=inlet.init_state(act, inlet_seed, dt_) if scene.inlet_blocks is not None else None,
+        outlet=discharge.init_state(n, inlet_seed, dt_) if scene.outlet_blocks is not None else None,
     )
     st = with_near_walls(scene, params, st)
     return st.replace(particles=st.particles.replace(integ=_first_force(scene, params, st)))
@@ -308,15 +308,15 @@ def make_params(scene: Scene, pp: ContactLaw, pw: ContactLaw, gravity: ArrayLike
     outlet; ``wall_on`` [W] bool marks the walls that take part (default all);
     ``air_field`` (``silojax.dem.drag.AirField``, built by ``silojax.fluid.background``) when the scene has air drag."""
     dt_ = real_dtype(scene)
-    if scene.has_inlet != (inlet_params is not None):
+    if (scene.inlet_blocks is None) != (inlet_params is None):
         raise ValueError("inlet parameters are needed exactly when the scene has an inlet "
-                         f"(scene.inlet_every = {scene.inlet_every})")
+                         f"(scene.inlet_blocks = {scene.inlet_blocks})")
     wa = jnp.zeros((0, 2), dt_) if wall_a is None else jnp.asarray(wall_a, dt_).reshape(-1, 2)
     wb = jnp.zeros((0, 2), dt_) if wall_b is None else jnp.asarray(wall_b, dt_).reshape(-1, 2)
     cast = lambda law: jax.tree.map(lambda a: jnp.asarray(a, dt_), law)  # noqa: E731
-    if scene.has_outlet != (outlet_params is not None):
+    if (scene.outlet_blocks is None) != (outlet_params is None):
         raise ValueError("outlet parameters are needed exactly when the scene has an open outlet "
-                         f"(scene.outlet_every = {scene.outlet_every})")
+                         f"(scene.outlet_blocks = {scene.outlet_blocks})")
     ip = None if inlet_params is None else jax.tree.map(lambda a: jnp.asarray(a, dt_), inlet_params)
     op = None if outlet_params is None else outlet_params.replace(
         y_cut=jnp.asarray(outlet_params.y_cut, dt_), lower=jnp.asarray(outlet_params.lower, dt_),
@@ -326,8 +326,6 @@ def make_params(scene: Scene, pp: ContactLaw, pw: ContactLaw, gravity: ArrayLike
         on = jnp.asarray(wall_on, bool).reshape(-1)
         if on.shape[0] != wa.shape[0]:
             raise ValueError(f"wall_on has {on.shape[0]} entries for {wa.shape[0]} walls")
-    if scene.air != (air_field is not None):
-        raise ValueError(f"an air field is needed exactly when the scene has air drag (scene.air = {scene.air})")
     air = None if air_field is None else jax.tree.map(lambda a: jnp.asarray(a, dt_), air_field)
     return Params(cast(pp), cast(pw), jnp.asarray(gravity, dt_), wa, wb, ip, op, on, air)
 
@@ -354,16 +352,18 @@ def make_run(
 
     ``inlet``, ``outlet`` and ``air`` are the parameters of the blocks the scene has
     (``inlet.make_params``, ``discharge.make_params``, ``drag.AirField``), at any float type:
-    they are cast to the scene's. The scene compiles air drag exactly when ``air`` is given
-    (``Scene.air``); its inlet and outlet blocks are its keywords. ``seed`` seeds the inlet's and the outlet's random draws;
-    ``neighbor_slots``, ``allow_overlap`` and ``ke_limit`` are ``init_state``'s. Every other
-    keyword is the scene's (``make_scene``: ``neighbor``, ``skin``, ``domain``, and the
-    ``Scene`` fields such as ``integrator``, ``dtype``, ``thickness``, ``inlet_every``).
+    they are cast to the scene's. The scene compiles air drag exactly when ``air`` is given;
+    the inlet's and the outlet's schedules are its keywords ``inlet_blocks`` and
+    ``outlet_blocks`` (``model.InletBlocks``, ``model.OutletBlocks``), given with ``inlet`` /
+    ``outlet``. ``seed`` seeds the inlet's and the outlet's random draws; ``neighbor_slots``,
+    ``allow_overlap`` and ``ke_limit`` are ``init_state``'s. Every other keyword is the
+    scene's (``make_scene``: ``neighbor``, ``skin``, ``domain``, and the ``Scene`` fields such
+    as ``integrator``, ``dtype``, ``thickness``, ``inlet_blocks``).
     """
     d, w = discs, walls if walls is not None else Walls(None, None)
     pp, pw = laws
     scene, park = make_scene(d.n, dt, radius=d.radius, positions=d.position, wall_a=w.a, wall_b=w.b,
-                             wall_bins=w.bins, air=air is not None, **scene_options)
+                             wall_bins=w.bins, **scene_options)
     params = make_params(scene, pp, pw, gravity, w.a, w.b, inlet, outlet, wall_on=w.on, air_field=air)
     state = init_state(scene, params, d.position, d.velocity, d.omega, d.radius, d.density, active=d.active,
                        species=d.species, layer=d.layer, angle=d.angle, park=park, ke_limit=ke_limit,

@@ -2,7 +2,7 @@
 mass-flow silo come back in at the top (thesis §4.3.2, docs/model.md discharge).
 
 The gate is opened by switching its wall off (``Params.wall_on``), so a bed settled with
-the gate closed and its discharge are one scene, compiled once. Every ``scene.outlet_every``
+the gate closed and its discharge are one scene, compiled once. Every ``scene.outlet_blocks.every``
 steps an *outlet block* runs:
 
 - **removal**: every active particle whose centre is below ``y_cut`` (a little below the
@@ -11,7 +11,7 @@ steps an *outlet block* runs:
   ``removed_volume``. The discharge rate is the slope of ``removed_mass`` against time.
 - **re-entry** (``reenter`` true, the constant mass-flow silo): a removed particle waits
   until the block places it at a random spot in the band across the top of the silo where it
-  touches nothing (up to ``scene.outlet_tries`` tries per block), and falls onto the free
+  touches nothing (up to ``scene.outlet_blocks.tries`` tries per block), and falls onto the free
   surface from rest. ``in silo + waiting = initial`` at every step; ``waiting`` is almost
   always 0 (the band is far above the bed).
 
@@ -88,7 +88,7 @@ def init_state(n: int, seed: int = 0, dtype: DTypeLike = jnp.float64) -> OutletS
 
 
 def due(scene: object, st: object) -> jax.Array:
-    return (st.step % scene.outlet_every) == 0
+    return (st.step % scene.outlet_blocks.every) == 0
 
 
 def block(scene: object, params: object, st: object) -> object:
@@ -104,7 +104,7 @@ def block(scene: object, params: object, st: object) -> object:
     active = st.particles.active & ~out
     waiting = os_.waiting | (out & op.reenter)
     key, sub = jax.random.split(os_.key)
-    draws = jax.random.uniform(sub, (scene.outlet_tries, 2), dtype=st.particles.radius.dtype)
+    draws = jax.random.uniform(sub, (scene.outlet_blocks.tries, 2), dtype=st.particles.radius.dtype)
     R, layer = st.particles.radius, st.particles.layer
 
     def attempt(j: jax.Array, c: tuple) -> tuple:
@@ -119,7 +119,7 @@ def block(scene: object, params: object, st: object) -> object:
 
     c0 = (integ, active, waiting, layer, os_.reentered, os_.failed_attempts)
     integ, active, waiting, layer, back, failed = jax.lax.cond(
-        jnp.any(waiting), lambda c: jax.lax.fori_loop(0, scene.outlet_tries, attempt, c), lambda c: c, c0)
+        jnp.any(waiting), lambda c: jax.lax.fori_loop(0, scene.outlet_blocks.tries, attempt, c), lambda c: c, c0)
     new = OutletState(
         removed=(os_.removed + n_out).astype(jnp.int32),
         removed_mass=os_.removed_mass + jnp.sum(jnp.where(out, st.particles.mass, 0.0)),

@@ -285,7 +285,7 @@ class DEMDynamics:
             Fw, tw, hist_pw, rw, wall = wall_terms(scene, params, st, q, u, hist_pw, self.implicit)
             F, tau, ratio = F + Fw, tau + tw, jnp.maximum(ratio, rw)
         F = F + st.particles.mass[:, None] * params.gravity[None, :]
-        if scene.air:
+        if params.air is not None:
             F = F + drag.drag(params.air, q[:, :2], u[:, :2], st.particles.radius, scene.thickness)
         f = jnp.concatenate([F, tau[:, None]], axis=1) * st.particles.active[:, None]
         return f, (hist_pp, hist_pw), ForceAux(damp, wall, ratio)

@@ -8,12 +8,12 @@ so a particle of radius r is owed after its volume has accrued:
 
 Under jit the particle capacity is fixed: the inlet's queue is the slots after the last
 initially active one, whose radii (the size mix) are drawn before the run. Every
-``scene.inlet_every`` steps the inlet makes up to ``scene.inlet_tries`` attempts, each at
+``scene.inlet_blocks.every`` steps the inlet makes up to ``scene.inlet_blocks.tries`` attempts, each at
 a uniform random centre in the band (a disc lies wholly inside it); an attempt succeeds
 only if the disc touches no active particle and no wall, so the inlet never creates an
 overlap. When the band is too crowded to keep up, the volume it is behind by more than
 two particles is *refused* (counted in ``refused_volume``) instead of being inserted later
-in a burst: the inlet throttles, and the runner says so or stops (``scene.inlet_blocked``).
+in a burst: the inlet throttles, and the runner says so or stops (``scene.inlet_blocks.blocked``).
 
 Random numbers come from a key in the state, split once per attempt block, so a run is a
 pure function of (params, state) and a vmapped batch equals its members run one by one.
@@ -113,12 +113,12 @@ def init_state(active: ArrayLike, seed: int = 0, dtype: DTypeLike = jnp.float64)
 
 
 def due(scene: object, st: object) -> jax.Array:
-    """Whether this step is an attempt block: every ``inlet_every`` steps (the same step for
+    """Whether this step is an attempt block: every ``scene.inlet_blocks.every`` steps (the same step for
     every member of a batch) while the queue has discs left. Once it is empty a block would
     change only the inlet's random key (nothing is owed, tried, refused or inserted), so a
     fill that has inserted its queue takes no more blocks (at 7,500 slots and one block
     every 8 steps they cost about 0.2 ms per step: 3.29 against 3.09 ms, docs/performance.md)."""
-    return ((st.step % scene.inlet_every) == 0) & (st.inlet.next < st.inlet.end)
+    return ((st.step % scene.inlet_blocks.every) == 0) & (st.inlet.next < st.inlet.end)
 
 
 def particle_volume(scene: object, radius: ArrayLike) -> ArrayLike:
@@ -172,15 +172,15 @@ def place(scene: object, mass: jax.Array, gravity: jax.Array, integ: object, k: 
 
 
 def insert(scene: object, params: object, st: object) -> object:
-    """One attempt block: accrue Q Δt_b, then up to ``scene.inlet_tries`` insertions."""
+    """One attempt block: accrue Q Δt_b, then up to ``scene.inlet_blocks.tries`` insertions."""
     ip, ins = params.inlet, st.inlet
     n = scene.n
-    dtb = scene.inlet_every * scene.dt
+    dtb = scene.inlet_blocks.every * scene.dt
     t = st.time
     open_ = (t >= ip.t_start) & (t < ip.t_stop) & (ins.next < ins.end)
     owed = ins.owed + jnp.where(open_, ip.rate * dtb, 0.0)
     key, sub = jax.random.split(ins.key)
-    draws = jax.random.uniform(sub, (scene.inlet_tries, 2), dtype=st.particles.radius.dtype)
+    draws = jax.random.uniform(sub, (scene.inlet_blocks.tries, 2), dtype=st.particles.radius.dtype)
     R = st.particles.radius
     vol_all = particle_volume(scene, R)
     g = params.gravity
@@ -198,7 +198,7 @@ def insert(scene: object, params: object, st: object) -> object:
         return (integ, active, owed - v, nxt + ok, count + ok, vol_in + v, failed + (want & ~ok))
 
     c0 = (st.particles.integ, st.particles.active, owed, ins.next, ins.inserted, ins.inserted_volume, ins.failed_attempts)
-    integ, active, owed, nxt, count, vol_in, failed = jax.lax.fori_loop(0, scene.inlet_tries, attempt, c0)
+    integ, active, owed, nxt, count, vol_in, failed = jax.lax.fori_loop(0, scene.inlet_blocks.tries, attempt, c0)
     # Throttle: never more than two particles behind (no catch-up bursts).
     cap = 2.0 * jnp.max(vol_all)
     refused = jnp.maximum(owed - cap, 0.0)

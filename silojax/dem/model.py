@@ -5,6 +5,9 @@
   strategy. Changing it recompiles; it selects code at trace time.
 - ``Params`` holds every number one may vmap over or differentiate: contact laws,
   gravity, wall end points.
+- An optional feature is a sub-record, None where the scene lacks it: the inlet is
+  ``Scene.inlet_blocks`` (its schedule), ``Params.inlet`` and ``State.inlet``; the open outlet
+  likewise; air drag is ``Params.air`` alone.
 - ``State`` holds sub-records: ``particles`` (``Particles``: the integrator levels and each
   disc's own arrays, fixed capacity with an ``active`` mask), ``contacts`` (neighbour table
   and per-slot tangential springs), ``sensors`` (wall sensor accumulators), ``checks`` (the
@@ -49,6 +52,43 @@ FAIL_CODES = {
 }
 
 
+def _check_blocks(name: str, every: Any, tries: Any) -> None:
+    for field, v in (("every", every), ("tries", tries)):
+        if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
+            raise ValueError(f"scene.{name}.{field} = {v!r}: allowed integers >= 1")
+
+
+@dataclass(frozen=True)
+class InletBlocks:
+    """The inlet's static schedule (``silojax.dem.inlet``): an attempt block every ``every``
+    steps, at most ``tries`` insertions in a block, and what a band too crowded to take the
+    owed volume does: ``"throttle"`` (insert what fits, carry the rest, say so) or
+    ``"stop"`` (stop the run)."""
+
+    every: int
+    tries: int
+    blocked: str
+
+    def __post_init__(self):
+        _check_blocks("inlet_blocks", self.every, self.tries)
+        from silojax.dem.inlet import BLOCKED_MODES
+
+        if self.blocked not in BLOCKED_MODES:
+            raise ValueError(f"scene.inlet_blocks.blocked = {self.blocked!r}: allowed {list(BLOCKED_MODES)}")
+
+
+@dataclass(frozen=True)
+class OutletBlocks:
+    """The open outlet's static schedule (``silojax.dem.discharge``): a removal and re-entry
+    block every ``every`` steps, at most ``tries`` re-entries in a block."""
+
+    every: int
+    tries: int
+
+    def __post_init__(self):
+        _check_blocks("outlet_blocks", self.every, self.tries)
+
+
 @dataclass(frozen=True)
 class Scene:
     """Static description. ``box``/``origin`` bound the cell list (incl. parking area)."""
@@ -71,17 +111,11 @@ class Scene:
     max_overlap: float = 0.5
     thickness: float = THICKNESS
     dtype: str = "float64"
-    # inlet (silojax.dem.inlet): an attempt block every ``inlet_every`` steps (0: no inlet),
-    # at most ``inlet_tries`` insertions per block; what a crowded band does
-    inlet_every: int = 0
-    inlet_tries: int = 8
-    inlet_blocked: str = "throttle"
-    # open outlet (silojax.dem.discharge): a removal / re-entry block every ``outlet_every``
-    # steps (0: no outlet), at most ``outlet_tries`` re-entries per block
-    outlet_every: int = 0
-    outlet_tries: int = 4
-    # drag from a fixed air field (silojax.dem.drag, ``[air]``): False compiles none
-    air: bool = False
+    # the inlet's and the open outlet's block schedules; None compiles no inlet / outlet. Their
+    # numbers are ``Params.inlet`` / ``Params.outlet`` and their counters ``State.inlet`` /
+    # ``State.outlet``, None with them. (Air drag has no static part: ``Params.air``.)
+    inlet_blocks: InletBlocks | None = None
+    outlet_blocks: OutletBlocks | None = None
 
     @property
     def n_walls(self) -> int:
@@ -91,23 +125,7 @@ class Scene:
     def n_bins(self) -> int:
         return int(sum(self.wall_bins))
 
-    @property
-    def has_inlet(self) -> bool:
-        return self.inlet_every > 0
-
-    @property
-    def has_outlet(self) -> bool:
-        return self.outlet_every > 0
-
     def __post_init__(self):
-        if self.inlet_blocked not in ("throttle", "stop"):
-            raise ValueError(f"scene.inlet_blocked = {self.inlet_blocked!r}: allowed ['throttle', 'stop']")
-        if self.inlet_every < 0 or self.inlet_tries < 1:
-            raise ValueError(f"scene.inlet_every = {self.inlet_every}, inlet_tries = {self.inlet_tries}: "
-                             "allowed inlet_every >= 0 (0 = no inlet), inlet_tries >= 1")
-        if self.outlet_every < 0 or self.outlet_tries < 1:
-            raise ValueError(f"scene.outlet_every = {self.outlet_every}, outlet_tries = {self.outlet_tries}: "
-                             "allowed outlet_every >= 0 (0 = no outlet), outlet_tries >= 1")
         lo, hi = CG_ITERATIONS_RANGE
         if not (isinstance(self.cg_iterations, int) and lo <= self.cg_iterations <= hi):
             raise ValueError(f"scene.cg_iterations = {self.cg_iterations!r}: allowed integers in [{lo}, {hi}]")
@@ -126,10 +144,10 @@ class Params:
     gravity: jnp.ndarray  # [2] m/s²
     wall_a: jnp.ndarray  # [W, 2] m
     wall_b: jnp.ndarray  # [W, 2] m
-    inlet: InletParams | None = None  # when the scene has an inlet
-    outlet: OutletParams | None = None  # when the scene has an open outlet
+    inlet: InletParams | None = None  # exactly when scene.inlet_blocks is set
+    outlet: OutletParams | None = None  # exactly when scene.outlet_blocks is set
     wall_on: jnp.ndarray | None = None  # [W] bool: walls that take part (an open gate is off); None: all
-    air: AirField | None = None  # when the scene has air drag
+    air: AirField | None = None  # air drag: its presence (the tree's structure, static) compiles the drag
 
 
 # The inputs ``engine.make_run`` builds a run from. Plain records of arrays as given (NumPy,

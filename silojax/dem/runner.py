@@ -74,7 +74,7 @@ def precision_inputs(scene: Scene, params: Params, state: State) -> tuple[float,
     measured from the origin of the coordinates, not the size of the domain."""
     act = np.asarray(state.particles.active)
     pts = [np.asarray(state.position)[act], np.asarray(params.wall_a), np.asarray(params.wall_b)]
-    for band in (params.inlet if scene.has_inlet else None, params.outlet if scene.has_outlet else None):
+    for band in (params.inlet, params.outlet):
         if band is not None:
             pts += [np.asarray(band.lower)[None], np.asarray(band.upper)[None]]
     pts = np.concatenate([p.reshape(-1, 2) for p in pts], 0)
@@ -139,13 +139,13 @@ def sample_record(scene: Scene, params: Params, st: State, particles: bool = Tru
         rec.update({"walls/normal_force": mean[:, 0], "walls/tangential_force": mean[:, 1],
                     "walls/force": mean[:, 2:4]})
     below = jnp.inf
-    if scene.has_inlet:
+    if scene.inlet_blocks is not None:
         ins, ip = st.inlet, params.inlet
         below = ip.lower[1]
         rec.update({"inlet/inserted": ins.inserted, "inlet/inserted_volume": ins.inserted_volume,
                     "inlet/refused_volume": ins.refused_volume, "inlet/failed_attempts": ins.failed_attempts,
                     "inlet/target_volume": inlet.target_volume(ip, st.time)})
-    if scene.has_outlet:
+    if scene.outlet_blocks is not None:
         os_, op = st.outlet, params.outlet
         below = jnp.minimum(below, op.lower[1])
         rec.update({"outlet/removed": os_.removed, "outlet/removed_mass": os_.removed_mass,
@@ -292,17 +292,17 @@ class _Vmapped(NamedTuple):
     def blocks_due(self, sb: State, live: jax.Array) -> jax.Array:
         """Whether any member ``live`` [B] is due an inlet or an outlet block."""
         due = jnp.asarray(False)
-        if self.scene.has_inlet:
+        if self.scene.inlet_blocks is not None:
             due = due | jnp.any(live & self.inlet_due(sb))
-        if self.scene.has_outlet:
+        if self.scene.outlet_blocks is not None:
             due = due | jnp.any(live & self.outlet_due(sb))
         return due
 
     def blocks(self, pb: Params, sb: State, live: jax.Array) -> State:
         """The inlet's and the outlet's blocks for every member, each where a ``live`` member is due."""
-        if self.scene.has_inlet:
+        if self.scene.inlet_blocks is not None:
             sb = jax.lax.cond(jnp.any(live & self.inlet_due(sb)), lambda s: self.insert(pb, s), lambda s: s, sb)
-        if self.scene.has_outlet:
+        if self.scene.outlet_blocks is not None:
             sb = jax.lax.cond(jnp.any(live & self.outlet_due(sb)), lambda s: self.outlet(pb, s), lambda s: s, sb)
         return sb
 
@@ -543,7 +543,7 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
     ``PREFIX_MAX_SHARE`` of the table. For a batch (a leading case axis), the largest P over
     the cases not ``hold``.
     """
-    if (not scene.has_inlet or scene.has_outlet or scene.neighbor != "cell-list"
+    if (scene.inlet_blocks is None or scene.outlet_blocks is not None or scene.neighbor != "cell-list"
             or scene.n < 2 * PREFIX_MIN):  # (an outlet parks discs anywhere in the table)
         return None
     ins, ip = st.inlet, params.inlet
@@ -558,8 +558,8 @@ def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None)
         k, e = int(nxt[i]), int(end[i])
         if k < e:
             vmin = float(np.min(inlet.particle_volume(scene, R[i, k:e])))
-            blocks = -(-steps // scene.inlet_every) + 1
-            accrued = float(owed[i]) + float(rate[i]) * blocks * scene.inlet_every * scene.dt
+            blocks = -(-steps // scene.inlet_blocks.every) + 1
+            accrued = float(owed[i]) + float(rate[i]) * blocks * scene.inlet_blocks.every * scene.dt
             k = min(e, k + int(math.ceil(accrued / vmin)) + 1)
         need = max(need, k)
     # few sizes, since each compiles its chunk: powers of two, then multiples of 1,024
@@ -856,7 +856,7 @@ def run(
             if keep_samples:
                 for k, v in rec.items():
                     collected.setdefault(k, []).append(v)
-            if scene.has_inlet:
+            if scene.inlet_blocks is not None:
                 _inlet_check(scene, start, new, writer, checkpoint, log)
             n_act = 0.5 * (int(jnp.sum(start.particles.active)) + int(jnp.sum(new.particles.active)))
             particle_steps += n_act * ns * sps
@@ -895,10 +895,10 @@ def _inlet_check(scene, start, new, writer, checkpoint, log):
     msg = (f"inlet throttled between t = {float(start.time):.4g} and {float(new.time):.4g} s: "
            f"{refused / inlet.ML:.4g} ml not inserted ({float(new.inlet.refused_volume) / inlet.ML:.4g} ml in all) "
            "because the band was crowded (or the bed reached it); no particle was placed overlapping")
-    if scene.inlet_blocked == "stop":
+    if scene.inlet_blocks.blocked == "stop":
         if checkpoint is not None:
             save_checkpoint(checkpoint, scene, new, writer.n_samples if writer else 0)
-        raise inlet.InletBlocked(msg + ". Stopped (scene.inlet_blocked = 'stop'); the state at "
+        raise inlet.InletBlocked(msg + ". Stopped (scene.inlet_blocks.blocked = 'stop'); the state at "
                                  f"t = {float(new.time):.4g} s is kept", state=new)
     if log:
         log("warning: " + msg)

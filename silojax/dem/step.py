@@ -130,16 +130,16 @@ def make_step(scene: Scene) -> StepFunctions:
         )
 
     def inlet_due(st: State) -> jax.Array:
-        return inlet.due(scene, st) if scene.has_inlet else jnp.asarray(False)
+        return inlet.due(scene, st) if scene.inlet_blocks is not None else jnp.asarray(False)
 
     def insert(params: Params, st: State) -> State:
-        return inlet.insert(scene, params, st) if scene.has_inlet else st
+        return inlet.insert(scene, params, st) if scene.inlet_blocks is not None else st
 
     def outlet_due(st: State) -> jax.Array:
-        return discharge.due(scene, st) if scene.has_outlet else jnp.asarray(False)
+        return discharge.due(scene, st) if scene.outlet_blocks is not None else jnp.asarray(False)
 
     def outlet(params: Params, st: State) -> State:
-        return discharge.block(scene, params, st) if scene.has_outlet else st
+        return discharge.block(scene, params, st) if scene.outlet_blocks is not None else st
 
     def step(params: Params, st: State) -> State:
         st = jax.lax.cond(needs_rebuild(st), lambda s: rebuild(params, s), lambda s: s, st)
@@ -148,17 +148,17 @@ def make_step(scene: Scene) -> StepFunctions:
 
     def blocks(params: Params, st: State) -> State:
         """What ``step`` does after ``advance``: the inlet's and the outlet's blocks, where due."""
-        if scene.has_inlet:
+        if scene.inlet_blocks is not None:
             st = jax.lax.cond(inlet_due(st), lambda s: insert(params, s), lambda s: s, st)
-        if scene.has_outlet:
+        if scene.outlet_blocks is not None:
             st = jax.lax.cond(outlet_due(st), lambda s: outlet(params, s), lambda s: s, st)
         return st
 
     def blocks_or_rebuild_due(st: State) -> jax.Array:
         due = needs_rebuild(st)
-        if scene.has_inlet:
+        if scene.inlet_blocks is not None:
             due = due | inlet_due(st)
-        if scene.has_outlet:
+        if scene.outlet_blocks is not None:
             due = due | outlet_due(st)
         return due
 
@@ -169,8 +169,8 @@ def make_step(scene: Scene) -> StepFunctions:
         branch is not taken (its state is passed through a branch), i.e. 10 % of a settled
         bed's step; here the steps run as an inner loop of ``advance`` alone while nothing is
         due, and the branches run only where the inner loop stops: before a step that needs
-        a rebuild, and after a step with an inlet or outlet block (every ``inlet_every`` /
-        ``outlet_every`` steps). A ``while_loop``: forward only (``jax.jvp`` goes through it,
+        a rebuild, and after a step with an inlet or outlet block (every ``inlet_blocks.every`` /
+        ``outlet_blocks.every`` steps). A ``while_loop``: forward only (``jax.jvp`` goes through it,
         ``jax.grad`` does not), so the differentiable rollouts loop over ``step``.
         """
         def inner(c):

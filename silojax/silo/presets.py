@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike
 
 from silojax.core import geometry
 from silojax.dem import engine, inlet, materials, stability
-from silojax.dem.model import CG_ITERATIONS, THICKNESS, Discs, Walls, distinct_masses
+from silojax.dem.model import CG_ITERATIONS, THICKNESS, Discs, InletBlocks, OutletBlocks, Walls, distinct_masses
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo
 from silojax.silo.scenes import SOYBEAN_DENSITY, TABLE_4_1_FRACTIONS, TABLE_4_1_RADII
@@ -157,7 +157,7 @@ class InletBand:
     rate: float = 32.0  # ml/s
     band_height: float = 0.05  # m
     band_width: float | None = None  # m
-    blocked: str = "throttle"  # what a crowded band does (inlet.BLOCKED)
+    blocked: str = "throttle"  # what a crowded band does (inlet.BLOCKED_MODES)
     velocity: tuple = (0.0, 0.0)  # m/s, of an inserted disc
     stop: float = math.inf  # s, the inlet stops then (or when its queue is empty)
     interval: float = 1e-4  # s between attempt blocks
@@ -299,7 +299,7 @@ def fill(g: SiloSpec, q: InletBand, run: RunOptions) -> Setup:
     queue = Discs(centre, base.radius, SOYBEAN_DENSITY, active=np.zeros(g.n, bool), species=base.species)
     scene, params, state = engine.make_run(
         queue, (base.pp, base.pw), dt_used, walls=base.walls, inlet=ip, seed=g.seed, neighbor_slots=10,
-        domain=((0.0, 0.0), (g.width, g.height)), inlet_every=every, inlet_tries=q.tries, inlet_blocked=q.blocked,
+        domain=((0.0, 0.0), (g.width, g.height)), inlet_blocks=InletBlocks(every, q.tries, q.blocked),
         **_scene_options(g, run, base))
     fill_time = (g.n * float(np.mean(geometry.disc_volume(base.radius, g.thickness))) / inlet.from_ml_s(q.rate)
                  if q.rate > 0 else math.inf)
@@ -452,7 +452,7 @@ def discharge(g: SiloSpec, o: OutletSpec, run: RunOptions) -> DischargeSetup:
     scene, params, state = engine.make_run(
         Discs(pos, base.radius, SOYBEAN_DENSITY, species=base.species), (base.pp, base.pw), dt_used,
         walls=replace(base.walls, on=[True, True, False, True, True]), outlet=op, seed=g.seed, neighbor_slots=10,
-        domain=((0.0, y_cut - 4 * max(g.radii)), (g.width, top)), outlet_every=every, outlet_tries=o.tries,
+        domain=((0.0, y_cut - 4 * max(g.radii)), (g.width, top)), outlet_blocks=OutletBlocks(every, o.tries),
         **_scene_options(g, run, base))
     closed = params.replace(wall_on=jnp.ones(5, bool))
     h = silo.hopper_height(g.width, g.angle, g.outlet)
