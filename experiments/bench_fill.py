@@ -53,7 +53,7 @@ def main(argv=None):
     import silojax
 
     silojax.configure()
-    from silojax.dem import runner
+    from silojax.dem import fill_prefix, runner
     from silojax.silo import presets
 
     if a.skins:
@@ -68,7 +68,7 @@ def main(argv=None):
                        chunk_steps=2000, progress=False, log=None)
         t_run += time.perf_counter() - t0
         st = r.state
-        p = runner.prefix_slots(s.scene, s.params, st, a.steps)
+        p = fill_prefix.prefix_slots(s.scene, s.params, st, a.steps)
         on, off = timed(runner, s, st, a.steps, True, a.repeats), timed(runner, s, st, a.steps, False, a.repeats)
         act = int(st.particles.active.sum())
         rows.append({"t_s": float(st.time), "active": act, "prefix_slots": p or a.n, "ms_per_step_prefix": on * 1e3,

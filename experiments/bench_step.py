@@ -58,7 +58,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
 
     silojax.configure(x64=dtype == "float64")
 
-    from silojax.dem import engine, runner
+    from silojax.dem import capacity, checkpoints, engine, runner
 
     scene, params, st = bed_scene(n, dtype, friction)
     fn = runner.chunk_function(scene, steps, 1, False)
@@ -66,13 +66,13 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
     compiled = fn.lower(params, st).compile()
     t_compile = time.perf_counter() - t0
     if state_file and Path(state_file).exists():
-        st, _ = runner.load_checkpoint(state_file, st)
+        st, _ = checkpoints.load_checkpoint(state_file, st)
     else:  # settle (lattice -> bed); overflow handled by the runner
         res = runner.run(scene, params, st, settle_steps * scene.dt, sample_every=min(1000, settle_steps) * scene.dt,
                          progress=False, particles=False, log=None)
         st = res.state
         if state_file:
-            runner.save_checkpoint(state_file, scene, st)
+            checkpoints.save_checkpoint(state_file, scene, st)
     if dump:
         law = lambda c: dict({k: float(getattr(c, k)) for k in ("kn", "kt", "damping", "damping_t", "mu")},  # noqa: E731
                              damping_is_ratio=bool(c.damping_is_ratio), model=c.model)
@@ -90,7 +90,7 @@ def one(n: int, dtype: str, friction: bool, steps: int, repeats: int, dump: str 
         jax.block_until_ready(st2)
         times.append(time.perf_counter() - t0)
         if (st2.contacts.nbrs is not None and bool(st2.contacts.nbrs.did_buffer_overflow)) or engine.near_overflowed(st2):
-            st = runner.grow_neighbor_list(scene, params, st.replace(contacts=st.contacts.replace(
+            st = capacity.grow_neighbor_list(scene, params, st.replace(contacts=st.contacts.replace(
                 near_count=st2.contacts.near_count)))
             compiled = runner.chunk_function(scene, steps, 1, False).lower(params, st).compile()
             times.pop()  # that chunk was run again with more slots: neither its time nor its steps count
@@ -128,7 +128,7 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     import numpy as np
 
     from silojax import io
-    from silojax.dem import engine, integrate, neighbors, runner, sensors
+    from silojax.dem import engine, integrate, neighbors, rollouts, runner, sensors
 
     fns = engine.make_step(scene)
     implicit = integrate.implicit_damping(scene.integrator)
@@ -201,7 +201,7 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     # the rest of advance: the integrator's arithmetic, parking and the in-run checks
     row["integration_and_checks_ms"] = row["advance_ms"] - row["force_ms"] - row.get("wall_sums_ms", 0.0)
     row["chunk_ms_per_step"] = row.pop("chunk_ms")
-    end = runner.steps_function(scene, steps)(params, st)
+    end = rollouts.steps_function(scene, steps)(params, st)
     row["rebuilds_per_step"] = (int(end.contacts.n_rebuilds) - int(st.contacts.n_rebuilds)) / steps
     if scene.inlet_blocks is not None:
         row["inlet_blocks_per_step"] = 1.0 / scene.inlet_blocks.every

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from silojax.dem import engine, integrate, materials, runner, stability
+from silojax.dem import engine, integrate, materials, rollouts, stability
 from silojax.dem.model import Discs, Walls, disc_mass
 from silojax.silo.scenes import SOYBEAN_DENSITY
 
@@ -154,10 +154,10 @@ def run_map(integrators, kns, zetas, fs, steps, cols=6, bed_rows=3, mu=0.3, log=
                     escales.append(energy_scale(st, kn, dt / scene.dt, kv, kw))
                     pts.append(dict(integrator=integ, kn=kn, zeta=z, f=f, dt=dt, dt_guard=bound,
                                     accepted=bool(dt <= bound)))
-        pb, sb = runner.stack(plist), runner.stack(slist)
+        pb, sb = rollouts.stack(plist), rollouts.stack(slist)
         # the map runs Δt on both sides of the bound (and each member stands for another Δt
         # at the compiled one): the guard would refuse it by design
-        end = runner.batched_rollout(scene, pb, sb, steps, guard=False)
+        end = rollouts.batched_rollout(scene, pb, sb, steps, guard=False)
         unstable, growth, fail = classify(scene, pb, sb, end, np.array(escales))
         for p, u, g_, fc in zip(pts, unstable, growth, fail):
             p.update(unstable=bool(u), growth=float(g_), fail_code=int(fc))

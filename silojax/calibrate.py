@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike
 
-from silojax.dem import engine, materials, runner, sensors, stability
+from silojax.dem import capacity, engine, materials, rollouts, runner, sensors, stability
 
 OBSERVABLES = ("bin-mean", "cd-profile", "segments", "walls")
 OPTIMIZERS = ("adam", "lbfgs")
@@ -361,7 +361,7 @@ def pressure_series(problem: Problem, params: Any, state: Any) -> tuple[jax.Arra
     scene, sps = problem.scene, problem.steps_per_sample
     fns = engine.make_step(scene)
     if problem.ensemble:
-        step = runner.batched_step(scene, params_axis=None)
+        step = rollouts.batched_step(scene, params_axis=None)
     else:
         step = fns.step
     area = jnp.asarray(problem.area, state.particles.integ.q.dtype)
@@ -497,7 +497,7 @@ def grow(problem: Problem, near_count: int = 0) -> Problem:
     if st.contacts.near is not None:
         seen = max(near_count, int(st.contacts.near_count))
         st = st.replace(contacts=st.contacts.replace(near_count=jnp.asarray(seen, jnp.int32)))
-    st = runner.grow_neighbor_list(problem.scene, problem.params, st, slots=True, cells=True)
+    st = capacity.grow_neighbor_list(problem.scene, problem.params, st, slots=True, cells=True)
     return problem.replace(state=st)
 
 
@@ -867,7 +867,7 @@ def problem_from_setups(setups: Sequence[Any], groups: tuple[tuple[str, ...], ..
                                    f"(one per {('bin' if obs.kind != 'walls' else 'wall')}: {list(obs.labels)})")
         w = np.broadcast_to(w, tgt.shape).copy()
     ens = len(setups) if len(setups) > 1 else 0
-    state = runner.stack(runner.common_neighbor_lists([s.state for s in setups], scene.n)) if ens else s0.state
+    state = rollouts.stack(capacity.common_neighbor_lists([s.state for s in setups], scene.n)) if ens else s0.state
     return Problem(scene=scene, params=s0.params, state=state, groups=groups, theta0=th0, lower=lo, upper=hi,
                    steps_per_sample=sps, n_samples=n_samples, sample_times=times,
                    area=static["walls/bin_length"] * scene.thickness, observable=obs, target=tgt, weights=w,

@@ -8,7 +8,7 @@ integrator, Δt, cell-list box): then one compile serves every case, and what di
 
 The run is ``runner.run``'s loop over a batch: chunks of ``lax.scan`` over samples of a
 vmapped step, whose neighbour rebuild, insertion and removal are decided once for the whole
-batch (``runner.batched_step``), so each case follows its own single run to round-off.
+batch (``rollouts.batched_step``), so each case follows its own single run to round-off.
 Between chunks, in Python:
 
 - a case whose in-run check fails (NaN, overlap, energy blow-up, leaving the box) is held
@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from silojax import io
-from silojax.dem import engine, inlet, neighbors, runner, sensors, stability
+from silojax.dem import capacity, checkpoints, engine, fill_prefix, inlet, neighbors, rollouts, runner, sensors, stability
 from silojax.dem.model import FAIL_CODES, Params, Scene, State
 from silojax.silo import flow, pressure
 
@@ -141,7 +141,7 @@ def pad_particles(scene: Scene, params: Params, st: State, like: State) -> State
         particles=particles, contacts=contacts,
         outlet=None if st.outlet is None else st.outlet.replace(waiting=cat(st.outlet.waiting, jnp.zeros(k, bool))))
     cap = int(like.contacts.nbrs.cell_list_capacity or 0) if like.contacts.nbrs is not None else 0
-    return runner.remade_neighbor_list(scene, params, out, K, cap)
+    return capacity.remade_neighbor_list(scene, params, out, K, cap)
 
 
 def _padded(setups: list) -> tuple[Scene, list, tuple | None]:
@@ -192,8 +192,8 @@ def batch(setups: list, values: list[dict], *,
     steps = {int(s.state.step) for s in setups}
     if len(steps) != 1:
         raise SweepError(f"the cases start at different steps {sorted(steps)}: a sweep starts them together")
-    states = runner.common_neighbor_lists(states, scene.n)
-    return Batch(scene, runner.stack([s.params for s in setups]), runner.stack(states), float(s0.t_end),
+    states = capacity.common_neighbor_lists(states, scene.n)
+    return Batch(scene, rollouts.stack([s.params for s in setups]), rollouts.stack(states), float(s0.t_end),
                  float(s0.sample_every), names, tuple(values), tuple(s.record() for s in setups), counts)
 
 
@@ -223,7 +223,7 @@ def padding_waste(b: Batch) -> float:
 def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int,
                    particles: bool = True) -> Callable[[Params, State, jax.Array], tuple[State, dict]]:
     """jit(params_batch, state_batch, hold [B] bool) -> (state_batch, samples [n_samples, B, ...])."""
-    steps = runner.batched_steps(scene)  # forward only: a sweep is not differentiated
+    steps = rollouts.batched_steps(scene)  # forward only: a sweep is not differentiated
     record = jax.vmap(lambda p, s: runner.sample_record(scene, p, s, particles))
     clear = jax.vmap(sensors.cleared)
 
@@ -287,9 +287,9 @@ def _grow(scene: Scene, pb: Params, sb: State, overflowed: State, size: int) -> 
     if sb.contacts.near is not None:
         seen = jnp.full_like(sb.contacts.near_count, np.max(np.asarray(overflowed.contacts.near_count)))
         sb = sb.replace(contacts=sb.contacts.replace(near_count=seen))
-    grown = [runner.grow_neighbor_list(scene, member(pb, i), member(sb, i), slots=bool(np.any(over)) and (slots or not cells),
+    grown = [capacity.grow_neighbor_list(scene, member(pb, i), member(sb, i), slots=bool(np.any(over)) and (slots or not cells),
                                        cells=cells) for i in range(size)]
-    return runner.stack(runner.common_neighbor_lists(grown, scene.n))
+    return rollouts.stack(capacity.common_neighbor_lists(grown, scene.n))
 
 
 def _save(path: Path, b: Batch, sb: State, res: list, written: list, pad: int) -> None:
@@ -299,7 +299,7 @@ def _save(path: Path, b: Batch, sb: State, res: list, written: list, pad: int) -
     if sb.contacts.nbrs is not None:
         meta["nbrs"] = {"max_occupancy": int(sb.contacts.nbrs.max_occupancy),
                         "cell_list_capacity": sb.contacts.nbrs.cell_list_capacity}
-    io.save_checkpoint(path, runner.state_leaves(sb), meta)
+    io.save_checkpoint(path, checkpoints.state_leaves(sb), meta)
 
 
 def shard(b: Batch, devices: int) -> tuple[Params, State, int, Callable[[Any], Any]]:
@@ -338,7 +338,7 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
     ``silojax run`` writes it). ``resume`` continues from
     ``out_dir/sweep.checkpoint.npz``. The guard refuses the whole sweep before it starts
     when any case's Δt is above its stable bound (the message names the case). ``prefix``:
-    fills run each chunk on the slots any case can reach (``runner.prefix_slots``).
+    fills run each chunk on the slots any case can reach (``fill_prefix.prefix_slots``).
     """
     scene, pb, sb = b.scene, b.params, b.state
     size = len(b.names)
@@ -346,7 +346,7 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
     out_dir.mkdir(parents=True, exist_ok=True)
     if guard:
         try:
-            runner.check_stable(scene, pb, sb, batched=True)
+            rollouts.check_stable(scene, pb, sb, batched=True)
         except stability.UnstableSetup as e:
             i = int(re.search(r"batch member (\d+)", str(e)).group(1))
             raise stability.UnstableSetup(str(e).replace(f"batch member {i} of {size}", f"case {b.names[i]}")) from None
@@ -373,7 +373,7 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
         if meta.get("padding", 0) != pad:
             raise SweepError(f"{ck} was written with {meta.get('padding', 0)} padding case(s), this run pads "
                              f"{pad}: resume with the --devices it was started with")
-        sb, meta = runner.load_checkpoint(ck, sb)
+        sb, meta = checkpoints.load_checkpoint(ck, sb)
         for r, c in zip(res, meta["cases"]):
             r.status, r.reason, r.time, r.notes = c["status"], c["reason"], c["time"], c["notes"]
         written = list(meta["n_samples_written"])
@@ -411,11 +411,11 @@ def run(b: Batch, out_dir: Path | str, *, chunk_steps: int = 2000, particles: bo
                 t0 = _time.perf_counter()
                 hold_all = np.concatenate([hold, np.ones(pad, bool)])
                 held = place(jnp.asarray(hold_all))
-                p = runner.prefix_slots(scene, pb, start, ns * sps, hold_all) if prefix else None
+                p = fill_prefix.prefix_slots(scene, pb, start, ns * sps, hold_all) if prefix else None
                 if p is None:
                     new, rec = chunk_function(scene, sps, ns, particles)(pb, start, held)
                 else:  # fills: only the first p slots of any case can be active in this chunk
-                    new, rec = runner.chunk_on_prefix(
+                    new, rec = fill_prefix.chunk_on_prefix(
                         lambda sc, st: chunk_function(sc, sps, ns, particles)(pb, st, held), scene, start, p, hold_all)
                 jax.block_until_ready(new)
                 out.wall_time += _time.perf_counter() - t0

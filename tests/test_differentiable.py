@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax.dem import materials, runner
+from silojax.dem import materials, rollouts
 
 TH = math.radians(30)
 E = np.array([math.cos(TH), -math.sin(TH)])
@@ -31,7 +31,7 @@ def incline_cluster(neighbor="cell-list"):
 def observable(scene, st0, n_steps):
     def f(kn_pp, kn_pw, mu_w):
         params = base.replace(pp=base.pp.replace(kn=kn_pp), pw=base.pw.replace(kn=kn_pw, mu=mu_w))
-        st = runner.rollout(scene, params, st0, n_steps)
+        st = rollouts.rollout(scene, params, st0, n_steps)
         # mean normal and tangential force on the incline over the rollout
         return jnp.sum(st.sensors.acc[:, 0] + 3.0 * st.sensors.acc[:, 1]) / n_steps
     return f
@@ -42,7 +42,7 @@ scene, base, st0 = incline_cluster()
 
 def test_grad_matches_central_differences_through_rebuilds():
     n_steps = 1500
-    end = runner.rollout(scene, base, st0, n_steps)
+    end = rollouts.rollout(scene, base, st0, n_steps)
     assert int(end.contacts.n_rebuilds) >= 2  # the rollout does rebuild the neighbour list
     assert int(end.checks.fail_code) == 0
     f = observable(scene, st0, n_steps)
@@ -65,11 +65,11 @@ def test_vmap_over_params_equals_separate_runs():
     plist = [base.replace(pp=base.pp.replace(kn=jnp.asarray(k)), pw=base.pw.replace(mu=jnp.asarray(m)))
              for k, m in zip(kns, mus)]
     n = 800
-    batched = runner.batched_rollout(scene, runner.stack(plist), runner.stack([st0] * 3), n)
-    plain_vmap = jax.jit(jax.vmap(lambda p, s: runner.rollout(scene, p, s, n)))(
-        runner.stack(plist), runner.stack([st0] * 3))
+    batched = rollouts.batched_rollout(scene, rollouts.stack(plist), rollouts.stack([st0] * 3), n)
+    plain_vmap = jax.jit(jax.vmap(lambda p, s: rollouts.rollout(scene, p, s, n)))(
+        rollouts.stack(plist), rollouts.stack([st0] * 3))
     for b, p in enumerate(plist):
-        one = runner.rollout(scene, p, st0, n)
+        one = rollouts.rollout(scene, p, st0, n)
         for got in (batched, plain_vmap):
             np.testing.assert_allclose(np.asarray(got.particles.integ.q[b]), np.asarray(one.particles.integ.q),
                                        rtol=0, atol=1e-12)
@@ -88,7 +88,7 @@ def test_grad_through_implicit_dashpot_is_finite_and_right():
 
     def f(kn, zeta):
         p = prm.replace(pw=prm.pw.replace(kn=kn, damping=zeta))
-        return runner.rollout(sc, p, s0, 300).particles.integ.q[0, 1]
+        return rollouts.rollout(sc, p, s0, 300).particles.integ.q[0, 1]
 
     g = jax.grad(f, argnums=(0, 1))(prm.pw.kn, prm.pw.damping)
     assert all(bool(jnp.isfinite(x)) for x in g)

@@ -20,7 +20,7 @@ from conftest import build
 
 from silojax import io
 from silojax.core import geometry
-from silojax.dem import engine, inlet, materials, runner, sensors, stability
+from silojax.dem import engine, inlet, materials, rollouts, runner, sensors, stability
 from silojax.dem.model import Discs, Walls, real_dtype
 from silojax.silo import bed, flow, presets
 from silojax.silo import geometry as silo
@@ -79,8 +79,8 @@ def test_extreme_hopper_angles_hold_a_bed(alpha, width, height, outlet):
     scene, params, st, a, b = _silo_bed(alpha, width, height, outlet)
     assert scene.neighbor == "all-pairs"
     n = 20000  # about 0.25 s at the guard's Δt
-    mid = runner.rollout(scene, params, st, n)
-    end = runner.rollout(scene, params, sensors.cleared(mid), n)
+    mid = rollouts.rollout(scene, params, st, n)
+    end = rollouts.rollout(scene, params, sensors.cleared(mid), n)
     # impacts at up to 1.4 m/s on the soft "fast" contacts: δ = v √(m_eff/k_n) ≈ 0.1 R
     assert int(end.checks.fail_code) == 0 and float(end.checks.max_overlap_seen) < 0.15
     x, v = np.asarray(end.position), np.asarray(end.velocity)
@@ -211,7 +211,7 @@ def test_allowed_overlap_releases_the_predicted_speed_in_zero_gravity():
     scene, params, st = build([[0.0, 0.0], [2 * R - d0, 0.0]], R, density=RHO, pp=law, dt=1e-6,
                               allow_overlap=True)
     assert float(st.checks.ke_limit) > 0.5 * 1e4 * d0**2
-    end = runner.rollout(scene, params, st, 2000)
+    end = rollouts.rollout(scene, params, st, 2000)
     assert int(end.checks.fail_code) == 0
     v_rel = float(end.velocity[1, 0] - end.velocity[0, 0])
     assert v_rel == pytest.approx(d0 * math.sqrt(1e4 / (M / 2)), rel=1e-4)
@@ -264,7 +264,7 @@ def test_zero_gravity_box_conserves_energy():
                               walls=walls, gravity=(0.0, 0.0), dt=2e-6)
     energies = jax.jit(engine.energies, static_argnums=0)
     e0 = sum(float(v) for v in energies(scene, params, st).values())
-    end = runner.rollout(scene, params, st, 20000)  # 0.04 s: tens of wall and pair impacts
+    end = rollouts.rollout(scene, params, st, 20000)  # 0.04 s: tens of wall and pair impacts
     e1 = energies(scene, params, end)
     assert int(end.checks.fail_code) == 0 and float(e1["potential_gravity"]) == 0.0
     assert sum(float(v) for v in e1.values()) == pytest.approx(e0, rel=2e-4)

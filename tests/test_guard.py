@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax.dem import materials, runner, stability
+from silojax.dem import materials, rollouts, stability
 
 R = 5e-3
 
@@ -20,19 +20,19 @@ def test_rollout_refuses_an_unstable_step():
     bound = stability.stability_report(scene.integrator, scene.dt, params.pp, params.pw,
                                        [float(st.particles.mass[0])], has_pairs=False)["dt_stable"]
     assert scene.dt < bound  # this one runs
-    runner.rollout(scene, params, st, 5)
+    rollouts.rollout(scene, params, st, 5)
     stiff = params.replace(pw=params.pw.replace(kn=jnp.asarray(1e4 * (4 * bound / scene.dt) ** 2)))
     with pytest.raises(stability.UnstableSetup, match="dt"):
-        runner.rollout(scene, stiff, st, 5)
-    runner.rollout(scene, stiff, st, 5, guard=False)  # asked for: it runs
+        rollouts.rollout(scene, stiff, st, 5)
+    rollouts.rollout(scene, stiff, st, 5, guard=False)  # asked for: it runs
 
 
 def test_batched_rollout_checks_every_member():
     scene, params, st = _scene()
     stiff = params.replace(pw=params.pw.replace(kn=jnp.asarray(1e12)))
     with pytest.raises(stability.UnstableSetup, match="batch member 1 of 3"):
-        runner.batched_rollout(scene, runner.stack([params, stiff, params]), runner.stack([st] * 3), 5)
-    out = runner.batched_rollout(scene, runner.stack([params, params]), runner.stack([st] * 2), 5)
+        rollouts.batched_rollout(scene, rollouts.stack([params, stiff, params]), rollouts.stack([st] * 3), 5)
+    out = rollouts.batched_rollout(scene, rollouts.stack([params, params]), rollouts.stack([st] * 2), 5)
     assert out.position.shape == (2, scene.n, 2) and out.angle.shape == (2, scene.n)
 
 
@@ -40,7 +40,7 @@ def test_rollout_under_grad_is_not_checked_but_runs():
     scene, params, st = _scene()
 
     def height(kn):
-        return runner.rollout(scene, params.replace(pw=params.pw.replace(kn=kn)), st, 50).position[0, 1]
+        return rollouts.rollout(scene, params.replace(pw=params.pw.replace(kn=kn)), st, 50).position[0, 1]
 
     g = jax.grad(height)(params.pw.kn)
     assert jnp.isfinite(g) and g != 0  # a stiffer floor holds the disc higher
@@ -54,8 +54,8 @@ def test_rollout_raises_when_the_neighbour_list_overflows():
     scene, params, st = build(x, R, pp=law, velocity=np.stack([-10 * x[:, 0], np.zeros(9)], 1),
                               neighbor="cell-list", dt=1e-5)
     assert st.contacts.idx.shape[1] == 0
-    runner.rollout(scene, params, st, 2000)  # still apart at 20 ms: nothing dropped, no raise
+    rollouts.rollout(scene, params, st, 2000)  # still apart at 20 ms: nothing dropped, no raise
     with pytest.raises(RuntimeError, match="neighbour list overflowed.*neighbor_slots"):
-        runner.rollout(scene, params, st, 9000)  # all meet at x = 0 at 0.1 s
+        rollouts.rollout(scene, params, st, 9000)  # all meet at x = 0 at 0.1 s
     with pytest.raises(RuntimeError, match="neighbour list overflowed"):
-        runner.batched_rollout(scene, runner.stack([params] * 2), runner.stack([st] * 2), 9000)
+        rollouts.batched_rollout(scene, rollouts.stack([params] * 2), rollouts.stack([st] * 2), 9000)

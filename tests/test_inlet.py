@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from silojax.core import geometry
-from silojax.dem import engine, inlet, runner, sensors
+from silojax.dem import engine, fill_prefix, inlet, rollouts, runner, sensors
 from silojax.dem.model import Discs, InletBlocks
 from silojax.silo import geometry as silo
 from silojax.silo import presets
@@ -180,9 +180,9 @@ def test_vmap_over_angles_and_rates_equals_single_runs():
         return p0.replace(wall_a=a, wall_b=b, inlet=p0.inlet.replace(rate=jnp.asarray(q * 1e-6)))
 
     plist = [params_for(al, q) for al in angles for q in rates]
-    pb = runner.stack(plist)
-    sb = runner.stack([st0] * len(plist))
-    fn = runner.steps_function(scene, n_steps)
+    pb = rollouts.stack(plist)
+    sb = rollouts.stack([st0] * len(plist))
+    fn = rollouts.steps_function(scene, n_steps)
     batched = jax.jit(jax.vmap(fn))(pb, sb)
     counts = []
     for i, p in enumerate(plist):
@@ -197,7 +197,7 @@ def test_vmap_over_angles_and_rates_equals_single_runs():
     assert all(counts[2 * k + 1] > counts[2 * k] for k in range(len(angles))), counts
     assert float(jnp.abs(batched.sensors.acc[:, :, 0]).sum()) > 0
     # the batched runner (one rebuild/insert decision per batch) agrees too
-    rb = runner.batched_rollout(scene, pb, sb, n_steps)
+    rb = rollouts.batched_rollout(scene, pb, sb, n_steps)
     np.testing.assert_allclose(np.asarray(rb.particles.integ.q), np.asarray(batched.particles.integ.q), rtol=0, atol=1e-10)
 
 
@@ -254,7 +254,7 @@ def test_forward_derivative_through_a_fill():
     s = presets.silo_fill(45.0, 60.0, n=30, t_end=1.0, outlet=0.02, width=0.1, height=0.08,
                           variant="fast", band_height=0.03, sample_every=0.5)
     scene, p0, st0 = s.scene, s.params, s.state
-    fn = runner.steps_function(scene, int(round(0.1 / scene.dt)))
+    fn = rollouts.steps_function(scene, int(round(0.1 / scene.dt)))
 
     def load(kn):
         out = fn(p0.replace(pw=p0.pw.replace(kn=kn)), st0)
@@ -275,7 +275,7 @@ FILL_OVER = ["silo.width=0.2", "silo.height=0.3", "inlet.lower=[0.0, 0.24]", "in
 
 def test_a_fill_on_its_active_prefix_equals_the_full_fill(tmp_path, monkeypatch):
     """300 discs queued, about 180 inserted in 0.25 s: the chunks run on the first 128
-    slots (``runner.prefix_slots``, its smallest size lowered for the test), then on all.
+    slots (``fill_prefix.prefix_slots``, its smallest size lowered for the test), then on all.
     The discrete events (insertions, rebuilds) are the same at every sample, and the
     trajectory equals the full table's to round-off: XLA's arithmetic on a shorter table
     differs in the last bit (1e-16 m/s from 0.07 s), and the collisions in the band and on
@@ -284,9 +284,9 @@ def test_a_fill_on_its_active_prefix_equals_the_full_fill(tmp_path, monkeypatch)
     from silojax import io
     from silojax.config import scenefile
 
-    monkeypatch.setattr(runner, "PREFIX_MIN", 128)  # (a small table, so that a test is quick)
+    monkeypatch.setattr(fill_prefix, "PREFIX_MIN", 128)  # (a small table, so that a test is quick)
     s = scenefile.load_scene(scenefile.bundled("silo-fill-small"), FILL_OVER)
-    assert runner.prefix_slots(s.scene, s.params, s.state, 2000) == 128
+    assert fill_prefix.prefix_slots(s.scene, s.params, s.state, 2000) == 128
     got = {}
     for prefix in (True, False):
         r = runner.run(s.scene, s.params, s.state, s.t_end, sample_every=s.sample_every, chunk_steps=2000,
@@ -294,7 +294,7 @@ def test_a_fill_on_its_active_prefix_equals_the_full_fill(tmp_path, monkeypatch)
         got[prefix] = (r, io.read_results(r.path))
     (ra, a), (_, b) = got[True], got[False]
     assert int(ra.state.inlet.inserted) > 128  # 128 slots, then the whole table
-    assert runner.prefix_slots(s.scene, s.params, ra.state, 2000) is None
+    assert fill_prefix.prefix_slots(s.scene, s.params, ra.state, 2000) is None
     assert a["particles/position"].shape == b["particles/position"].shape == (5, 300, 2)
     for k in ("particles/active", "counts/rebuilds", "counts/active", "inlet/inserted", "inlet/refused_volume"):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)

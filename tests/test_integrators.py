@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import build
 
-from silojax.dem import engine, materials, runner, sensors, stability
+from silojax.dem import engine, materials, rollouts, sensors, stability
 
 R, RHO, KN = 0.005, 1000.0, 1e4
 M = RHO * math.pi * R**2 * 7.5e-3
@@ -30,7 +30,7 @@ def test_energy_conserved_undamped_frictionless():
     es = []
     s = st
     for _ in range(10):
-        s = runner.rollout(scene, params, s, 5000)
+        s = rollouts.rollout(scene, params, s, 5000)
         es.append(total_energy(scene, params, s))
     assert int(s.checks.fail_code) == 0
     drift = np.max(np.abs(np.array(es) - e0)) / e0
@@ -47,7 +47,7 @@ def _bounce_error(dt, T, integrator="velocity-verlet"):
     law = materials.make_law(KN, model="frictionless", damping=0.0)
     scene, params, st = build([[0.0, y0]], R, pw=law, walls=[((-1, 0), (1, 0))], gravity=(0, -g),
                               dt=dt, integrator=integrator)
-    end = runner.rollout(scene, params, st, int(round(T / dt)))
+    end = rollouts.rollout(scene, params, st, int(round(T / dt)))
     w = math.sqrt(KN / M)
     return abs(float(end.position[0, 1]) - (R - d_eq - A * math.cos(w * T)))
 
@@ -73,7 +73,7 @@ def test_momentum_conserved_isolated_cluster():
     scene, params, st = build(pos, radius, velocity=vel, omega=om, pp=law, dt=1e-6, max_overlap=1.0,
                               allow_overlap=True)
     p0 = np.sum(np.asarray(st.particles.mass)[:, None] * np.asarray(st.velocity), 0)
-    end = runner.rollout(scene, params, st, 3000)
+    end = rollouts.rollout(scene, params, st, 3000)
     p1 = np.sum(np.asarray(end.particles.mass)[:, None] * np.asarray(end.velocity), 0)
     scale = np.sum(np.asarray(st.particles.mass) * np.linalg.norm(np.asarray(st.velocity), axis=1))
     assert np.max(np.abs(p1 - p0)) < 1e-12 * scale
@@ -97,7 +97,7 @@ def test_guard_bound_is_sharp(integrator):
         scene, params, st = build([[0.0, y0 - A]], R, pw=law, walls=[((-1, 0), (1, 0))],
                                   gravity=(0, -g), dt=f * bound, integrator=integrator,
                                   max_overlap=10.0)
-        end = runner.rollout(scene, params, st, 3000, guard=False)  # 1.03× the bound: on purpose
+        end = rollouts.rollout(scene, params, st, 3000, guard=False)  # 1.03× the bound: on purpose
         y = float(end.position[0, 1])
         results[f] = math.isfinite(y) and abs(y - y0) < 10 * A
     assert results[0.97] and not results[1.03], (bound, results)
@@ -164,16 +164,16 @@ def test_thesis_damping_runs_stably_with_implicit_dashpot():
     walls = [((0, 0), (0.06, 0)), ((0.06, 0), (0.06, 0.1)), ((0, 0.1), (0, 0))]
     scene, params, st = build(pos, 0.00375, density=1033.0, pp=pp, pw=pw, walls=walls,
                               gravity=(0, -9.81), dt=5.2711e-6, integrator="implicit-dashpot")
-    rep = runner.guard_report(scene, params, st)
+    rep = rollouts.guard_report(scene, params, st)
     assert rep["stable"]
-    end = runner.rollout(scene, params, st, 20000)
+    end = rollouts.rollout(scene, params, st, 20000)
     assert int(end.checks.fail_code) == 0
     assert float(jnp.max(jnp.abs(end.velocity))) < 0.05
     assert float(end.checks.cg_residual) < 1e-6
     # the bed rests on the floor: its weight is carried by the walls
     scene2, params2, st2 = scene, params, end
     W = float(jnp.sum(st2.particles.mass)) * 9.81
-    fy = float(jnp.sum(runner.rollout(scene2, params2, sensors.cleared(st2), 200).sensors.acc[:, 3])) / 200
+    fy = float(jnp.sum(rollouts.rollout(scene2, params2, sensors.cleared(st2), 200).sensors.acc[:, 3])) / 200
     assert -fy == pytest.approx(W, rel=0.02)
 
 
@@ -191,7 +191,7 @@ def test_centred_scheme_refused_and_blows_up():
     for integ in ("centred", "velocity-verlet"):
         scene, params, st = build([[0.0, y0 - 1e-8]], R, pw=law, walls=[((-1, 0), (1, 0))],
                                   gravity=(0, -g), dt=0.01 / w, integrator=integ, max_overlap=10.0)
-        end = runner.rollout(scene, params, st, 2000, guard=False)  # 20/ω s: the parasitic mode grows ~e^20
+        end = rollouts.rollout(scene, params, st, 2000, guard=False)  # 20/ω s: the parasitic mode grows ~e^20
         dev[integ] = abs(float(end.position[0, 1]) - y0)
     assert dev["velocity-verlet"] < 2e-8
     assert dev["centred"] > 100 * 1e-8

@@ -9,7 +9,7 @@ import pytest
 from conftest import build
 
 from silojax import io
-from silojax.dem import materials, runner, sensors
+from silojax.dem import checkpoints, materials, rollouts, runner, sensors
 from silojax.silo import scenes
 
 
@@ -70,7 +70,7 @@ def test_wall_force_is_mean_over_sample_interval(small_bin):
     n = int(round(0.004 / scene.dt))
     per_step = []
     for _ in range(n):
-        s2 = runner.rollout(scene, params, s, 1)
+        s2 = rollouts.rollout(scene, params, s, 1)
         per_step.append(np.asarray(s2.sensors.acc - s.sensors.acc)[:, 0])
         s = s2
     np.testing.assert_allclose(res.samples["walls/normal_force"][0], np.mean(per_step, 0), rtol=1e-9, atol=1e-12)
@@ -108,7 +108,7 @@ def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bi
     end = end.replace(contacts=c.replace(hist_pp=jnp.asarray(rng.normal(size=c.hist_pp.shape)), nbrs=nb,
                                          hist_pw=jnp.asarray(rng.normal(size=c.hist_pw.shape)),
                                          ref_pos=end.position, n_rebuilds=c.n_rebuilds + 7))
-    leaves = runner.state_leaves(end)
+    leaves = checkpoints.state_leaves(end)
     was = {".sensors.acc": ".sensor_acc", ".sensors.steps": ".sensor_steps", ".contacts.idx": ".nbr_idx"}
 
     def old_key(k):
@@ -121,8 +121,8 @@ def test_a_checkpoint_written_before_state_checks_still_loads(tmp_path, small_bi
     assert ".fail_step" in old and ".sensor_acc" in old and ".checks.fail_step" not in old
     assert ".nbr_idx" in old and ".hist_pp" in old and ".nbrs.idx" in old and ".contacts.nbrs.idx" not in old
     assert ".radius" in old and ".park" in old and ".integ.q" in old and ".particles.integ.q" not in old
-    io.save_checkpoint(tmp_path / "old.npz", old, runner.checkpoint_meta(scene, end, 1))
-    back, _ = runner.load_checkpoint(tmp_path / "old.npz", st)
+    io.save_checkpoint(tmp_path / "old.npz", old, checkpoints.checkpoint_meta(scene, end, 1))
+    back, _ = checkpoints.load_checkpoint(tmp_path / "old.npz", st)
     assert int(back.checks.fail_step) == int(end.checks.fail_step) == 0 and int(back.step) == int(end.step) > 0
     assert float(back.checks.max_overlap_seen) == float(end.checks.max_overlap_seen) > 0
     assert float(back.checks.ke_limit) == float(end.checks.ke_limit)
@@ -142,10 +142,10 @@ def test_a_checkpoint_of_another_kind_of_state_is_refused_by_name(tmp_path, smal
     """A checkpoint (or a cached bed) without the template's jax-md list, e.g. written by the
     same scene with all-pairs contacts, is a ResultsError naming the missing leaf, not a KeyError."""
     scene, params, st = small_bin
-    leaves = {k: v for k, v in runner.state_leaves(st).items() if not k.startswith(".contacts.nbrs.")}
-    io.save_checkpoint(tmp_path / "dense.npz", leaves, runner.checkpoint_meta(scene, st, 1))
+    leaves = {k: v for k, v in checkpoints.state_leaves(st).items() if not k.startswith(".contacts.nbrs.")}
+    io.save_checkpoint(tmp_path / "dense.npz", leaves, checkpoints.checkpoint_meta(scene, st, 1))
     with pytest.raises(io.ResultsError, match=r"another kind of state: it has no \.contacts\.nbrs\."):
-        runner.load_checkpoint(tmp_path / "dense.npz", st)
+        checkpoints.load_checkpoint(tmp_path / "dense.npz", st)
 
 
 def test_killed_run_leaves_valid_file(tmp_path, small_bin):
@@ -194,7 +194,7 @@ def test_unstable_run_stops_with_diagnosis(tmp_path):
     assert "step" in str(e) and "particle" in str(e) and e.check in str(e)
     assert bool(jnp.all(jnp.isfinite(e.state.particles.integ.q)))
     assert int(e.state.step) == e.step - 1
-    restored, _ = runner.load_checkpoint(ck, st)
+    restored, _ = checkpoints.load_checkpoint(ck, st)
     np.testing.assert_array_equal(np.asarray(restored.particles.integ.q), np.asarray(e.state.particles.integ.q))
 
 
@@ -217,7 +217,7 @@ def test_resume_refuses_another_scene(tmp_path, small_bin):
 def test_float32_cell_list_rebuilds_and_keeps_time(small_bin):
     scene, params, st = scenes.vertical_bin(60, width=0.05, neighbor="cell-list", dtype="float32", skin=2e-4)
     assert st.particles.integ.q.dtype == jnp.float32
-    end = runner.rollout(scene, params, st, 3000)
+    end = rollouts.rollout(scene, params, st, 3000)
     assert int(end.contacts.n_rebuilds) > 0 and int(end.checks.fail_code) == 0
     assert end.particles.integ.q.dtype == jnp.float32
     assert float(end.time) == pytest.approx(3000 * scene.dt, rel=1e-6)

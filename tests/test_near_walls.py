@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from silojax.core import geometry
-from silojax.dem import build, engine, neighbors, runner
+from silojax.dem import build, capacity, checkpoints, engine, neighbors, rollouts, runner
 from silojax.silo import scenes
 
 
@@ -56,8 +56,8 @@ def test_a_run_with_the_list_equals_one_over_every_particle(bed, integrator):
         st = st.replace(particles=st.particles.replace(integ=build._first_force(scene, params, st)))
     p = st.particles
     st = st.replace(particles=p.replace(integ=p.integ.replace(u=p.integ.u.at[:, 0].add(0.05))))  # sliding along the floor too
-    a = runner.rollout(scene, params, st, 1000)
-    b = runner.rollout(scene, params, dense(st), 1000)
+    a = rollouts.rollout(scene, params, st, 1000)
+    b = rollouts.rollout(scene, params, dense(st), 1000)
     assert int(a.contacts.n_rebuilds) > int(st.contacts.n_rebuilds)  # the list was remade on the way
     assert np.count_nonzero(np.asarray(a.contacts.hist_pw)) > 10
     np.testing.assert_allclose(np.asarray(a.position), np.asarray(b.position), rtol=0, atol=1e-12)
@@ -88,18 +88,18 @@ def test_an_overflow_grows_the_list_and_reruns_the_chunk(bed):
     assert r.state.contacts.near.shape[0] > 8 and not engine.near_overflowed(r.state)
     np.testing.assert_allclose(np.asarray(r.state.position), np.asarray(full.state.position), rtol=0, atol=1e-12)
     with pytest.raises(RuntimeError, match="walls' list"):  # a rollout cannot grow it: it says so
-        runner.rollout(scene, params, short_list(st), 200)
+        rollouts.rollout(scene, params, short_list(st), 200)
 
 
 def test_a_checkpoint_without_the_list_remakes_it(bed, tmp_path):
     scene, params, st = bed
     from silojax import io
 
-    leaves = {k: v for k, v in runner.state_leaves(st).items() if ".near" not in k}
-    io.save_checkpoint(tmp_path / "old.npz", leaves, runner.checkpoint_meta(scene, st, 0))
-    back, _ = runner.load_checkpoint(tmp_path / "old.npz", st)
+    leaves = {k: v for k, v in checkpoints.state_leaves(st).items() if ".near" not in k}
+    io.save_checkpoint(tmp_path / "old.npz", leaves, checkpoints.checkpoint_meta(scene, st, 0))
+    back, _ = checkpoints.load_checkpoint(tmp_path / "old.npz", st)
     assert bool(engine.make_step(scene).needs_rebuild(back))  # the first step makes both lists anew
-    a, b = runner.rollout(scene, params, back, 300), runner.rollout(scene, params, st, 300)
+    a, b = rollouts.rollout(scene, params, back, 300), rollouts.rollout(scene, params, st, 300)
     np.testing.assert_array_equal(np.asarray(a.contacts.near), np.asarray(b.contacts.near))
     np.testing.assert_allclose(np.asarray(a.position), np.asarray(b.position), rtol=0, atol=1e-12)
 
@@ -108,10 +108,10 @@ def test_a_batch_pads_the_lists_to_one_length(bed):
     scene, params, st = bed
     wide = st.replace(contacts=st.contacts.replace(
         near=np.concatenate([np.asarray(st.contacts.near), np.full(64, scene.n, np.int32)])))
-    a, b = runner.common_neighbor_lists([st, wide], scene.n)
+    a, b = capacity.common_neighbor_lists([st, wide], scene.n)
     assert a.contacts.near.shape == b.contacts.near.shape == wide.contacts.near.shape
     np.testing.assert_array_equal(np.asarray(a.contacts.near), np.asarray(wide.contacts.near))
-    c, d = runner.common_neighbor_lists([st, dense(st)], scene.n)  # one without: none has one
+    c, d = capacity.common_neighbor_lists([st, dense(st)], scene.n)  # one without: none has one
     assert c.contacts.near is None and d.contacts.near is None
 
 

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 from conftest import build
 
-from silojax.dem import materials, runner
+from silojax.dem import capacity, materials, rollouts, runner
 from silojax.dem.neighbors import all_pairs_idx, remap_history
 from silojax.silo import scenes
 
@@ -62,17 +62,17 @@ def test_fitting_the_slots_keeps_the_springs_and_the_trajectory():
     scene, params, st = scenes.vertical_bin(120, width=0.05, neighbor="cell-list")
     st = runner.run(scene, params, st, 0.08, sample_every=0.02, progress=False,
                     particles=False, log=None).state
-    wide = runner.grow_neighbor_list(scene, params, runner.grow_neighbor_list(scene, params, st))
-    fit = runner.fit_neighbor_list(scene, params, wide)
+    wide = capacity.grow_neighbor_list(scene, params, capacity.grow_neighbor_list(scene, params, st))
+    fit = capacity.fit_neighbor_list(scene, params, wide)
     k_wide, k_fit = wide.contacts.idx.shape[1], fit.contacts.idx.shape[1]
     assert k_fit <= 2 / 3 * k_wide
-    assert runner.fit_neighbor_list(scene, params, fit) is fit  # nothing to gain: left as it is
+    assert capacity.fit_neighbor_list(scene, params, fit) is fit  # nothing to gain: left as it is
     # the same springs: per particle, as many, and the same sum of their magnitudes
     hf, hw = np.asarray(fit.contacts.hist_pp), np.asarray(wide.contacts.hist_pp)
     np.testing.assert_array_equal((hf != 0).sum(1), (hw != 0).sum(1))
     np.testing.assert_allclose(np.abs(hf).sum(1), np.abs(hw).sum(1), rtol=1e-12, atol=0)
     assert (hw != 0).sum() > 50
-    a, b = runner.rollout(scene, params, wide, 1000), runner.rollout(scene, params, fit, 1000)
+    a, b = rollouts.rollout(scene, params, wide, 1000), rollouts.rollout(scene, params, fit, 1000)
     assert float(jnp.max(jnp.abs(a.velocity))) > 1e-3  # the bed still moves: the check means something
     np.testing.assert_allclose(np.asarray(b.position), np.asarray(a.position), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=1e-9)

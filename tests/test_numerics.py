@@ -6,7 +6,7 @@ import math
 import numpy as np
 from conftest import load_experiment
 
-from silojax.dem import runner
+from silojax.dem import rollouts
 
 
 def test_time_scaling_identity(integrator="velocity-verlet"):
@@ -20,7 +20,7 @@ def test_time_scaling_identity(integrator="velocity-verlet"):
         p, s = m.physical_state(scene, params, st, kv, kw, kn, zeta, dt)
         # (over 200 steps: later, a rounding-level difference flips a stick/slip or contact
         # decision somewhere, which any two runs that round differently share)
-        ends.append(runner.rollout(scene, p, s, 200, guard=False))  # p stands for another Δt
+        ends.append(rollouts.rollout(scene, p, s, 200, guard=False))  # p stands for another Δt
     a, b = (np.asarray(e.position) for e in ends)
     assert np.max(np.abs(a - b)) < 1e-14
     moved = np.max(np.abs(a - np.asarray(st.position)))

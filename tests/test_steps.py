@@ -1,4 +1,4 @@
-"""The run loop ``make_step(scene).steps`` and ``runner.batched_steps``: the same operations in
+"""The run loop ``make_step(scene).steps`` and ``rollouts.batched_steps``: the same operations in
 the same order as a loop over ``step`` (``batched_step``), so the same numbers, bit for bit,
 through rebuilds, insertions and re-entries, for chunk lengths that start and end on and
 off an inlet block."""
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from silojax import sweep
-from silojax.dem import engine, runner
+from silojax.dem import engine, rollouts
 from silojax.silo import presets
 
 GEO = dict(width=0.1, height=0.15, outlet=0.02, band_height=0.03, neighbor="cell-list")
@@ -62,7 +62,7 @@ def test_batched_steps_equal_batched_step_looped_with_held_and_failing_members(f
     ss = [presets.silo_fill(45.0, q, variant="fast", n=60, t_end=0.3, sample_every=0.05, **GEO) for q in (30.0, 60.0)]
     b = sweep.batch(ss, [{"rate": 30.0}, {"rate": 60.0}])
     assert b.scene == scene
-    step, steps = runner.batched_step(scene), jax.jit(runner.batched_steps(scene))
+    step, steps = rollouts.batched_step(scene), jax.jit(rollouts.batched_steps(scene))
     looped = jax.jit(lambda p, s, n, h: jax.lax.fori_loop(0, n, lambda i, x: step(p, x, h), s))
     pb, sb = b.params, b.state
     h = jnp.asarray([False, True])  # as a sweep calls it: member 1 held throughout

@@ -309,9 +309,9 @@ def test_cases_of_different_particle_counts_are_padded(tmp_path, monkeypatch):
     slots, the smaller case padded with parked discs its inlet never inserts (20 % of the
     slots, said in the log). Its file has its own 15 particles, and equals its single run to
     1e-10. The batch runs its first chunks on the active prefix (16 slots here)."""
-    from silojax.dem import runner
+    from silojax.dem import fill_prefix
 
-    monkeypatch.setattr(runner, "PREFIX_MIN", 8)  # (so that 25 slots have a prefix)
+    monkeypatch.setattr(fill_prefix, "PREFIX_MIN", 8)  # (so that 25 slots have a prefix)
     text = scenefile.bundled("silo-fill-small").read_text()
     path = tmp_path / "fill.toml"
     path.write_text(text + '\n[sweep]\n"inlet.count" = [15, 25]\n')
@@ -319,7 +319,7 @@ def test_cases_of_different_particle_counts_are_padded(tmp_path, monkeypatch):
     setups, values = sw.scene_file_cases(path, over)
     b = sw.batch(setups, values)
     assert b.scene.n == 25 and b.counts == (15, 25) and sw.padding_waste(b) == pytest.approx(0.2)
-    assert runner.prefix_slots(b.scene, b.params, b.state, round(0.05 / b.scene.dt)) == 16  # a sample a chunk
+    assert fill_prefix.prefix_slots(b.scene, b.params, b.state, round(0.05 / b.scene.dt)) == 16  # a sample a chunk
     said = []
     res = sw.run(b, tmp_path / "sweep", progress=False, log=said.append)
     assert any("padded to 25 slots: 20% of the batch's particle slots are padding" in m for m in said)

@@ -236,7 +236,7 @@ class Sensors:
 class Checks:
     """What the in-run checks carry (``engine.make_step``): the kinetic-energy bound they test
     against, the largest overlap and implicit-solve residual seen so far, and the first failure
-    (``fail_code`` 0: none; else ``runner.FAIL_CODES``), its step and its particle."""
+    (``fail_code`` 0: none; else ``FAIL_CODES``), its step and its particle."""
 
     ke_limit: jnp.ndarray  # J
     max_overlap_seen: jnp.ndarray  # largest δ/R so far

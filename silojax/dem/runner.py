@@ -9,6 +9,10 @@ Between chunks it
 - writes the chunk's samples (``io.ResultWriter``), a checkpoint, and the progress bar;
 - with an inlet, says when it throttled during the chunk (or stops, ``inlet.InletBlocked``).
 A run resumed from a checkpoint ends with the same result as an uninterrupted one.
+
+The list sizes it grows are ``capacity``'s, a fill's chunk on its active slots
+``fill_prefix``'s, the checkpoints ``checkpoints``'; the guard and the short loops for
+gradients and vmap are ``rollouts``.
 """
 from __future__ import annotations
 
@@ -18,19 +22,16 @@ import json
 import math
 import os
 import time as _time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple, TypeVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from silojax import io
-from silojax.dem import engine, inlet, neighbors, sensors, stability
+from silojax.dem import capacity, checkpoints, engine, fill_prefix, inlet, neighbors, rollouts, sensors, stability
 from silojax.dem.model import FAIL_CODES, Params, Scene, State
-
-T = TypeVar("T")  # a pytree: stack(trees) has the same structure with a leading axis
 
 MAX_REGROW = 4  # neighbour-list re-allocations tried on a chunk that failed while overflowing
 
@@ -62,12 +63,6 @@ class RunResult:
 
 
 # --------------------------------------------------------------------------- guard
-def guard_report(scene: Scene, params: Params, state: State) -> dict:
-    masses = np.unique(np.round(np.asarray(state.particles.mass), 15))
-    return stability.stability_report(scene.integrator, scene.dt, params.pp, params.pw, masses,
-                                      has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
-
-
 def precision_inputs(scene: Scene, params: Params, state: State) -> tuple[float, float]:
     """(largest |coordinate| of the active particles, walls and bands, m; typical contact
     overlap, m) for ``stability.precision_report``: rounding grows with |x|, so the extent is
@@ -186,12 +181,6 @@ def chunk_function(scene: Scene, steps_per_sample: int, n_samples: int, particle
     return jax.jit(chunk)
 
 
-@functools.lru_cache(maxsize=16)
-def steps_function(scene: Scene, n_steps: int) -> Callable[[Params, State], State]:
-    step = engine.make_step(scene)[3]
-    return jax.jit(lambda params, st: jax.lax.fori_loop(0, n_steps, lambda i, s: step(params, s), st))
-
-
 def samples_to(steps: int, steps_per_sample: int) -> int:
     """Samples of ``steps_per_sample`` steps that cover ``steps``: the run reaches t_end,
     and passes it only when t_end is not a whole number of sample intervals. When the
@@ -200,429 +189,6 @@ def samples_to(steps: int, steps_per_sample: int) -> int:
     (not as one more sample).
     """
     return max(0, math.ceil(steps / steps_per_sample - 0.01))
-
-
-def _concrete(*trees) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for t in trees for x in jax.tree.leaves(t))
-
-
-def check_stable(scene: Scene, params: Params, state: State, batched: bool = False) -> None:
-    """The stability guard of ``run`` for any entry point: raises ``stability.UnstableSetup``
-    when Δt is above the bound of the contact laws and masses. A batch (params and states on
-    a leading axis) is checked member by member, and the message names the first unstable
-    one. Under a trace (``jax.grad`` or ``jax.vmap`` around a rollout) the numbers are not
-    known and nothing is checked: check the stiffest parameters outside, as ``calibrate``
-    does over its bounds."""
-    if not _concrete(params.pp, params.pw, state.particles.mass):
-        return
-    if not batched:
-        _check_once(scene, params, state)
-        return
-    size = int(np.shape(params.pp.kn)[0]) if np.ndim(params.pp.kn) else 1
-    for i in range(size):
-        member = jax.tree.map(lambda x: x[i] if np.ndim(x) else x, (params.pp, params.pw, state.particles.mass))
-        try:
-            _check_once(scene, params.replace(pp=member[0], pw=member[1]),
-                        state.replace(particles=state.particles.replace(mass=member[2])))
-        except stability.UnstableSetup as e:
-            raise stability.UnstableSetup(f"batch member {i} of {size}: {e}") from None
-
-
-_CHECKED: dict = {}  # guard verdicts by their inputs: a loop of short rollouts asks once
-
-
-def _check_once(scene: Scene, params: Params, state: State) -> None:
-    """``stability.check(guard_report(...))``, remembered by the numbers it depends on (the
-    report costs ~0.5 s; a loop of one-step rollouts would pay it every step)."""
-    masses = tuple(np.unique(np.round(np.asarray(state.particles.mass), 15)).tolist())
-    laws = tuple((jax.tree.structure(law), tuple(np.asarray(x).tolist() for x in jax.tree.leaves(law)))
-                 for law in (params.pp, params.pw))
-    key = (scene.integrator, scene.dt, scene.n_walls > 0, scene.n > 1, masses, laws)
-    if key not in _CHECKED:
-        if len(_CHECKED) > 1024:
-            _CHECKED.clear()
-        try:
-            stability.check(guard_report(scene, params, state))
-            _CHECKED[key] = None
-        except stability.UnstableSetup as e:
-            _CHECKED[key] = str(e)
-    if _CHECKED[key] is not None:
-        raise stability.UnstableSetup(_CHECKED[key])
-
-
-def check_overflow(st: State, where: str) -> State:
-    """Raise when a neighbour list overflowed during a rollout (contacts were dropped);
-    ``run`` grows the list and re-runs instead. Not checked under a trace."""
-    if st.contacts.nbrs is not None and _concrete(st.contacts.nbrs) and neighbors.overflowed(st.contacts.nbrs):
-        raise RuntimeError(f"{where}: the neighbour list overflowed, so contacts were dropped; "
-                           "allocate more slots (engine.make_run(..., neighbor_slots=...)) or use runner.run, "
-                           "which grows the list and re-runs")
-    if _concrete(st.contacts) and engine.near_overflowed(st):
-        raise RuntimeError(f"{where}: more particles came near the walls than the walls' list holds "
-                           f"({int(np.max(np.asarray(st.contacts.near_count)))} > {st.contacts.near.shape[-1]}), "
-                           "so wall contacts were dropped; use runner.run, which grows the list and re-runs, "
-                           "or start from a state with more particles near the walls")
-    return st
-
-
-def rollout(scene: Scene, params: Params, st: State, n_steps: int, *, guard: bool = True) -> State:
-    """``n_steps`` steps as one jitted loop, for short runs and gradients.
-
-    The stability guard runs first (``check_stable``; ``guard=False`` skips it). There is no
-    overflow *handling*: a neighbour list that overflowed raises (``check_overflow``) when
-    the result is concrete; under ``jax.grad`` it cannot be seen, so size the list for the run.
-    """
-    if guard:
-        check_stable(scene, params, st)
-    return check_overflow(steps_function(scene, n_steps)(params, st), "rollout")
-
-
-class _Vmapped(NamedTuple):
-    """``engine.make_step(scene)``'s functions over a batch (states on a leading axis, params
-    on ``params_axis`` or shared), and the blocks' decisions, one for the whole batch."""
-    scene: Scene
-    needs_rebuild: Callable
-    rebuild: Callable
-    advance: Callable
-    inlet_due: Callable
-    insert: Callable
-    outlet_due: Callable
-    outlet: Callable
-
-    def blocks_due(self, sb: State, live: jax.Array) -> jax.Array:
-        """Whether any member ``live`` [B] is due an inlet or an outlet block."""
-        due = jnp.asarray(False)
-        if self.scene.inlet_blocks is not None:
-            due = due | jnp.any(live & self.inlet_due(sb))
-        if self.scene.outlet_blocks is not None:
-            due = due | jnp.any(live & self.outlet_due(sb))
-        return due
-
-    def blocks(self, pb: Params, sb: State, live: jax.Array) -> State:
-        """The inlet's and the outlet's blocks for every member, each where a ``live`` member is due."""
-        if self.scene.inlet_blocks is not None:
-            sb = jax.lax.cond(jnp.any(live & self.inlet_due(sb)), lambda s: self.insert(pb, s), lambda s: s, sb)
-        if self.scene.outlet_blocks is not None:
-            sb = jax.lax.cond(jnp.any(live & self.outlet_due(sb)), lambda s: self.outlet(pb, s), lambda s: s, sb)
-        return sb
-
-
-def _vmapped(scene: Scene, params_axis: int | None) -> _Vmapped:
-    fns = engine.make_step(scene)
-    by_params = lambda f: jax.vmap(f, in_axes=(params_axis, 0))  # noqa: E731
-    return _Vmapped(scene, jax.vmap(fns.needs_rebuild), by_params(fns.rebuild), by_params(fns.advance),
-                    jax.vmap(fns.inlet_due), by_params(fns.insert), jax.vmap(fns.outlet_due), by_params(fns.outlet))
-
-
-def _live(sb: State, hold: jax.Array | None) -> jax.Array:
-    """[B] the members that take part in a batch's decisions: all, or those neither ``hold``
-    nor failed."""
-    return jnp.ones_like(sb.step, bool) if hold is None else ~(hold | (sb.checks.fail_code != 0))
-
-
-def batched_step(scene: Scene, params_axis: int | None = 0) -> Callable[..., State]:
-    """step(params, state_batch, hold=None) -> state_batch for states stacked on a leading
-    axis; params batched too (``params_axis=0``) or shared (``None``). A raw step, like
-    ``engine.make_step``: no stability guard, and overflow is only recorded; check the batch
-    with ``check_stable(..., batched=True)`` first, or use ``batched_rollout``.
-
-    The rebuild is decided once for the whole batch (rebuild every member when any needs
-    it), so it stays a real ``lax.cond``: vmapping jax-md's own update would turn its cond
-    into a select and rebuild every member every step (the "vmap trap").
-
-    ``hold`` [B] bool marks members that stay as they are (a sweep's stopped cases): they
-    take no part in the batch's decisions. With ``hold`` given, a member whose in-run check
-    fails in this step is held too, at its state before the step (its last good state),
-    with the failure recorded in its ``fail_*`` fields.
-    """
-    v = _vmapped(scene, params_axis)
-
-    def step(pb, sb, hold=None):
-        before, live = sb, _live(sb, hold)
-        sb = jax.lax.cond(jnp.any(live & v.needs_rebuild(sb)), lambda s: v.rebuild(pb, s), lambda s: s, sb)
-        sb = v.blocks(pb, v.advance(pb, sb), live)  # members share the step count, so they share the decision
-        return sb if hold is None else _hold(before, sb, ~live)
-
-    return step
-
-
-def _hold(before: State, sb: State, held: jax.Array) -> State:
-    """``sb`` with the members ``held`` [B] and those whose in-run check failed in ``sb`` back
-    at ``before``; their failure fields: a held member's old ones, a newly failed one's new."""
-    stay = held | (sb.checks.fail_code != 0)
-    keep = jax.tree.map(lambda a, b: jnp.where(stay.reshape(stay.shape + (1,) * (a.ndim - 1)), a, b), before, sb)
-    pick = lambda a, b: jnp.where(held, a, b)  # noqa: E731
-    was, now = before.checks, sb.checks
-    return keep.replace(checks=keep.checks.replace(fail_code=pick(was.fail_code, now.fail_code),
-                                                   fail_step=pick(was.fail_step, now.fail_step),
-                                                   fail_particle=pick(was.fail_particle, now.fail_particle)))
-
-
-def batched_steps(scene: Scene, params_axis: int | None = 0) -> Callable[..., State]:
-    """steps(params, state_batch, n, hold=None) -> state_batch: ``batched_step`` ``n`` times,
-    its branches taken only where an inner loop of vmapped advances stops, as ``engine``'s
-    ``steps`` does for one run (a ``while_loop``: forward only). The decisions are
-    ``batched_step``'s, so every member that runs gets the same numbers. A member that fails
-    is held at its state before the failing advance, which is after that step's rebuild
-    where one was taken: the same positions and springs, but the new table and its overflow
-    flag (``batched_step`` keeps the table from before the rebuild), so a rebuild that
-    overflowed there grows the batch's list in a sweep rather than passing unseen. The block
-    decisions after a step read the members' step counts after the failing ones were put
-    back; the members of a sweep share one step count, so that is the same decision wherever
-    a member that did not fail takes part."""
-    v = _vmapped(scene, params_axis)
-
-    def steps(pb, sb, n, hold=None):
-        live = functools.partial(_live, hold=hold)  # the members that take part in the decisions
-
-        def held(before, s):  # where a hold is given, what did not take part stays as it was
-            return s if hold is None else _hold(before, s, ~live(before))
-
-        def inner(c):
-            s, i, _, _ = c
-            lv = live(s)
-            before, s = s, v.advance(pb, s)
-            s = s if hold is None else _hold(before, s, ~lv)
-            return s, i + 1, v.blocks_due(s, lv) | jnp.any(live(s) & v.needs_rebuild(s)), lv
-
-        def outer(c):
-            s, i = c
-            s = jax.lax.cond(jnp.any(live(s) & v.needs_rebuild(s)), lambda x: held(x, v.rebuild(pb, x)), lambda x: x, s)
-            s, i, _, lv = jax.lax.while_loop(lambda c: (c[1] < n) & ~c[2], inner,
-                                             (s, i, jnp.asarray(False), live(s)))
-            # the last step's blocks, decided by who took part in it
-            return held(s, v.blocks(pb, s, lv)), i
-
-        return jax.lax.while_loop(lambda c: c[1] < n, outer, (sb, jnp.asarray(0, jnp.int32)))[0]
-
-    return steps
-
-
-@functools.lru_cache(maxsize=16)
-def batched_steps_function(scene: Scene, n_steps: int) -> Callable[[Params, State], State]:
-    """jit(params_batch, state_batch) -> state_batch: ``n_steps`` steps of a vmapped batch
-    (``batched_step``: one rebuild decision for the whole batch)."""
-    step = batched_step(scene)
-    return jax.jit(lambda pb, sb: jax.lax.fori_loop(0, n_steps, lambda i, s: step(pb, s), sb))
-
-
-def batched_rollout(scene: Scene, params_batch: Params, states_batch: State, n_steps: int, *,
-                    guard: bool = True) -> State:
-    """``rollout`` for a batch: params and states stacked on a leading axis (``stack``); every
-    member is checked by the guard, and an overflow in any member raises."""
-    if guard:
-        check_stable(scene, params_batch, states_batch, batched=True)
-    return check_overflow(batched_steps_function(scene, n_steps)(params_batch, states_batch),
-                          "batched_rollout")
-
-
-def stack(trees: Sequence[T]) -> T:
-    """Stack a list of pytrees (params or states of one scene) on a new leading axis."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-
-
-# --------------------------------------------------------------------------- neighbours
-def common_neighbor_lists(states, n: int) -> list:
-    """States whose jax-md neighbour lists share one slot count and cell capacity (static
-    metadata of the list), so that they stack into one batch: extra slots are empty (index
-    n) with zero springs, which changes no force."""
-    if states[0].contacts.nbrs is None:
-        return states
-    states = _common_near_lists(states, n)
-    K = max(int(s.contacts.nbrs.max_occupancy) for s in states)
-    C = max(int(s.contacts.nbrs.cell_list_capacity or 0) for s in states) or None
-    out = []
-    for s in states:
-        pad = K - s.contacts.idx.shape[1]
-        idx = jnp.pad(s.contacts.idx, ((0, 0), (0, pad)), constant_values=n)
-        hist = jnp.pad(s.contacts.hist_pp, ((0, 0), (0, pad)))
-        # every allocate makes new cell-list closures over the same box and cell size
-        nb = dataclasses.replace(s.contacts.nbrs, idx=idx, max_occupancy=K, cell_list_capacity=C,
-                                 cell_list_fn=states[0].contacts.nbrs.cell_list_fn)
-        out.append(s.replace(contacts=s.contacts.replace(nbrs=nb, idx=idx, hist_pp=hist)))
-    return out
-
-
-def _common_near_lists(states, n: int) -> list:
-    """States whose walls' lists have one number of rows (empty rows N), or none where any
-    state has none (the wall terms over every particle: the same forces)."""
-    if all(s.contacts.near is None for s in states):
-        return states
-    if any(s.contacts.near is None for s in states):
-        return [s.replace(contacts=s.contacts.replace(near=None, near_count=None)) for s in states]
-    M = max(s.contacts.near.shape[0] for s in states)
-    return [s.replace(contacts=s.contacts.replace(
-        near=jnp.pad(s.contacts.near, (0, M - s.contacts.near.shape[0]), constant_values=n))) for s in states]
-
-
-def grow_neighbor_list(scene: Scene, params: Params, st: State, slots: bool = True, cells: bool = False) -> State:
-    """Re-allocate the cell list at ``st``'s positions with more neighbour slots (``slots``)
-    and/or a larger cell capacity (``cells``), carrying the springs to the new slots; the
-    walls' list is made anew, with the rows its overflow asked for (neither flag: only that)."""
-    nfn, pos = _list_at(scene, st)
-    k_old = st.contacts.idx.shape[1]
-    cap_old = st.contacts.nbrs.cell_list_capacity or 0
-    cap = cap_old + max(1, cap_old // 2) if cells else cap_old
-    extra = max(2, k_old // 2) if slots else max(0, k_old - int(nfn.allocate(pos).idx.shape[1]))
-    while True:
-        nb = neighbors.allocate(nfn, pos, extra, cap)
-        if not slots or nb.idx.shape[1] > k_old or nb.idx.shape[1] >= scene.n - 1:
-            break
-        extra *= 2
-    return _with_list(scene, params, st, nb)
-
-
-def _list_at(scene: Scene, st: State):
-    """(jax-md neighbour functions of ``scene``, ``st``'s positions in the list's frame)."""
-    nfn = neighbors.jaxmd_neighbor_fn(scene.box, scene.cutoff, scene.capacity_multiplier)
-    return nfn, st.position - jnp.asarray(scene.origin, st.position.dtype)
-
-
-def _with_list(scene: Scene, params: Params, st: State, nb) -> State:
-    """``st`` with the neighbour list ``nb`` built at its positions, the springs carried to its
-    slots, and the walls' list made there too."""
-    hist = neighbors.remap_history(st.contacts.idx, st.contacts.hist_pp, nb.idx, scene.n)
-    st = st.replace(contacts=st.contacts.replace(nbrs=nb, idx=nb.idx, hist_pp=hist, ref_pos=st.position))
-    return engine.with_near_walls(scene, params, st)
-
-
-def remade_neighbor_list(scene: Scene, params: Params, st: State, slots: int = 0, cell_capacity: int = 0) -> State:
-    """``st`` with a neighbour list made anew for ``scene`` at its positions, with at least
-    ``slots`` slots (and cell capacity), every spring carried to its new slot. ``st.contacts.idx``
-    must mark empty slots with ``scene.n``."""
-    if scene.neighbor != "cell-list":
-        idx = jnp.asarray(neighbors.all_pairs_idx(scene.n))
-        hist = neighbors.remap_history(st.contacts.idx, st.contacts.hist_pp, idx, scene.n)
-        return st.replace(contacts=st.contacts.replace(nbrs=None, idx=idx, ref_pos=st.position, hist_pp=hist))
-    nfn, pos = _list_at(scene, st)
-    nb = neighbors.allocate(nfn, pos, 0, cell_capacity)
-    if nb.idx.shape[1] < slots:
-        nb = neighbors.allocate(nfn, pos, slots - nb.idx.shape[1], cell_capacity)
-    return _with_list(scene, params, st, nb)
-
-
-def fit_neighbor_list(scene: Scene, params: Params, st: State, shrink_below: float = 2 / 3) -> State:
-    """``st`` with its cell list re-allocated at its positions with the slots they need now
-    (jax-md's allocate: the fullest row × ``capacity_multiplier``), the springs carried to
-    the new slots, where that is at most ``shrink_below`` of the slots it has; else ``st``.
-
-    Every slot costs in every step (the pair terms are O(N K), the history remap O(N K²)),
-    and the runner only ever grows K. A settled bed keeps the slots that were given for its
-    settling from a lattice (``init_state(..., neighbor_slots=10)``): a discharge's 7,500-disc
-    bed came with K = 19 where no disc had more than 6 neighbours and an allocate gave 10. A
-    later overflow grows the list again as usual (a recompile).
-    The forces are the same (every pair within the cutoff is in either list); only the order
-    of the zero-padded sums over slots changes, in the last bits.
-    """
-    if st.contacts.nbrs is None:
-        return st
-    nfn, pos = _list_at(scene, st)
-    nb = neighbors.allocate(nfn, pos, 0, st.contacts.nbrs.cell_list_capacity or 0)
-    if nb.idx.shape[1] > shrink_below * st.contacts.idx.shape[1]:
-        return st
-    return _with_list(scene, params, st, nb)
-
-
-# --------------------------------------------------------------------------- a fill's active prefix
-PREFIX_MIN = 256  # slots: the smallest prefix a fill's chunk runs on
-PREFIX_MAX_SHARE = 0.8  # of the table: above that a prefix saves too little for its compile
-
-
-def prefix_slots(scene: Scene, params: Params, st: State, steps: int, hold=None) -> int | None:
-    """The particle slots a fill's chunk of ``steps`` steps needs, or None for all of them.
-
-    An inlet inserts its queue in slot order, so during a fill only slots below
-    ``inlet.next`` are active and every slot above is parked, touching nothing. A chunk can
-    insert at most (owed + Q Δt_b × blocks) / v_min discs (each takes its volume from what is
-    owed, and owed starts below twice the largest disc's), so it runs on the first P slots,
-    P above ``next`` plus that bound: a power of two (at least ``PREFIX_MIN``) up to 1,024,
-    then a multiple of 1,024, so that a fill compiles its chunk a few times. The slots are
-    independent, so the prefix's trajectory is the full table's to round-off (XLA's
-    arithmetic on a shorter table may differ in the last bit). A cell-list scene only (an
-    all-pairs table lists every slot in every row), and only while P is at most
-    ``PREFIX_MAX_SHARE`` of the table. For a batch (a leading case axis), the largest P over
-    the cases not ``hold``.
-    """
-    if (scene.inlet_blocks is None or scene.outlet_blocks is not None or scene.neighbor != "cell-list"
-            or scene.n < 2 * PREFIX_MIN):  # (an outlet parks discs anywhere in the table)
-        return None
-    ins, ip = st.inlet, params.inlet
-    nxt, end, owed, rate, R = (np.atleast_1d(np.asarray(a)) for a in
-                               jax.device_get((ins.next, ins.end, ins.owed, ip.rate, st.particles.radius)))
-    R = R.reshape(-1, scene.n)
-    rate = np.broadcast_to(rate, nxt.shape)
-    need = 0
-    for i in range(len(nxt)):
-        if hold is not None and hold[i]:
-            continue
-        k, e = int(nxt[i]), int(end[i])
-        if k < e:
-            vmin = float(np.min(inlet.particle_volume(scene, R[i, k:e])))
-            blocks = -(-steps // scene.inlet_blocks.every) + 1
-            accrued = float(owed[i]) + float(rate[i]) * blocks * scene.inlet_blocks.every * scene.dt
-            k = min(e, k + int(math.ceil(accrued / vmin)) + 1)
-        need = max(need, k)
-    # few sizes, since each compiles its chunk: powers of two, then multiples of 1,024
-    p = max(PREFIX_MIN, 1 << max(0, need - 1).bit_length()) if need <= 1024 else -(-need // 1024) * 1024
-    return p if p <= PREFIX_MAX_SHARE * scene.n else None
-
-
-# (every leaf of State.particles is per slot: [N, ...])
-_PER_PARTICLE_CONTACTS = ("ref_pos", "hist_pp", "hist_pw")
-
-
-def _take(st: State, p: int) -> State:
-    c, nb = st.contacts, st.contacts.nbrs
-    nb = dataclasses.replace(nb, idx=jnp.minimum(nb.idx[:p], p), reference_position=nb.reference_position[:p])
-    contacts = c.replace(idx=jnp.minimum(c.idx[:p], p), nbrs=nb, **{k: getattr(c, k)[:p] for k in _PER_PARTICLE_CONTACTS})
-    if c.near is not None:  # (every row near a wall is active, so below p)
-        contacts = contacts.replace(near=jnp.minimum(c.near, p))
-    return st.replace(particles=jax.tree.map(lambda a: a[:p], st.particles), contacts=contacts,
-                      inlet=st.inlet.replace(end=jnp.minimum(st.inlet.end, p)))
-
-
-def _put(full: State, part: State) -> State:
-    p, n = part.particles.radius.shape[0], full.particles.radius.shape[0]
-    cat = lambda a, b: jnp.concatenate([b, a[p:]])  # noqa: E731
-    back = lambda i: jnp.where(i >= p, n, i)  # noqa: E731
-    fc, pc = full.contacts, part.contacts
-    nb = dataclasses.replace(pc.nbrs, idx=cat(fc.nbrs.idx, back(pc.nbrs.idx)),
-                             reference_position=cat(fc.nbrs.reference_position, pc.nbrs.reference_position))
-    contacts = pc.replace(idx=cat(fc.idx, back(pc.idx)), nbrs=nb,
-                          **{k: cat(getattr(fc, k), getattr(pc, k)) for k in _PER_PARTICLE_CONTACTS})
-    if pc.near is not None:
-        contacts = contacts.replace(near=back(pc.near))
-    return part.replace(particles=jax.tree.map(cat, full.particles, part.particles), contacts=contacts,
-                        inlet=part.inlet.replace(end=full.inlet.end))
-
-
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def take_prefix(st: State, p: int, batched: bool = False) -> State:
-    """The first ``p`` slots of ``st`` (``prefix_slots``; of each case with ``batched``),
-    empty neighbour slots marked ``p``."""
-    return jax.vmap(_take, (0, None))(st, p) if batched else _take(st, p)
-
-
-@functools.partial(jax.jit, static_argnums=2)
-def put_prefix(full: State, part: State, batched: bool = False) -> State:
-    """``full`` with its first slots and every scalar from ``part`` (``take_prefix``'s, run on)."""
-    return jax.vmap(_put)(full, part) if batched else _put(full, part)
-
-
-def chunk_on_prefix(chunk, scene: Scene, start: State, p: int, hold=None):
-    """(state, samples) of ``chunk(scene', state')`` run on the first ``p`` slots of
-    ``start`` (``take_prefix``), put back into the whole table (``put_prefix``); with
-    ``hold`` (a [B] mask) ``start`` is a batch. RuntimeError when a running fill reached the
-    end of its prefix: ``prefix_slots``' bound would then be wrong. The samples' particle
-    datasets hold the ``p`` slots (``pad_record`` appends the rest)."""
-    batched = hold is not None
-    part, rec = chunk(dataclasses.replace(scene, n=p), take_prefix(start, p, batched))
-    nxt, end = (np.atleast_1d(np.asarray(a)) for a in jax.device_get((part.inlet.next, start.inlet.end)))
-    live = np.ones(nxt.shape, bool) if hold is None else ~np.asarray(hold, bool)
-    if np.any(live & (nxt >= p) & (end > p)):
-        raise RuntimeError(f"a fill's chunk reached the end of its {p}-slot prefix (prefix_slots' bound "
-                           "is wrong); run with prefix=False")
-    return put_prefix(start, part, batched), rec
 
 
 def pad_record(rec: dict, full: State, p: int, batched: bool = False) -> dict:
@@ -634,77 +200,6 @@ def pad_record(rec: dict, full: State, p: int, batched: bool = False) -> dict:
             t = np.asarray(v)[:, p:] if batched else np.asarray(v)[p:]
             rec[k] = np.concatenate([rec[k], np.broadcast_to(t, (len(rec[k]),) + t.shape)], ax)
     return rec
-
-
-# --------------------------------------------------------------------------- checkpoints
-def state_leaves(st: State) -> dict:
-    """Every leaf of ``st`` as a NumPy array, keyed by its pytree path (checkpoints, beds)."""
-    flat, _ = jax.tree_util.tree_flatten_with_path(st)
-    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in flat}
-
-
-def checkpoint_meta(scene: Scene, st: State, n_samples: int) -> dict:
-    meta = {"scene": dataclasses.asdict(scene), "n_samples_written": n_samples, "time": float(st.time)}
-    if st.contacts.nbrs is not None:
-        meta["nbrs"] = {"max_occupancy": int(st.contacts.nbrs.max_occupancy),
-                        "cell_list_capacity": int(st.contacts.nbrs.cell_list_capacity)
-                        if st.contacts.nbrs.cell_list_capacity is not None else None}
-    return meta
-
-
-def save_checkpoint(path: str | os.PathLike, scene: Scene, st: State, n_samples: int = 0) -> None:
-    io.save_checkpoint(path, state_leaves(st), checkpoint_meta(scene, st, n_samples))
-
-
-def load_checkpoint(path: str | os.PathLike, template: State) -> tuple[State, dict]:
-    """Restore a State saved by ``save_checkpoint``; ``template`` gives its structure."""
-    leaves, meta = io.load_checkpoint(path)
-    if template.contacts.nbrs is not None and "nbrs" in meta:
-        nb = dataclasses.replace(template.contacts.nbrs, max_occupancy=meta["nbrs"]["max_occupancy"],
-                                 cell_list_capacity=meta["nbrs"]["cell_list_capacity"])
-        template = template.replace(contacts=template.contacts.replace(nbrs=nb))
-    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
-    keys = [jax.tree_util.keystr(p) for p, _ in flat]
-    leaves = {_moved(k): v for k, v in leaves.items()}
-    missing = [k for k in keys if k not in leaves and k not in ADDED_LEAVES and k not in REMADE_LEAVES]
-    if missing:
-        raise io.ResultsError(f"checkpoint '{path}' is of another kind of state: it has no {', '.join(missing[:3])}"
-                              f"{' ...' if len(missing) > 3 else ''} (written by a scene with another neighbour "
-                              "strategy, walls or inlet?)")
-    vals = [jnp.asarray(leaves[k]) if k in leaves else v for k, (_, v) in zip(keys, flat)]
-    st = jax.tree_util.tree_unflatten(treedef, vals)
-    if any(k in REMADE_LEAVES and k not in leaves for k in keys):
-        # the template's walls' list is for its own positions: the first step rebuilds both lists
-        st = st.replace(contacts=st.contacts.replace(ref_pos=jnp.full_like(st.contacts.ref_pos, jnp.inf)))
-    return st, meta
-
-
-# leaves a checkpoint written before them lacks; the template's value is what they held then
-ADDED_LEAVES = {".inlet.end"}
-# leaves a checkpoint written before them lacks, made anew at the first step's rebuild (the
-# walls' list, since 2026-12-18)
-REMADE_LEAVES = {".contacts.near", ".contacts.near_count"}
-# leaves that moved, by their key in a checkpoint written before (the in-run checks' and the
-# wall sensors' fields, once State's own, are State.checks and State.sensors since 2026-12-18;
-# the neighbour table's and the springs' are State.contacts since 2026-12-18; the particles'
-# own, the integrator's levels included, are State.particles since 2026-12-22)
-MOVED_LEAVES = {**{f".{k}": f".checks.{k}" for k in
-                   ("ke_limit", "max_overlap_seen", "cg_residual", "fail_code", "fail_step", "fail_particle")},
-                ".sensor_acc": ".sensors.acc", ".sensor_steps": ".sensors.steps",
-                **{f".{k}": f".contacts.{k}" for k in ("nbrs", "ref_pos", "hist_pp", "hist_pw", "n_rebuilds")},
-                ".nbr_idx": ".contacts.idx",
-                **{f".{k}": f".particles.{k}" for k in
-                   ("integ", "radius", "mass", "inertia", "species", "layer", "active", "park")}}
-
-
-def _moved(key: str) -> str:
-    """A checkpoint's leaf key as it is now: a moved leaf, or a leaf under a moved sub-tree
-    (``.nbrs.idx`` → ``.contacts.nbrs.idx``)."""
-    head, dot, rest = key.partition(".")[2].partition(".")
-    old = f".{head}"
-    if key in MOVED_LEAVES:
-        return MOVED_LEAVES[key]
-    return MOVED_LEAVES[old] + dot + rest if dot and old in MOVED_LEAVES else key
 
 
 # --------------------------------------------------------------------------- run
@@ -743,7 +238,7 @@ def run(
     sample also lists the particle–particle contacts and their forces (``contacts/...``, up
     to ``contact_capacity`` pairs), for force chains; a warning says when a sample had more.
     """
-    rep = guard_report(scene, params, state)
+    rep = rollouts.guard_report(scene, params, state)
     if guard:
         stability.check(rep)
     n_contacts = contact_capacity(scene) if contacts else 0
@@ -755,10 +250,10 @@ def run(
     if resume:
         if checkpoint is None:
             raise ValueError("resume=True needs checkpoint=PATH")
-        state, meta = load_checkpoint(checkpoint, state)
+        state, meta = checkpoints.load_checkpoint(checkpoint, state)
         here = json.loads(json.dumps(dataclasses.asdict(scene)))
         if meta["scene"] != here:
-            diff = sorted(k for k in here if here[k] != meta["scene"].get(k))
+            diff = sorted(k for k in here.keys() | meta["scene"].keys() if here.get(k) != meta["scene"].get(k))
             raise ValueError(f"checkpoint {checkpoint} belongs to another scene: it differs in {diff}")
         samples_done = meta["n_samples_written"]
     sample_every = sample_every or dt * max(1, chunk_steps)
@@ -808,12 +303,12 @@ def run(
             start = state
             grown = 0
             while True:
-                p = prefix_slots(scene, params, start, ns * sps) if prefix else None
+                p = fill_prefix.prefix_slots(scene, params, start, ns * sps) if prefix else None
                 t0 = _time.perf_counter()
                 if p is None:
                     new, rec = chunk_function(scene, sps, ns, particles, n_contacts)(params, start)
                 else:  # a fill: only the first p slots can be active in this chunk
-                    new, rec = chunk_on_prefix(
+                    new, rec = fill_prefix.chunk_on_prefix(
                         lambda sc, st: chunk_function(sc, sps, ns, particles, n_contacts)(params, st), scene, start, p)
                 jax.block_until_ready(new)
                 t_wall += _time.perf_counter() - t0
@@ -828,7 +323,7 @@ def run(
                     slots, cells = neighbors.overflow_kind(new.contacts.nbrs) if nb_over else (False, False)
                     if near_over:  # the rows the overflow asked for
                         start = start.replace(contacts=start.contacts.replace(near_count=new.contacts.near_count))
-                    start = grow_neighbor_list(scene, params, start, slots=nb_over and (slots or not cells), cells=cells)
+                    start = capacity.grow_neighbor_list(scene, params, start, slots=nb_over and (slots or not cells), cells=cells)
                     reallocs += 1
                     if nb_over and (start.contacts.idx.shape[1] <= k_before
                                     and start.contacts.nbrs.cell_list_capacity <= cap_before):
@@ -864,7 +359,7 @@ def run(
             done += ns
             steps_done += ns * sps
             if checkpoint is not None:
-                save_checkpoint(checkpoint, scene, state, writer.n_samples if writer else 0)
+                checkpoints.save_checkpoint(checkpoint, scene, state, writer.n_samples if writer else 0)
             if bar is not None:
                 bar.update(float(state.time) - bar.n)
                 bar.set_postfix_str(f"{steps_done / max(t_wall, 1e-9):.3g} steps/s, "
@@ -897,7 +392,7 @@ def _inlet_check(scene, start, new, writer, checkpoint, log):
            "because the band was crowded (or the bed reached it); no particle was placed overlapping")
     if scene.inlet_blocks.blocked == "stop":
         if checkpoint is not None:
-            save_checkpoint(checkpoint, scene, new, writer.n_samples if writer else 0)
+            checkpoints.save_checkpoint(checkpoint, scene, new, writer.n_samples if writer else 0)
         raise inlet.InletBlocked(msg + ". Stopped (scene.inlet_blocks.blocked = 'stop'); the state at "
                                  f"t = {float(new.time):.4g} s is kept", state=new)
     if log:
@@ -909,7 +404,7 @@ def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_sa
     resume stays on the output grid) and raise with the state one step before it."""
     fail_step = int(new.checks.fail_step)
     k = fail_step - int(start.step) - 1
-    good = rollout(scene, params, start, k, guard=False) if k > 0 else start
+    good = rollouts.rollout(scene, params, start, k, guard=False) if k > 0 else start
     keep = rec["counts/step"] <= fail_step - 1
     if keep.any():
         part = {key: v[keep] for key, v in rec.items()}
@@ -921,8 +416,8 @@ def _fail(scene, params, start, new, rec, writer, checkpoint, collected, keep_sa
     if checkpoint is not None:
         last = int(rec["counts/step"][keep][-1]) if keep.any() else int(start.step)
         at_sample = good if last == fail_step - 1 else (
-            rollout(scene, params, start, last - int(start.step), guard=False) if last > int(start.step) else start)
-        save_checkpoint(checkpoint, scene, at_sample, writer.n_samples if writer else 0)
+            rollouts.rollout(scene, params, start, last - int(start.step), guard=False) if last > int(start.step) else start)
+        checkpoints.save_checkpoint(checkpoint, scene, at_sample, writer.n_samples if writer else 0)
     code = int(new.checks.fail_code)
     who = int(new.checks.fail_particle)
     t = fail_step * scene.dt

@@ -8,7 +8,7 @@
     step(params, state) -> state      rebuild if needed, advance, then inlet/outlet blocks if due
     steps(params, state, n) -> state  step n times, branching only where something is due
 
-Batched runs vmap ``advance`` and decide ``rebuild`` once for the batch (``runner.batched_step``).
+Batched runs vmap ``advance`` and decide ``rebuild`` once for the batch (``rollouts.batched_step``).
 ``advance`` steps Newton–Euler m v' = F + m g, I ω' = τ (4.22–4.23) by the scene's integrator
 with the forces of ``forces.DEMDynamics``, adds the step's wall sums (``observe.wall_sums``,
 N) to the sensors, and runs the in-run checks, recording the first failure in
@@ -56,8 +56,8 @@ def make_step(scene: Scene) -> StepFunctions:
 
     These are the raw steps: they run no stability guard and raise on nothing. A neighbour
     overflow or a failed in-run check is only recorded in the state (``fail_code``,
-    ``neighbors`` overflow) for the caller to read; ``runner.rollout`` and ``runner.run``
-    check Δt first (``runner.check_stable``) and raise on both."""
+    ``neighbors`` overflow) for the caller to read; ``rollouts.rollout`` and ``runner.run``
+    check Δt first (``rollouts.check_stable``) and raise on both."""
     implicit = integrate.implicit_damping(scene.integrator)
     cell = scene.neighbor == "cell-list"
     # NumPy constants: this function is cached, and a jnp array made while it is first called

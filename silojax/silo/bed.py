@@ -108,11 +108,11 @@ def settle(scene: object, params: object, state: object, *, t_max: float, v_sett
 
 def save(path: str | Path, scene: object, st: object, meta: dict) -> Path:
     """The settled state (all of it) and its particles, in one HDF5 file, atomically."""
-    from silojax.dem import runner
+    from silojax.dem import checkpoints
 
     path = Path(path)
-    leaves = runner.state_leaves(st)
-    full = dict(runner.checkpoint_meta(scene, st, 0), bed=meta)
+    leaves = checkpoints.state_leaves(st)
+    full = dict(checkpoints.checkpoint_meta(scene, st, 0), bed=meta)
     act = np.asarray(st.particles.active)
     extra = {"bed/position": np.asarray(st.position), "bed/radius": np.asarray(st.particles.radius),
              "bed/species": np.asarray(st.particles.species), "bed/layer": np.asarray(st.particles.layer), "bed/active": act}
@@ -122,9 +122,9 @@ def save(path: str | Path, scene: object, st: object, meta: dict) -> Path:
 
 def load(path: str | Path, template: object) -> tuple[object, dict]:
     """(state, meta) of a bed saved by ``save``; ``template`` gives the state's structure."""
-    from silojax.dem import runner
+    from silojax.dem import checkpoints
 
-    return runner.load_checkpoint(path, template)
+    return checkpoints.load_checkpoint(path, template)
 
 
 def restart(st: object) -> object:

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from silojax.core import geometry
-from silojax.dem import engine, inlet, materials, stability
+from silojax.dem import capacity, engine, inlet, materials, stability
 from silojax.dem.model import CG_ITERATIONS, THICKNESS, Discs, InletBlocks, OutletBlocks, Walls, distinct_masses
 from silojax.dem.setup import Setup
 from silojax.silo import geometry as silo
@@ -358,7 +358,6 @@ class DischargeSetup(Setup):
         """The settled, colour-banded bed at t = 0 (from the cache when it is there)."""
         if self.bed_state is not None:
             return self.bed_state
-        from silojax.dem import runner
         from silojax.silo import bed
 
         path = Path(self.bed_path)
@@ -396,7 +395,7 @@ class DischargeSetup(Setup):
                 log(f"bed: settled in {rep['t_settle']:.3g} s simulated ({rep['wall_time_s']:.0f} s), "
                     f"top at {top:.3g} m; saved {path}")
         # the slots given for settling from a lattice are more than the settled bed needs
-        self.bed_state = bed.restart(runner.fit_neighbor_list(self.scene, self.params, st))
+        self.bed_state = bed.restart(capacity.fit_neighbor_list(self.scene, self.params, st))
         return self.bed_state
 
     def until(self) -> Callable[[object], str | None]:
