@@ -28,6 +28,8 @@ T = TypeVar("T")  # a pytree: stack(trees) has the same structure with a leading
 
 
 def guard_report(scene: Scene, params: Params, state: State) -> dict:
+    """The stability guard's report (``stability.stability_report``) of the scene's integrator
+    and Δt with the contact laws and the distinct masses of ``state``."""
     masses = np.unique(np.round(np.asarray(state.particles.mass), 15))
     return stability.stability_report(scene.integrator, scene.dt, params.pp, params.pw, masses,
                                       has_walls=scene.n_walls > 0, has_pairs=scene.n > 1)
@@ -35,6 +37,8 @@ def guard_report(scene: Scene, params: Params, state: State) -> dict:
 
 @functools.lru_cache(maxsize=16)
 def steps_function(scene: Scene, n_steps: int) -> Callable[[Params, State], State]:
+    """jit(params, state) -> state: ``n_steps`` of ``step`` in a ``fori_loop``, which
+    reverse-mode differentiates (no guard, no overflow check: ``rollout`` adds both)."""
     step = engine.make_step(scene)[3]
     return jax.jit(lambda params, st: jax.lax.fori_loop(0, n_steps, lambda i, s: step(params, s), st))
 
