@@ -216,7 +216,7 @@ def test_gradients_through_a_step_and_a_rollout_match_central_differences(near_w
 def test_air_drag_law_and_its_inflow_derivative():
     """The background drag is ½ ρ C_D (2 r t) |w| w with White's C_D = 1 + 10 Re^(−2/3); a
     Stokes field is linear in the inflow, so d(drag)/d(inflow) is exact through ``scale``."""
-    from silojax.fluid import background as bg
+    from silojax.core import drag as bg
 
     u = jnp.broadcast_to(jnp.array([0.0, -1.0]), (3, 3, 2))
     f = bg.AirField(jnp.zeros(2), jnp.ones(2), u, jnp.asarray(0.2), jnp.asarray(1.2), jnp.asarray(1.8e-5))
@@ -262,7 +262,7 @@ def test_dem_scene_with_air_drags_particles_along_and_without_it_compiles_none(t
     dx/dt = v on the same field. The same scene without ``[air]`` has no air field, and its
     disc stays at rest."""
     from silojax.config.scenefile import SceneError, load_scene
-    from silojax.fluid import background as bg
+    from silojax.core import drag as bg
 
     p = tmp_path / "air.toml"
     p.write_text(AIR_DEM.format(t_end=0.3, air='[air]\ninflow = 0.1092\nh = 0.04\ngrid = 0.01'))

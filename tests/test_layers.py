@@ -59,6 +59,17 @@ def test_the_dem_step_imports_no_air_model_parser_or_plotting():
     assert out.strip() == "[]", out
 
 
+def test_the_air_model_and_the_dem_share_only_core():
+    """``fluid`` sits above ``dem`` in the order but imports none of it: the drag law and the
+    tabulated field both use live in ``core.drag``, and the silo's outline in ``silo.geometry``,
+    which imports nothing of the DEM either."""
+    files = sorted((ROOT / "fluid").glob("*.py")) + [ROOT / "silo" / "geometry.py"]
+    assert len(files) > 5
+    into_dem = [f"{f.relative_to(ROOT.parent)}:{line} imports {mod}" for f in files for line, mod in imports(f)
+                if layer_of(mod) == "dem"]
+    assert not into_dem, "\n".join(into_dem)
+
+
 def graph_lines() -> list[str]:
     """Each module's line of the import graph: its layer, its name, the silojax modules it imports."""
     mods = {}

@@ -22,10 +22,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from silojax.core import geometry
+from silojax.core.drag import AirField
 from silojax.core.pytree import to_device
 from silojax.dem import discharge, inlet, integrate, neighbors
 from silojax.dem.discharge import OutletParams
-from silojax.dem.drag import AirField
 from silojax.dem.forces import _FAR, DEMDynamics, wall_joints
 from silojax.dem.inlet import InletParams
 from silojax.dem.materials import ContactLaw
@@ -306,7 +306,7 @@ def make_params(scene: Scene, pp: ContactLaw, pw: ContactLaw, gravity: ArrayLike
     """Traced parameters; ``inlet_params`` (``silojax.dem.inlet.make_params``) when the scene
     has an inlet, ``outlet_params`` (``silojax.dem.discharge.make_params``) when it has an open
     outlet; ``wall_on`` [W] bool marks the walls that take part (default all);
-    ``air_field`` (``silojax.dem.drag.AirField``, built by ``silojax.fluid.background``) when the scene has air drag."""
+    ``air_field`` (``silojax.core.drag.AirField``, built by ``silojax.fluid.background``) when the scene has air drag."""
     dt_ = real_dtype(scene)
     if (scene.inlet_blocks is None) != (inlet_params is None):
         raise ValueError("inlet parameters are needed exactly when the scene has an inlet "

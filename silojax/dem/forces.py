@@ -23,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike
 
-from silojax.core import geometry
-from silojax.dem import contact, drag, integrate
+from silojax.core import drag, geometry
+from silojax.dem import contact, integrate
 from silojax.dem.implicit import block_jacobi, pcg
 from silojax.dem.model import Params, Scene, State
 

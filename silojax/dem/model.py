@@ -27,13 +27,13 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike
 
+from silojax.core.drag import AirField
 from silojax.core.pytree import pytree_dataclass
 from silojax.dem import integrate
 from silojax.dem.materials import ContactLaw
 
 if TYPE_CHECKING:  # annotations only: these modules sit beside this one, not below it
     from silojax.dem.discharge import OutletParams
-    from silojax.dem.drag import AirField
     from silojax.dem.inlet import InletParams
 
 THICKNESS = 7.5e-3  # m: the thesis's disc (and silo) thickness out of the plane, every scene's default

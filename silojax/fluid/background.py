@@ -6,8 +6,9 @@ the silo (``kind="stokes"``, or ``"navier-stokes"`` marched to a steady state by
 Euler), with the inflow through the top and the outlet open, then tabulated on a regular
 grid (zero outside the silo) so the DEM step reads it by bilinear interpolation.
 
-The field is a ``silojax.dem.drag.AirField``; ``silojax.dem.drag`` is the drag law the DEM step
-applies (re-exported here).
+The field is a ``silojax.core.drag.AirField``; ``silojax.core.drag`` is the drag law the DEM
+step applies. Both live in ``core``, so the air model and the DEM share that record and law
+and import nothing of each other.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from silojax.dem.drag import W_EPS, AirField, drag, drag_coefficient, velocity_at  # noqa: F401  (re-exported)
+from silojax.core.drag import AirField
 
 
 def silo_field(width: float = 0.4, height: float = 1.2, angle: float = 45.0, outlet: float = 0.06, *,

@@ -2,7 +2,8 @@
 
 The field is a regular grid of air velocities (``AirField``), zero outside the silo; the
 DEM step reads it by bilinear interpolation. ``silojax.fluid.background`` computes it once
-by finite elements (the DEM step imports no finite-element code). The drag on a disc of
+by finite elements (the DEM step imports no finite-element code). The record and the law sit
+in ``core`` because both the DEM (``dem.forces``) and the air model use them. The drag on a disc of
 radius r and out-of-plane thickness t (a short cylinder in cross flow, projected area 2 r t)
 at relative velocity w = u_air − v:
 
