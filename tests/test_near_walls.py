@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from silojax.core import geometry
-from silojax.dem import build, capacity, checkpoints, engine, neighbors, rollouts, runner
+from silojax.dem import assemble, capacity, checkpoints, engine, neighbors, rollouts, runner
 from silojax.silo import scenes
 
 
@@ -53,7 +53,7 @@ def test_a_run_with_the_list_equals_one_over_every_particle(bed, integrator):
         import dataclasses
 
         scene = dataclasses.replace(scene, integrator=integrator)
-        st = st.replace(particles=st.particles.replace(integ=build._first_force(scene, params, st)))
+        st = st.replace(particles=st.particles.replace(integ=assemble._first_force(scene, params, st)))
     p = st.particles
     st = st.replace(particles=p.replace(integ=p.integ.replace(u=p.integ.u.at[:, 0].add(0.05))))  # sliding along the floor too
     a = rollouts.rollout(scene, params, st, 1000)

@@ -15,7 +15,7 @@ From the records up:
 - ``forces`` (the contact laws applied to pairs and walls; ``DEMDynamics``, what the
   integrators step), ``implicit`` (the implicit dashpot's CG solve), ``observe`` (the wall
   bins' force sums, energies, contact lists), ``step`` (``make_step`` and the in-run
-  checks) and ``build`` (``make_run``: discs, walls and contact laws in; scene, params and
+  checks) and ``assemble`` (``make_run``: discs, walls and contact laws in; scene, params and
   state out, composed of ``make_scene``, ``make_params`` and ``init_state``);
 - ``engine``: the public names of those five in one place (``engine.make_run``,
   ``engine.make_step``, ...);

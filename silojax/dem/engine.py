@@ -8,15 +8,15 @@ models, and engine gives their public names one place to be imported from.
 - ``implicit``: that solve, (M + Δt C) u = rhs by block-Jacobi-preconditioned CG;
 - ``observe``: the wall bins' force sums (``wall_sums``), ``energies``, ``pair_contacts``;
 - ``step``: ``make_step`` and the in-run checks;
-- ``build``: ``make_run`` and its parts, the initial-overlap check.
+- ``assemble``: ``make_run`` and its parts, the initial-overlap check.
 
 A run is built by ``make_run(discs, laws, dt, walls=...)`` -> (scene, params, state)
-(``build``), and stepped by the pure functions ``make_step(scene)`` returns (``step``, whose
+(``assemble``), and stepped by the pure functions ``make_step(scene)`` returns (``step``, whose
 docstring lists them with the equations they step).
 """
 from __future__ import annotations
 
-from silojax.dem.build import (
+from silojax.dem.assemble import (
     MAX_INITIAL_OVERLAP,
     InitialOverlapError,
     check_initial_overlaps,
