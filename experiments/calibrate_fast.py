@@ -113,6 +113,13 @@ def run_cases(outdir: Path, tag: str, cases: list, a: argparse.Namespace) -> lis
     return [(read_results(p), sweep.run_info(p)) for p in paths]
 
 
+def per_case_wall(cases: list) -> float:
+    """The mean wall time per case (s) of ``cases`` ([(results, run report)]): each batch's
+    time over its cases (``wall_time_s``), so that packings added later in batches of
+    another size (``--seeds`` raised over results that exist) weigh by their own batch."""
+    return float(np.mean([info["wall_time_s"] for _, info in cases]))
+
+
 def measures(d: dict, window: tuple) -> dict:
     """Mean pressure (Pa) of each hopper wall and the gate, and of the C→D profile, over the
     window, and the bed's final height (m)."""
@@ -276,10 +283,11 @@ def markdown(s: dict) -> str:
         rows(f"fast, {s['parameter']} = {g['value']:g} (grid, {own})" + (f"; {g['verdict']}" if S > 1 else ""), g)
     again = " (the grid's batch)" if s.get("fitted_from_grid") else ""
     rows(f"fast, fitted {s['parameter']} = {s['fitted']['value']:.3g}{again}" + (f"; {s['goal']}" if S > 1 else ""),
-         s["fitted"], f"{s['fitted_wall_time_s'] / S:.0f}")
+         s["fitted"], f"{s['fitted_wall_time_s']:.0f}")
     L += ["", f"Fitted {s['parameter']} = {s['fitted']['value']:.4g}; the grid's {s.get('grid_batches', 1)} batch(es) took "
-          f"{s['grid_wall_time_s']:.0f} s for {len(s['grid']) * S} cases. Speed-up kept (the target's batch of "
-          f"{S} over the fitted value's, the same packings on the same cores): {s['speedup']:.2f}×. "
+          f"{s['grid_wall_time_s']:.0f} s for {len(s['grid']) * S} cases. Speed-up kept (the target's wall time per "
+          f"packing over the fitted value's, the same {S} packings in batches of the same seeds on the same cores): "
+          f"{s['speedup']:.2f}×. "
           f"Goal (< {100 * GOAL:g} % on {', '.join(FITTED)}): {'met' if s['goal_met'] else 'not met'} by the errors alone."]
     if s.get("spread"):
         sp = ", ".join(f"{k} {100 * v:.1f} %" for k, v in s["spread"].items())
@@ -342,10 +350,11 @@ def main(argv=None):
         walls.append(done[-1][1]["batch_wall_time_s"])
     grid = [evaluate(x, done[i * a.seeds:(i + 1) * a.seeds], target["measures"], window)
             for i, x in enumerate(a.grid)]
-    v_wall = tdone[0][1]["batch_wall_time_s"] / len(tdone)
+    v_wall = per_case_wall(tdone)
     if a.parameter in OWN_DT:
-        for g, w, (_, info) in zip(grid, walls, done[::a.seeds]):
-            g |= {"wall_time_s": w / a.seeds, "speedup": v_wall * a.seeds / w, "dt": info["dt"]}
+        for i, g in enumerate(grid):
+            cases = done[i * a.seeds:(i + 1) * a.seeds]
+            g |= {"wall_time_s": per_case_wall(cases), "speedup": v_wall / per_case_wall(cases), "dt": cases[0][1]["dt"]}
     # the noise of every error: the packings' spread, pooled over the grid's values and the target's
     sig, dof = spread([[p["measures"] for p in g["per_seed"]] for g in [*grid, target]])
     se = error_noise(sig, a.seeds)
@@ -375,13 +384,14 @@ def main(argv=None):
          "target_wall_time_s": v_wall, "target_steps": tdone[0][1]["steps"], "target_dt": tdone[0][1]["dt"],
          "fast_steps": ran[0][1]["steps"], "fast_dt": ran[0][1]["dt"], "grid": grid,
          "grid_wall_time_s": float(sum(walls)), "grid_batches": len(walls), "fitted": fitted,
-         "fitted_from_grid": bool(again), "fitted_wall_time_s": ran[0][1]["batch_wall_time_s"],
-         "speedup": v_wall * a.seeds / ran[0][1]["batch_wall_time_s"],
+         "fitted_from_grid": bool(again), "fitted_wall_time_s": per_case_wall(ran),
+         "speedup": v_wall / per_case_wall(ran),
          "goal_met": verdict(fitted["error"], {}) == "met",  # by the errors alone
          "spread": sig, "spread_dof": dof, "error_se": se, "goal": fitted["verdict"],
          "packings_needed": packings_needed(fitted["error"], sig)}
     if a.seeds > 1:
-        s["target_wall_time_note"] = f"the target's {a.seeds} packings ran as one batch; its time over {a.seeds}"
+        s["target_wall_time_note"] = (f"per packing: each batch's wall time over its cases, averaged over the {a.seeds} "
+                                      "packings; the target's and the fast cases' batches hold the same seeds")
     s["figure"] = str(figure(out, s, runs, log))
     (out / "summary.json").write_text(json.dumps(s, indent=1))
     (out / "summary.md").write_text(markdown(s))

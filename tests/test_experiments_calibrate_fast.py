@@ -90,3 +90,15 @@ def test_the_noise_of_an_error_is_the_packings_spread():
     assert mod.verdict(e1, mod.error_noise(s5, 13)) == "met" and mod.verdict(e1, mod.error_noise(s5, 12)) != "met"
     assert mod.packings_needed(dict.fromkeys(mod.MEASURES, 0.05), sig) == float("inf")
     assert mod.packings_needed(err, {}) is None
+
+
+def test_packings_added_in_another_batch_weigh_by_their_own_batch():
+    """Raising --seeds over results that exist runs the new packings as a batch of their own:
+    each case's time is its batch's over its cases, so a target of 2 + 4 packings (batches of
+    1,349 s and 2,400 s) costs their mean per packing, not the first batch over 6."""
+    mod = load_experiment("calibrate_fast")
+    two, four = 1349.0 / 2, 2400.0 / 4
+    cases = [(None, {"wall_time_s": two, "batch_wall_time_s": 1349.0})] * 2 + \
+        [(None, {"wall_time_s": four, "batch_wall_time_s": 2400.0})] * 4
+    assert mod.per_case_wall(cases) == pytest.approx((2 * two + 4 * four) / 6, rel=1e-12)
+    assert mod.per_case_wall(cases[:2]) == pytest.approx(1349.0 / 2, rel=1e-12)
