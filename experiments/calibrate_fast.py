@@ -284,8 +284,8 @@ def markdown(s: dict) -> str:
     again = " (the grid's batch)" if s.get("fitted_from_grid") else ""
     rows(f"fast, fitted {s['parameter']} = {s['fitted']['value']:.3g}{again}" + (f"; {s['goal']}" if S > 1 else ""),
          s["fitted"], f"{s['fitted_wall_time_s']:.0f}")
-    L += ["", f"Fitted {s['parameter']} = {s['fitted']['value']:.4g}; the grid's {s.get('grid_batches', 1)} batch(es) took "
-          f"{s['grid_wall_time_s']:.0f} s for {len(s['grid']) * S} cases. Speed-up kept (the target's wall time per "
+    L += ["", f"Fitted {s['parameter']} = {s['fitted']['value']:.4g}; the grid's "
+          f"{len(s['grid']) * S} cases took {s['grid_wall_time_s']:.0f} s. Speed-up kept (the target's wall time per "
           f"packing over the fitted value's, the same {S} packings in batches of the same seeds on the same cores): "
           f"{s['speedup']:.2f}×. "
           f"Goal (< {100 * GOAL:g} % on {', '.join(FITTED)}): {'met' if s['goal_met'] else 'not met'} by the errors alone."]
@@ -346,8 +346,9 @@ def main(argv=None):
     batches = [[x] for x in a.grid] if a.parameter in OWN_DT else [a.grid]
     done, walls = [], []
     for xs in batches:
-        done += run_cases(out, "grid", [("fast", float(x), s) for x in xs for s in seeds], a)
-        walls.append(done[-1][1]["batch_wall_time_s"])
+        ran_xs = run_cases(out, "grid", [("fast", float(x), s) for x in xs for s in seeds], a)
+        done += ran_xs
+        walls.append(sum(info["wall_time_s"] for _, info in ran_xs))  # its cases' shares of their batches
     grid = [evaluate(x, done[i * a.seeds:(i + 1) * a.seeds], target["measures"], window)
             for i, x in enumerate(a.grid)]
     v_wall = per_case_wall(tdone)
