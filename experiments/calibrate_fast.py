@@ -344,18 +344,17 @@ def main(argv=None):
               "per_seed": [{"measures": measures(d, window)} for d, _ in tdone]}
     # one batch, or one per value where Δt follows it (so each value has its own wall time)
     batches = [[x] for x in a.grid] if a.parameter in OWN_DT else [a.grid]
-    done, walls = [], []
+    done = []
     for xs in batches:
-        ran_xs = run_cases(out, "grid", [("fast", float(x), s) for x in xs for s in seeds], a)
-        done += ran_xs
-        walls.append(sum(info["wall_time_s"] for _, info in ran_xs))  # its cases' shares of their batches
+        done += run_cases(out, "grid", [("fast", float(x), s) for x in xs for s in seeds], a)
     grid = [evaluate(x, done[i * a.seeds:(i + 1) * a.seeds], target["measures"], window)
             for i, x in enumerate(a.grid)]
     v_wall = per_case_wall(tdone)
     if a.parameter in OWN_DT:
         for i, g in enumerate(grid):
             cases = done[i * a.seeds:(i + 1) * a.seeds]
-            g |= {"wall_time_s": per_case_wall(cases), "speedup": v_wall / per_case_wall(cases), "dt": cases[0][1]["dt"]}
+            w = per_case_wall(cases)
+            g |= {"wall_time_s": w, "speedup": v_wall / w, "dt": cases[0][1]["dt"]}
     # the noise of every error: the packings' spread, pooled over the grid's values and the target's
     sig, dof = spread([[p["measures"] for p in g["per_seed"]] for g in [*grid, target]])
     se = error_noise(sig, a.seeds)
@@ -384,7 +383,7 @@ def main(argv=None):
          "n": a.n, "rate": a.rate, "t_end": a.t_end, "window": list(window), "seeds": a.seeds, "target": target,
          "target_wall_time_s": v_wall, "target_steps": tdone[0][1]["steps"], "target_dt": tdone[0][1]["dt"],
          "fast_steps": ran[0][1]["steps"], "fast_dt": ran[0][1]["dt"], "grid": grid,
-         "grid_wall_time_s": float(sum(walls)), "grid_batches": len(walls), "fitted": fitted,
+         "grid_wall_time_s": per_case_wall(done) * len(done), "grid_batches": len(batches), "fitted": fitted,
          "fitted_from_grid": bool(again), "fitted_wall_time_s": per_case_wall(ran),
          "speedup": v_wall / per_case_wall(ran),
          "goal_met": verdict(fitted["error"], {}) == "met",  # by the errors alone

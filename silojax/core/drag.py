@@ -3,9 +3,10 @@
 The field is a regular grid of air velocities (``AirField``), zero outside the silo; the
 DEM step reads it by bilinear interpolation. ``silojax.fluid.background`` computes it once
 by finite elements (the DEM step imports no finite-element code). The record and the law sit
-in ``core`` because both the DEM (``dem.forces``) and the air model use them. The drag on a disc of
-radius r and out-of-plane thickness t (a short cylinder in cross flow, projected area 2 r t)
-at relative velocity w = u_air − v:
+in ``core`` because both the DEM (``dem.forces``) and the air model use them.
+
+The drag on a disc of radius r and out-of-plane thickness t (a short cylinder in cross flow,
+projected area 2 r t) at relative velocity w = u_air − v:
 
     F = ½ ρ_f C_D(Re) (2 r t) |w| w,    Re = ρ_f |w| 2r / μ,
     C_D = 1 + 10 Re^(−2/3)             (White 1991, cylinders in cross flow, 1 ≲ Re ≲ 2e5)

@@ -8,8 +8,8 @@ From the records up:
   from: ``Discs`` (the discs at t = 0) and ``Walls`` (segments, sensor bins, which take part);
 - ``materials`` (``ContactLaw``: k, η from a restitution, μ), ``contact`` (pair and wall
   force laws), ``neighbors`` (jax-md's neighbour lists, the tangential springs' remap),
-  ``integrate`` (velocity Verlet, the implicit dashpot's scheme), ``drag`` (air drag from
-  a tabulated field);
+  ``integrate`` (velocity Verlet, the implicit dashpot's scheme); air drag is
+  ``silojax.core.drag``'s, shared with the air model;
 - ``inlet`` and ``discharge``: the inlet that inserts discs and the outlet that removes
   them, as blocks of the step;
 - ``forces`` (the contact laws applied to pairs and walls; ``DEMDynamics``, what the
@@ -20,8 +20,12 @@ From the records up:
 - ``engine``: the public names of those five in one place (``engine.make_run``,
   ``engine.make_step``, ...);
 - ``stability``: the guard that refuses an unstable Δt before a run starts;
+- ``rollouts``: ``rollout`` and ``batched_rollout`` (pure, differentiable, vmappable),
+  the batch's step, and the guard every entry point calls;
+- ``capacity`` (the lists' sizes between chunks), ``fill_prefix`` (a fill's chunk on its
+  active slots) and ``checkpoints`` (a state saved and loaded);
 - ``runner``: ``run`` (``lax.scan`` chunks driven from Python: samples, checkpoints,
-  overflow), ``rollout`` and ``batched_rollout`` (pure, differentiable, vmappable);
+  overflow), which uses those three;
 - ``sensors``: in-run observables (bed height, the mean force on a wall);
 - ``setup``: ``Setup``, a built run (scene, params, state and its record) as the command
   line runs it.

@@ -8,12 +8,13 @@ so a particle of radius r is owed after its volume has accrued:
 
 Under jit the particle capacity is fixed: the inlet's queue is the slots after the last
 initially active one, whose radii (the size mix) are drawn before the run. Every
-``scene.inlet_blocks.every`` steps the inlet makes up to ``scene.inlet_blocks.tries`` attempts, each at
-a uniform random centre in the band (a disc lies wholly inside it); an attempt succeeds
-only if the disc touches no active particle and no wall, so the inlet never creates an
-overlap. When the band is too crowded to keep up, the volume it is behind by more than
-two particles is *refused* (counted in ``refused_volume``) instead of being inserted later
-in a burst: the inlet throttles, and the runner says so or stops (``scene.inlet_blocks.blocked``).
+``scene.inlet_blocks.every`` steps the inlet makes up to ``scene.inlet_blocks.tries``
+attempts, each at a uniform random centre in the band (a disc lies wholly inside it); an
+attempt succeeds only if the disc touches no active particle and no wall, so the inlet
+never creates an overlap. When the band is too crowded to keep up, the volume it is behind
+by more than two particles is *refused* (counted in ``refused_volume``) instead of being
+inserted later in a burst: the inlet throttles, and the runner says so or stops
+(``scene.inlet_blocks.blocked``).
 
 Random numbers come from a key in the state, split once per attempt block, so a run is a
 pure function of (params, state) and a vmapped batch equals its members run one by one.
@@ -113,8 +114,8 @@ def init_state(active: ArrayLike, seed: int = 0, dtype: DTypeLike = jnp.float64)
 
 
 def due(scene: object, st: object) -> jax.Array:
-    """Whether this step is an attempt block: every ``scene.inlet_blocks.every`` steps (the same step for
-    every member of a batch) while the queue has discs left. Once it is empty a block would
+    """Whether this step is an attempt block: every ``scene.inlet_blocks.every`` steps (the
+    same step for every member of a batch) while the queue has discs left. Once it is empty a block would
     change only the inlet's random key (nothing is owed, tried, refused or inserted), so a
     fill that has inserted its queue takes no more blocks (at 7,500 slots and one block
     every 8 steps they cost about 0.2 ms per step: 3.29 against 3.09 ms, docs/performance.md)."""
