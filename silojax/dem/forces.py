@@ -174,11 +174,22 @@ def _pair_kinematics(params: Params, st: State, q, u):
     xj, yj, vxj, vyj, wj, Rj, mj = _gather(
         st, ((x, _FAR), (y, _FAR), (vx, 0.0), (vy, 0.0), (w, 0.0), (R, 0.0), (m, 1.0)))
     nx, ny, dist, delta, touch = _pair_overlap(st, x, y, xj, yj, Rj)
-    dvx, dvy = vx[None, :] - vxj, vy[None, :] - vyj
+    own = (a[None, :] for a in (vx, vy, w, R, m))
+    vn, vt, eta = pair_motion(params.pp, nx, ny, *own, vxj, vyj, wj, Rj, mj)
+    return nx, ny, delta, touch, vn, vt, eta
+
+
+def pair_motion(law, nx, ny, vx, vy, w, R, m, vxj, vyj, wj, Rj, mj):
+    """Normal and tangential relative speeds of contacts i–j (m/s) and their dashpot η_n
+    (N s/m), given the normal n from j to i: v_n = (v_i − v_j)·n and
+    v_t = (v_i − v_j)·t − (R_i ω_i + R_j ω_j) with t = (−n_y, n_x) (4.8), η_n from
+    m_eff = m_i m_j / (m_i + m_j). Elementwise over any shapes that broadcast: the
+    neighbour table's slots here, a list of pairs in ``experiments/bench_pairs.py``."""
+    dvx, dvy = vx - vxj, vy - vyj
     vn = dvx * nx + dvy * ny
-    vt = dvy * nx - dvx * ny - (R[None, :] * w[None, :] + Rj * wj)
-    m_eff = m[None, :] * mj / (m[None, :] + mj)
-    return nx, ny, delta, touch, vn, vt, params.pp.eta_n(m_eff)
+    vt = dvy * nx - dvx * ny - (R * w + Rj * wj)
+    m_eff = m * mj / (m + mj)
+    return vn, vt, law.eta_n(m_eff)
 
 
 def pair_terms(scene: Scene, params: Params, st: State, q: jax.Array, u: jax.Array, hist_pp: jax.Array,
