@@ -18,12 +18,17 @@ from the same contacts and springs, checked to agree, and timed as a loop of ``-
 - ``pairs``: a list of the P pairs i < j (jax-md's ``OrderedSparse`` format, × 1.25), both
   ends gathered, every sum a ``segment_sum`` to i and to j;
 - ``full, shuffled``: ``full`` with the particles in a random order (the gathers' worst
-  locality), for what reordering particles by cell could gain.
+  locality), for what reordering particles by cell could gain;
+- with ``--devices 2``: ``full`` with the discs' rows of the table and springs split over 2
+  CPU devices (``NamedSharding``; XLA's SPMD partitioner splits the kernel, and each call
+  gathers the forces back, as a step would), against the same process's one device, whose
+  kernels XLA's threads already spread over both cores.
 
 Results: results/bench/bench_pairs.json and .md.
 
     python experiments/bench_pairs.py                    # 7,500 discs, the bench_lammps bed
     python experiments/bench_pairs.py --settle 4000      # the settled bed of bench_step.py
+    python experiments/bench_pairs.py --devices 2        # and the rows split over 2 CPU devices
     python experiments/bench_pairs.py --quick            # 300 discs (a smoke run: the tests)
 """
 from __future__ import annotations
@@ -84,8 +89,9 @@ def layouts(idx: np.ndarray, hist: np.ndarray, pos: np.ndarray) -> dict:
 
 
 def pair_functions(scene, params, st, n: int):
-    """The pair terms in each layout: functions of (q, state, layout arrays) returning
-    (F [N, 2], τ [N], springs, δ/R [N])."""
+    """The pair terms in each layout, (full, half, pairs): functions of (q, u, state with that
+    layout's table and springs), ``pairs`` of (q, u, i, j, springs), each returning (F [N, 2],
+    τ [N], the new springs in its layout, δ/R [N])."""
     import jax
     import jax.numpy as jnp
 
@@ -140,6 +146,7 @@ def main(argv=None):
     ap.add_argument("--settle", type=int, default=50000, help="steps from the lattice to the timed bed")
     ap.add_argument("--loop", type=int, default=200, help="calls per timing")
     ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--devices", type=int, default=1, help="also the rows split over this many CPU devices")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=str(OUT))
     a = ap.parse_args(argv)
@@ -147,7 +154,7 @@ def main(argv=None):
         a.n, a.settle, a.loop, a.rounds = 300, 3000, 20, 1
     import silojax
 
-    silojax.configure()
+    silojax.configure(cpu_devices=a.devices if a.devices > 1 else None)
     import jax
     import jax.numpy as jnp
 
@@ -183,6 +190,17 @@ def main(argv=None):
         cases[f"half, K = {w}"] = (half, q, u, with_table(*lay["half"](w)), w, None)
     cases[f"pairs, P = {cap}"] = (run_pairs, q, u, pair_args, cap / n, None)
     cases[f"full, K = {k}, shuffled"] = (full, q[perm], u[perm], shuffled, k, inv[:n])
+    if a.devices > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        if n % a.devices:
+            raise SystemExit(f"--devices {a.devices}: the {n} discs do not split evenly")
+        mesh = Mesh(np.asarray(jax.devices("cpu")[:a.devices]), ("disc",))
+        rows = NamedSharding(mesh, PartitionSpec("disc", None))
+        rep = jax.device_put(st, NamedSharding(mesh, PartitionSpec()))
+        split = rep.replace(contacts=rep.contacts.replace(idx=jax.device_put(st.contacts.idx, rows),
+                                                          hist_pp=jax.device_put(st.contacts.hist_pp, rows)))
+        cases[f"full, K = {k}, rows over {a.devices} devices"] = (full, q, u, split, k, None)
 
     ref = jax.jit(full)(q, u, st)
     scale = [max(float(jnp.max(jnp.abs(r))), 1e-300) for r in (ref[0], ref[1], ref[3])]
@@ -219,7 +237,7 @@ def main(argv=None):
     meta = {"machine": platform.platform(), "date": time.strftime("%Y-%m-%d %H:%M"), "n": n, "settle_steps": a.settle,
             "neighbor_slots": k, "filled_slots_per_disc": lay["filled"] / n, "fullest_row": kf,
             "fullest_half_row": kh, "pairs": len(pi), "loop": a.loop, "rounds": a.rounds,
-            "threads": "as XLA chooses (both cores here)"}
+            "threads": "as XLA chooses (both cores here)", "cpu_devices": len(jax.devices("cpu"))}
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_pairs.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     md = [f"# Pair terms by layout: {n} discs, {a.settle} steps after release, float64",

@@ -9,6 +9,7 @@ memory and compile caches do not mix. Results: results/bench/bench_step.json and
     python experiments/bench_step.py            # the full table (about 5 minutes)
     python experiments/bench_step.py --quick    # 300 discs only (a smoke run)
     python experiments/bench_step.py --phases static fill --n 7500   # where a step's time goes
+    python experiments/bench_step.py --phases static --settle 50000  # ... on bench_lammps.py's bed
     python experiments/bench_step.py --walls-ab static discharge     # the walls' list, A/B
 
 ``--phases`` times each piece of a step alone (``phases``) on a settled bed, a filling silo
@@ -226,18 +227,19 @@ def phases(scene, params, st, steps: int = 200, reps: int = 3, out_dir=None) -> 
     return row
 
 
-def phase_states(which: str, n: int):
-    """(scene, params, state) of a phase profile: ``static`` the settled frictional bed of
-    the table; ``fill`` the thesis fill (``fast``, 45°, 172 ml/s) 0.2 s in, discs raining
-    into the empty silo; ``discharge`` the thesis discharge (``fast``, 45°, varied) 0.1 s
-    after the gate opened (its bed is settled once and cached under results/beds)."""
+def phase_states(which: str, n: int, settle: int = 4000):
+    """(scene, params, state) of a phase profile: ``static`` the frictional bed of the table,
+    ``settle`` steps after release from its lattice (50,000: the bed of bench_lammps.py);
+    ``fill`` the thesis fill (``fast``, 45°, 172 ml/s) 0.2 s in, discs raining into the empty
+    silo; ``discharge`` the thesis discharge (``fast``, 45°, varied) 0.1 s after the gate
+    opened (its bed is settled once and cached under results/beds)."""
     from silojax.dem import runner
     from silojax.silo import presets
 
     if which == "static":
         scene, params, st = bed_scene(n)
-        res = runner.run(scene, params, st, 4000 * scene.dt, sample_every=1000 * scene.dt, progress=False,
-                         particles=False, log=None)
+        res = runner.run(scene, params, st, settle * scene.dt, sample_every=min(1000, settle) * scene.dt,
+                         progress=False, particles=False, log=None)
         return scene, params, res.state
     if which == "fill":
         s = presets.silo_fill(45.0, 172.0, variant="fast", n=n, t_end=0.2, sample_every=0.05)
@@ -299,7 +301,8 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--one", nargs=3, metavar=("N", "DTYPE", "FRICTION"))
     ap.add_argument("--dump", default=None, help="with --one: save the bed to this .npz (for bench_lammps.py)")
-    ap.add_argument("--settle", type=int, default=4000, help="with --one: steps from the lattice before timing")
+    ap.add_argument("--settle", type=int, default=4000,
+                    help="with --one or --phases static: steps from the lattice before timing")
     ap.add_argument("--state", default=None, help="with --one: the settled state, loaded if there, else saved")
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=5)
@@ -316,7 +319,7 @@ def main():
         rows = []
         for case in a.phases or ["static", "fill", "discharge"]:
             print(f"phases: {case}, {a.n} discs", flush=True)
-            scene, params, st = phase_states(case, a.n)
+            scene, params, st = phase_states(case, a.n, a.settle)
             r = dict(case=case, **phases(scene, params, st, steps=a.steps // 2 or 1, reps=a.repeats, out_dir=out))
             rows.append(r)
             print(json.dumps(r), flush=True)
@@ -331,7 +334,7 @@ def main():
         rows = []
         for case in a.walls_ab or ["static", "discharge"]:
             print(f"walls' list A/B: {case}, {a.n} discs", flush=True)
-            scene, params, st = phase_states(case, a.n)
+            scene, params, st = phase_states(case, a.n, a.settle)
             rows.append(dict(case=case, **walls_ab(scene, params, st, a.steps, a.repeats)))
             print(json.dumps(rows[-1]), flush=True)
         (out / "bench_walls.json").write_text(json.dumps(rows, indent=1))

@@ -34,3 +34,21 @@ def test_the_half_table_holds_each_contact_once_in_the_row_that_sees_its_partner
     assert sorted(zip(pi.tolist(), pj.tolist())) == [(0, 1), (1, 2), (1, 3)]
     t, _ = lay["fitted"](5)
     assert t.shape == (n, 5) and (t[:, 3:] == n).all() and (t[0, 0], t[0, 1]) == (1, n)
+
+
+def test_the_rows_split_over_two_cpu_devices_give_the_same_forces(tmp_path):
+    """--devices 2 (a subprocess: the device count is fixed when JAX starts): the table's rows
+    over 2 CPU devices give one device's forces."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import EXPERIMENTS
+
+    done = subprocess.run([sys.executable, str(EXPERIMENTS / "bench_pairs.py"), "--quick", "--devices", "2", "--out",
+                           str(tmp_path)], capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads((tmp_path / "bench_pairs.json").read_text())
+    assert out["meta"]["cpu_devices"] == 2
+    split = [r for r in out["rows"] if "2 devices" in r["layout"]]
+    assert len(split) == 1 and split[0]["max_relative_difference"] < 1e-12, out["rows"]
