@@ -184,7 +184,7 @@ def pair_motion(law, nx, ny, vx, vy, w, R, m, vxj, vyj, wj, Rj, mj):
     (N s/m), given the normal n from j to i: v_n = (v_i − v_j)·n and
     v_t = (v_i − v_j)·t − (R_i ω_i + R_j ω_j) with t = (−n_y, n_x) (4.8), η_n from
     m_eff = m_i m_j / (m_i + m_j). Elementwise over any shapes that broadcast: the
-    neighbour table's slots here, a list of pairs in ``experiments/bench_pairs.py``."""
+    neighbour table's slots, or a list of pairs."""
     dvx, dvy = vx - vxj, vy - vyj
     vn = dvx * nx + dvy * ny
     vt = dvy * nx - dvx * ny - (R * w + Rj * wj)
