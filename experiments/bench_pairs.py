@@ -45,21 +45,21 @@ OUT = Path(__file__).resolve().parents[1] / "results" / "bench"
 
 
 def settled_bed(n: int, settle: int, cache: Path | None):
-    """(scene, params, state): ``bench_step.bed_scene(n)`` after ``settle`` steps, loaded from
-    ``cache`` where it is there, else run and saved there."""
-    from bench_step import bed_scene
+    """(scene, params, state): ``bench_step.phase_states("static", n, settle)``, the
+    benchmark's bin ``settle`` steps after release, loaded from ``cache`` where it is there,
+    else settled and saved there."""
+    from bench_step import bed_scene, phase_states
 
-    from silojax.dem import checkpoints, runner
+    from silojax.dem import checkpoints
 
-    scene, params, st = bed_scene(n)
     if cache is not None and cache.exists():
+        scene, params, st = bed_scene(n)
         return scene, params, checkpoints.load_checkpoint(cache, st)[0]
-    res = runner.run(scene, params, st, settle * scene.dt, sample_every=min(1000, settle) * scene.dt,
-                     progress=False, particles=False, log=None)
+    scene, params, st = phase_states("static", n, settle)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        checkpoints.save_checkpoint(cache, scene, res.state)
-    return scene, params, res.state
+        checkpoints.save_checkpoint(cache, scene, st)
+    return scene, params, st
 
 
 def layouts(idx: np.ndarray, hist: np.ndarray, pos: np.ndarray) -> dict:
@@ -88,7 +88,7 @@ def layouts(idx: np.ndarray, hist: np.ndarray, pos: np.ndarray) -> dict:
             "pairs": (own[once], idx[once], hist[once]), "filled": int(real.sum())}
 
 
-def pair_functions(scene, params, st, n: int):
+def pair_functions(scene, params, st):
     """The pair terms in each layout, (full, half, pairs): functions of (q, u, state with that
     layout's table and springs), ``pairs`` of (q, u, i, j, springs), each returning (F [N, 2],
     τ [N], the new springs in its layout, δ/R [N])."""
@@ -98,7 +98,7 @@ def pair_functions(scene, params, st, n: int):
     from silojax.dem import contact, engine, forces
 
     R, m, active = st.particles.radius, st.particles.mass, st.particles.active
-    law = params.pp
+    n, law = R.shape[0], params.pp
 
     def full(q, u, s):
         F, tau, h, ratio, _ = engine.pair_terms(scene, params, s, q, u, s.contacts.hist_pp, False)
@@ -152,6 +152,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     if a.quick:
         a.n, a.settle, a.loop, a.rounds = 300, 3000, 20, 1
+    if a.devices < 1 or a.n % a.devices:
+        ap.error(f"--devices {a.devices}: allowed a whole number >= 1 that divides the {a.n} discs")
     import silojax
 
     silojax.configure(cpu_devices=a.devices if a.devices > 1 else None)
@@ -164,7 +166,7 @@ def main(argv=None):
     q, u = st.particles.integ.q, st.particles.integ.u
     idx, hist = np.asarray(st.contacts.idx), np.asarray(st.contacts.hist_pp)
     lay = layouts(idx, hist, np.asarray(q[:, :2]))
-    full, half, pairs = pair_functions(scene, params, st, n)
+    full, half, pairs = pair_functions(scene, params, st)
     with_table = lambda t, h: st.replace(contacts=st.contacts.replace(  # noqa: E731
         idx=jnp.asarray(t, st.contacts.idx.dtype), hist_pp=jnp.asarray(h, hist.dtype)))
 
@@ -193,13 +195,11 @@ def main(argv=None):
     if a.devices > 1:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-        if n % a.devices:
-            raise SystemExit(f"--devices {a.devices}: the {n} discs do not split evenly")
         mesh = Mesh(np.asarray(jax.devices("cpu")[:a.devices]), ("disc",))
-        rows = NamedSharding(mesh, PartitionSpec("disc", None))
+        by_row = NamedSharding(mesh, PartitionSpec("disc", None))
         rep = jax.device_put(st, NamedSharding(mesh, PartitionSpec()))
-        split = rep.replace(contacts=rep.contacts.replace(idx=jax.device_put(st.contacts.idx, rows),
-                                                          hist_pp=jax.device_put(st.contacts.hist_pp, rows)))
+        split = rep.replace(contacts=rep.contacts.replace(idx=jax.device_put(st.contacts.idx, by_row),
+                                                          hist_pp=jax.device_put(st.contacts.hist_pp, by_row)))
         cases[f"full, K = {k}, rows over {a.devices} devices"] = (full, q, u, split, k, None)
 
     ref = jax.jit(full)(q, u, st)

@@ -115,10 +115,11 @@ def init_state(active: ArrayLike, seed: int = 0, dtype: DTypeLike = jnp.float64)
 
 def due(scene: object, st: object) -> jax.Array:
     """Whether this step is an attempt block: every ``scene.inlet_blocks.every`` steps (the
-    same step for every member of a batch) while the queue has discs left. Once it is empty a block would
-    change only the inlet's random key (nothing is owed, tried, refused or inserted), so a
-    fill that has inserted its queue takes no more blocks (at 7,500 slots and one block
-    every 8 steps they cost about 0.2 ms per step: 3.29 against 3.09 ms, docs/performance.md)."""
+    same step for every member of a batch) while the queue has discs left. Once it is empty
+    a block would change only the inlet's random key (nothing is owed, tried, refused or
+    inserted), so a fill that has inserted its queue takes no more blocks (at 7,500 slots
+    and one block every 8 steps they cost about 0.2 ms per step: 3.29 against 3.09 ms,
+    docs/performance.md)."""
     return ((st.step % scene.inlet_blocks.every) == 0) & (st.inlet.next < st.inlet.end)
 
 
